@@ -1,0 +1,1 @@
+"""jaxvesicle: fluid vesicles wrapping spherical nanoparticles, in JAX."""

@@ -1,0 +1,340 @@
+"""Closed triangle meshes: the `Mesh` pytree, icospheres, validation, file I/O.
+
+Conventions (binding, see SPEC §1): ``vertices`` is a ``(V, 3)`` float array,
+``faces`` a ``(F, 3)`` int32 array whose corners run counter-clockwise seen
+from outside, so face normals point outward and the enclosed volume is
+positive. Meshes are closed, oriented, manifold and of genus 0.
+
+Everything in this module runs on the host (numpy); only the `Mesh` container
+is a pytree that can travel through ``jax.jit``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any
+
+import jax
+import numpy as np
+
+__all__ = ["Mesh", "icosphere", "validate_mesh", "load", "save", "edges_of", "euler_characteristic"]
+
+
+@jax.tree_util.register_pytree_node_class
+@dataclasses.dataclass(frozen=True)
+class Mesh:
+    """A closed, outward-oriented triangle mesh.
+
+    Attributes:
+      vertices: ``(V, 3)`` float array of positions (length unit: the vesicle
+        radius R_v = 1 in the paper's scenes).
+      faces: ``(F, 3)`` int32 array of vertex indices, counter-clockwise seen
+        from outside.
+
+    Constructing a `Mesh` from concrete arrays runs `validate_mesh`; a mesh
+    rebuilt inside a JAX transformation (from tracers) is not re-validated.
+    """
+
+    vertices: Any
+    faces: Any
+
+    def __post_init__(self):
+        v = np.asarray(self.vertices)
+        f = np.asarray(self.faces)
+        validate_mesh(v, f)
+        object.__setattr__(self, "faces", np.ascontiguousarray(f, dtype=np.int32))
+
+    @property
+    def n_vertices(self) -> int:
+        return int(np.shape(self.vertices)[0])
+
+    @property
+    def n_faces(self) -> int:
+        return int(np.shape(self.faces)[0])
+
+    def tree_flatten(self):
+        return (self.vertices, self.faces), None
+
+    @classmethod
+    def tree_unflatten(cls, aux, children):
+        obj = object.__new__(cls)
+        object.__setattr__(obj, "vertices", children[0])
+        object.__setattr__(obj, "faces", children[1])
+        return obj
+
+    def replace(self, *, vertices=None, faces=None) -> "Mesh":
+        """A new validated mesh with ``vertices`` and/or ``faces`` replaced."""
+        return Mesh(self.vertices if vertices is None else vertices,
+                    self.faces if faces is None else faces)
+
+
+# --------------------------------------------------------------------------
+# Icosphere
+
+
+def _icosahedron():
+    t = (1.0 + np.sqrt(5.0)) / 2.0
+    v = np.array(
+        [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0],
+         [0, -1, t], [0, 1, t], [0, -1, -t], [0, 1, -t],
+         [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], dtype=np.float64)
+    f = np.array(
+        [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11],
+         [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8],
+         [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9],
+         [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], dtype=np.int64)
+    return v / np.linalg.norm(v, axis=1, keepdims=True), f
+
+
+def _subdivide(v, f):
+    """Loop-style 1-to-4 split with midpoints (not yet projected)."""
+    nv = v.shape[0]
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=0)
+    e_sorted = np.sort(e, axis=1)
+    uniq, inv = np.unique(e_sorted, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    mid = 0.5 * (v[uniq[:, 0]] + v[uniq[:, 1]])
+    nf = f.shape[0]
+    m01 = nv + inv[:nf]
+    m12 = nv + inv[nf:2 * nf]
+    m20 = nv + inv[2 * nf:]
+    a, b, c = f[:, 0], f[:, 1], f[:, 2]
+    new_f = np.concatenate([
+        np.stack([a, m01, m20], 1), np.stack([b, m12, m01], 1),
+        np.stack([c, m20, m12], 1), np.stack([m01, m12, m20], 1)], axis=0)
+    return np.concatenate([v, mid], axis=0), new_f
+
+
+def icosphere(level: int, radius: float = 1.0, *, dtype=np.float64) -> Mesh:
+    """Subdivided icosahedron projected on a sphere.
+
+    Args:
+      level: number of 1-to-4 subdivisions (0 = icosahedron). Level 4 has
+        2,562 vertices and 5,120 faces; level 5 has 10,242 and 20,480
+        (the paper's two meshes).
+      radius: sphere radius (> 0).
+      dtype: float dtype of the vertices.
+
+    Returns:
+      an outward-oriented `Mesh` with ``10 * 4**level + 2`` vertices.
+    """
+    if int(level) != level or level < 0 or level > 8:
+        raise ValueError(f"icosphere level must be an integer in [0, 8], got {level!r}")
+    if not np.isfinite(radius) or radius <= 0:
+        raise ValueError(f"icosphere radius must be positive and finite, got {radius!r}")
+    v, f = _icosahedron()
+    for _ in range(int(level)):
+        v, f = _subdivide(v, f)
+        v = v / np.linalg.norm(v, axis=1, keepdims=True)
+    return Mesh((radius * v).astype(dtype), f.astype(np.int32))
+
+
+# --------------------------------------------------------------------------
+# Validation (host side, vectorised numpy)
+
+
+def edges_of(faces: np.ndarray) -> np.ndarray:
+    """Unique undirected edges ``(E, 2)`` (sorted pairs) of a face array."""
+    f = np.asarray(faces)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=0)
+    return np.unique(np.sort(e, axis=1), axis=0)
+
+
+def euler_characteristic(faces: np.ndarray, n_vertices: int) -> int:
+    """V - E + F (2 for a closed genus-0 surface)."""
+    return int(n_vertices - edges_of(faces).shape[0] + np.asarray(faces).shape[0])
+
+
+def _signed_volume(v, f):
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def _vertex_fan_count(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Number of separate face fans (link cycles) around each vertex.
+
+    Requires an edge-manifold, consistently oriented closed mesh. Corners
+    around a vertex form cycles of the permutation 'next face around v';
+    cycles are labelled by their smallest corner with pointer doubling.
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    nf = f.shape[0]
+    corner_v = f.reshape(-1)                        # corner c = 3*face + i
+    corner_prev = np.roll(f, 1, axis=1).reshape(-1)  # vertex before v in its face
+    # directed edge (a -> b) -> the corner of a in the face holding a->b
+    src = f.reshape(-1)
+    dst = np.roll(f, -1, axis=1).reshape(-1)
+    key = src * n_vertices + dst
+    order = np.argsort(key)
+    skey = key[order]
+    # next corner around v: the face holding v -> prev(v); v's corner there
+    want = corner_v * n_vertices + corner_prev
+    pos = np.searchsorted(skey, want)
+    nxt = order[np.clip(pos, 0, skey.size - 1)]
+    label = np.arange(3 * nf)
+    jump = nxt.copy()
+    for _ in range(int(np.ceil(np.log2(max(3 * nf, 2)))) + 1):
+        label = np.minimum(label, label[jump])
+        jump = jump[jump]
+    is_root = label == np.arange(3 * nf)
+    return np.bincount(corner_v[is_root], minlength=n_vertices)
+
+
+def validate_mesh(vertices, faces) -> None:
+    """Check that ``(vertices, faces)`` is a closed, oriented, genus-0 mesh.
+
+    Args:
+      vertices: ``(V, 3)`` float array.
+      faces: ``(F, 3)`` integer array, counter-clockwise seen from outside.
+
+    Raises:
+      ValueError: naming the first problem found and how to fix it: wrong
+        shapes, NaN/inf coordinates, out-of-range indices, degenerate or
+        duplicate faces, open boundaries, non-manifold edges or vertices,
+        inconsistent or inward orientation, genus other than 0, unused vertices.
+    """
+    v = np.asarray(vertices)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices must have shape (V, 3), got {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"faces must have shape (F, 3), got {f.shape}")
+    if not np.issubdtype(v.dtype, np.floating):
+        raise ValueError(f"vertices must be a float array, got dtype {v.dtype}")
+    if not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"faces must be an integer array, got dtype {f.dtype}")
+    nv, nf = v.shape[0], f.shape[0]
+    if nf < 4 or nv < 4:
+        raise ValueError(f"a closed mesh needs at least 4 vertices and 4 faces, got V={nv}, F={nf}")
+    bad = ~np.isfinite(v).all(axis=1)
+    if bad.any():
+        raise ValueError(
+            f"vertices contain NaN or inf coordinates ({int(bad.sum())} vertices, first at index "
+            f"{int(np.argmax(bad))}); replace them with finite positions")
+    if f.min() < 0 or f.max() >= nv:
+        raise ValueError(
+            f"faces index out of range: indices must lie in [0, {nv - 1}], got min {int(f.min())}, "
+            f"max {int(f.max())}")
+    f = f.astype(np.int64)
+    rep = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
+    if rep.any():
+        i = int(np.argmax(rep))
+        raise ValueError(f"degenerate face {i} {f[i].tolist()} repeats a vertex; remove it")
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    dbl = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    scale = np.max(np.abs(v)) if np.max(np.abs(v)) > 0 else 1.0
+    zero = dbl <= 1e-14 * scale * scale
+    if zero.any():
+        i = int(np.argmax(zero))
+        raise ValueError(
+            f"degenerate face {i} {f[i].tolist()} has zero area (collinear or coincident "
+            f"vertices); move the vertices apart or remove the face")
+    sf = np.sort(f, axis=1)
+    _, idx, cnt = np.unique(sf, axis=0, return_index=True, return_counts=True)
+    if (cnt > 1).any():
+        i = int(idx[np.argmax(cnt > 1)])
+        raise ValueError(f"duplicate face: face {i} {f[i].tolist()} appears {int(cnt.max())} times; "
+                         "remove the duplicates")
+    und = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    ue, ucnt = np.unique(und, axis=0, return_counts=True)
+    if (ucnt == 1).any():
+        e = ue[np.argmax(ucnt == 1)]
+        raise ValueError(
+            f"mesh is open: {int((ucnt == 1).sum())} boundary edges (e.g. {e.tolist()}); a vesicle "
+            "must be a closed surface: fill the holes")
+    if (ucnt > 2).any():
+        e = ue[np.argmax(ucnt > 2)]
+        raise ValueError(
+            f"non-manifold edge {e.tolist()} is shared by {int(ucnt.max())} faces; every edge "
+            "must belong to exactly two faces")
+    directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    de, dcnt = np.unique(directed, axis=0, return_counts=True)
+    if (dcnt > 1).any():
+        e = de[np.argmax(dcnt > 1)]
+        raise ValueError(
+            f"inconsistent orientation: directed edge {e.tolist()} appears in two faces; "
+            "re-orient the faces so that neighbours traverse shared edges in opposite directions")
+    used = np.zeros(nv, dtype=bool)
+    used[f.reshape(-1)] = True
+    if not used.all():
+        raise ValueError(f"{int((~used).sum())} vertices belong to no face (first: "
+                         f"{int(np.argmax(~used))}); remove unreferenced vertices")
+    fans = _vertex_fan_count(f, nv)
+    if (fans > 1).any():
+        i = int(np.argmax(fans > 1))
+        raise ValueError(f"non-manifold vertex {i}: its faces form {int(fans[i])} separate fans; "
+                         "split the vertex or repair the mesh")
+    chi = nv - ue.shape[0] + nf
+    if chi != 2:
+        raise ValueError(f"mesh must be one closed genus-0 surface (Euler characteristic 2), got "
+                         f"V - E + F = {chi}")
+    vol = _signed_volume(v.astype(np.float64), f)
+    if vol <= 0:
+        raise ValueError(
+            f"mesh is oriented inward (enclosed volume {vol:.6g} <= 0); reverse the faces, e.g. "
+            "faces[:, ::-1], so that they run counter-clockwise seen from outside")
+
+
+# --------------------------------------------------------------------------
+# File I/O through meshio
+
+
+def load(path: str | os.PathLike) -> Mesh:
+    """Read a triangle mesh (PLY, OBJ, STL, VTU, ... via meshio) and validate it.
+
+    Coincident points (as STL files store them per facet) are merged first.
+    """
+    import meshio
+
+    m = meshio.read(os.fspath(path))
+    tri = [c.data for c in m.cells if c.type == "triangle"]
+    others = [c.type for c in m.cells if c.type not in ("triangle", "vertex", "line")]
+    if not tri:
+        raise ValueError(f"{path}: no triangle cells found (cell types: {[c.type for c in m.cells]})")
+    if others:
+        raise ValueError(f"{path}: only triangle meshes are supported, found cells {others}")
+    faces = np.concatenate(tri, axis=0).astype(np.int64)
+    pts = np.asarray(m.points, dtype=np.float64)
+    if pts.shape[1] == 2:
+        raise ValueError(f"{path}: points are 2-D; a vesicle needs 3-D coordinates")
+    uniq, inv = np.unique(pts, axis=0, return_inverse=True)
+    if uniq.shape[0] < pts.shape[0]:
+        used = np.unique(faces)
+        if used.size == pts.shape[0]:
+            pts, faces = uniq, inv.reshape(-1)[faces]
+    used = np.unique(faces)
+    if used.size < pts.shape[0]:  # drop points no face references
+        remap = -np.ones(pts.shape[0], dtype=np.int64)
+        remap[used] = np.arange(used.size)
+        pts, faces = pts[used], remap[faces]
+    try:
+        return Mesh(pts, faces.astype(np.int32))
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
+
+
+def save(mesh: Mesh, path: str | os.PathLike, *, point_data: dict | None = None,
+         cell_data: dict | None = None) -> None:
+    """Write a mesh with meshio; the format follows the file extension.
+
+    ``point_data`` maps names to ``(V,)`` or ``(V, k)`` arrays (e.g. mean
+    curvature) and ``cell_data`` to ``(F,)`` arrays, for formats that store
+    them (VTU). The file is written to a temporary name and renamed, so a
+    crash never leaves a half-written file.
+    """
+    import meshio
+
+    path = os.fspath(path)
+    pts = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int32)
+    pd = {k: np.asarray(a) for k, a in (point_data or {}).items()}
+    cd = {k: [np.asarray(a)] for k, a in (cell_data or {}).items()}
+    out = meshio.Mesh(pts, [("triangle", faces)], point_data=pd, cell_data=cd)
+    root, ext = os.path.splitext(path)
+    tmp = f"{root}.partial{ext}"
+    kw = {}
+    if ext.lower() == ".stl":
+        kw["binary"] = True
+    meshio.write(tmp, out, **kw)
+    os.replace(tmp, path)
