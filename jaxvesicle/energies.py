@@ -1,0 +1,182 @@
+"""Energy terms of the vesicle–particle model (paper eqs. 1–3, 14–15).
+
+Two tiers, as in jax-md: small scalar kernels (`morse`, `morse_derivative`)
+and system terms. Every system term exists twice with the same physics:
+
+* ``bending(vertices, faces, ...)`` — the public form, a pure function of
+  positions (differentiable with ``jax.grad``);
+* ``bending_from_geometry(geom, ...)`` — the same from a precomputed
+  `Geometry`, so a step evaluates the geometry once for all terms.
+
+All energies are in the units of kappa_b * (length)^0: with Table 1 values
+(kappa_b = 0.01, R_v = 1) the unperturbed sphere has E_b = 8 pi kappa_b.
+
+Physics constants and conventions live here once: the Morse kernel, the
+normalisation ``ENERGY_NORM = 8 pi`` (times kappa_b), the wrapping fraction.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .geometry import Geometry, compute_geometry
+
+__all__ = [
+    "morse", "morse_derivative", "MORSE_LINEAR_BELOW", "adhesion_strength",
+    "energy_norm", "bending", "area", "volume", "adhesion", "wrapping_fraction",
+    "umbrella_bias", "excluded_volume", "reduced_volume",
+    "bending_from_geometry", "area_from_geometry", "volume_from_geometry",
+    "adhesion_from_geometry", "wrapping_fraction_from_geometry",
+]
+
+#: Below ``d = MORSE_LINEAR_BELOW * rho`` (deep penetration into the particle)
+#: the Morse kernel continues linearly with its slope at that point, so
+#: ``exp(-2 d / rho)`` never exceeds ``exp(2 * 10)`` ~ 5e8 and float32 cannot
+#: overflow. The kernel is C1 there. In any physical configuration d stays
+#: within a few rho of 0, where the kernel is the exact Morse form (eq. 15).
+MORSE_LINEAR_BELOW = -10.0
+
+
+def adhesion_strength(u, kappa_b, radius):
+    """Adhesion energy density ``U = u kappa_b / R_p^2`` from the reduced adhesion u."""
+    return u * kappa_b / radius ** 2
+
+
+def energy_norm(kappa_b):
+    """The paper's energy unit ``8 pi kappa_b`` (bending energy of any sphere, H0 = 0)."""
+    return 8.0 * jnp.pi * kappa_b
+
+
+def _morse_parts(d, rho):
+    s = jnp.maximum(d / rho, MORSE_LINEAR_BELOW)
+    e1 = jnp.exp(-s)
+    return s, e1
+
+
+def morse(d, U, rho):
+    """Morse energy per unit area ``U (exp(-2d/rho) - 2 exp(-d/rho))`` (eq. 15).
+
+    Args:
+      d: distance to the particle surface (any shape); negative inside.
+      U: well depth (energy / area), the minimum ``-U`` is at ``d = 0``.
+      rho: range (length).
+
+    Linear continuation below ``MORSE_LINEAR_BELOW * rho`` (see there).
+    """
+    s, e1 = _morse_parts(d, rho)
+    val = U * (e1 * e1 - 2.0 * e1)
+    slope = U * (-2.0 * e1 * e1 + 2.0 * e1) / rho
+    x = d / rho
+    return jnp.where(x < MORSE_LINEAR_BELOW, val + slope * (d - s * rho), val)
+
+
+def morse_derivative(d, U, rho):
+    """``d morse / d d`` = ``(2U/rho)(exp(-d/rho) - exp(-2d/rho))``; zero at ``d = 0``."""
+    s, e1 = _morse_parts(d, rho)
+    return U * (-2.0 * e1 * e1 + 2.0 * e1) / rho
+
+
+# --------------------------------------------------------------------------
+# from a Geometry
+
+
+def bending_from_geometry(geom: Geometry, kappa_b, H0=0.0, kappa_G=0.0):
+    """``E_b = sum_i 2 kappa_b (H_i - H0)^2 A_i + kappa_G sum_i G_i A_i`` (eq. 1)."""
+    eb = 2.0 * kappa_b * jnp.sum((geom.H - H0) ** 2 * geom.vertex_area)
+    return eb + kappa_G * jnp.sum(geom.angle_defect)
+
+
+def area_from_geometry(geom: Geometry, kappa_a, A0):
+    """``E_a = kappa_a (A - A0)^2 / A0`` (eq. 2)."""
+    return kappa_a * (geom.area - A0) ** 2 / A0
+
+
+def volume_from_geometry(geom: Geometry, kappa_v, V0):
+    """``E_v = kappa_v (V - V0)^2 / V0`` (eq. 3)."""
+    return kappa_v * (geom.volume - V0) ** 2 / V0
+
+
+def _distance(vertices, center, radius):
+    r = vertices - jnp.reshape(center, (1, 3))
+    return jnp.sqrt(jnp.sum(r * r, axis=-1)) - radius
+
+
+def adhesion_from_geometry(geom: Geometry, vertices, center, radius, U, rho):
+    """``E_ad = sum_i morse(d_i) A_i`` with ``d_i = |x_i - c| - R_p`` (eq. 14)."""
+    d = _distance(vertices, center, radius)
+    return jnp.sum(morse(d, U, rho) * geom.vertex_area)
+
+
+def wrapping_fraction_from_geometry(geom: Geometry, vertices, center, radius, rho):
+    """``chi = -E_ad / (4 pi U R_p^2)``; independent of U (0 free, 1 fully wrapped)."""
+    d = _distance(vertices, center, radius)
+    e = jnp.sum(morse(d, 1.0, rho) * geom.vertex_area)
+    return -e / (4.0 * jnp.pi * radius ** 2)
+
+
+# --------------------------------------------------------------------------
+# public: pure functions of positions
+
+
+def bending(vertices, faces, kappa_b, H0=0.0, kappa_G=0.0):
+    """Helfrich bending energy (eq. 1) of the mesh; scalar.
+
+    Args:
+      vertices: ``(V, 3)``; faces: ``(F, 3)`` int32.
+      kappa_b: bending modulus (energy). H0: spontaneous mean curvature (1/length).
+      kappa_G: Gaussian modulus; its term is ``kappa_G * 2 pi chi_Euler``,
+        a constant for a closed genus-0 mesh (Gauss–Bonnet), with zero force.
+    """
+    return bending_from_geometry(compute_geometry(vertices, faces), kappa_b, H0, kappa_G)
+
+
+def area(vertices, faces, kappa_a, A0):
+    """Area penalty ``kappa_a (A - A0)^2 / A0`` (eq. 2); scalar."""
+    return area_from_geometry(compute_geometry(vertices, faces), kappa_a, A0)
+
+
+def volume(vertices, faces, kappa_v, V0):
+    """Volume penalty ``kappa_v (V - V0)^2 / V0`` (eq. 3); scalar."""
+    return volume_from_geometry(compute_geometry(vertices, faces), kappa_v, V0)
+
+
+def adhesion(vertices, faces, center, radius, U, rho):
+    """Morse adhesion energy of the membrane with one particle (eqs. 14–15); scalar.
+
+    Args:
+      center: ``(3,)`` particle centre; radius: R_p; U: well depth per area
+        (use `adhesion_strength` for ``u kappa_b / R_p^2``); rho: range.
+    """
+    return adhesion_from_geometry(compute_geometry(vertices, faces), vertices, center,
+                                  radius, U, rho)
+
+
+def wrapping_fraction(vertices, faces, center, radius, rho):
+    """Effective wrapping fraction ``chi = -E_ad / (4 pi U R_p^2)`` (paper §3.1); scalar."""
+    return wrapping_fraction_from_geometry(compute_geometry(vertices, faces), vertices,
+                                           center, radius, rho)
+
+
+def umbrella_bias(chi, target, k_chi):
+    """Harmonic umbrella bias ``k_chi / 2 (chi - target)^2`` on the wrapping fraction."""
+    return 0.5 * k_chi * (chi - target) ** 2
+
+
+def excluded_volume(centers, radii, k_ev):
+    """Particle–particle excluded volume ``sum_{p<q} k_ev/2 overlap_pq^2``.
+
+    Args:
+      centers: ``(P, 3)``; radii: ``(P,)``; k_ev: stiffness (energy/length^2).
+    ``overlap_pq = max(0, R_p + R_q - |c_p - c_q|)``; the force is linear in it.
+    """
+    diff = centers[:, None, :] - centers[None, :, :]
+    P = centers.shape[0]
+    eye = jnp.eye(P, dtype=bool)
+    dist = jnp.sqrt(jnp.where(eye, 1.0, jnp.sum(diff * diff, axis=-1)))
+    ov = jnp.where(eye, 0.0, jnp.maximum(0.0, radii[:, None] + radii[None, :] - dist))
+    return 0.25 * k_ev * jnp.sum(ov * ov)  # each pair counted twice
+
+
+def reduced_volume(area_, volume_):
+    """``v = 6 sqrt(pi) V / A^(3/2)`` (1 for a sphere)."""
+    return 6.0 * jnp.sqrt(jnp.pi) * volume_ / area_ ** 1.5

@@ -1,0 +1,144 @@
+"""Forces on the membrane vertices: the paper's analytic formulas and autodiff.
+
+Each function mirrors the energy of the same name in `jaxvesicle.energies`
+(same arguments) and returns a ``(V, 3)`` force array (energy / length).
+
+Analytic mode (the paper's, §2.3–2.5):
+
+* `bending` — eqs. (8)–(9): ``f_i = 2 kappa_b [2(H_i - H0)(H_i^2 + H0 H_i - G_i)
+  + (Lap H)_i] n_i A_i`` with the angle-weighted outward normal n_i and the
+  signed H of SPEC §1 (sphere: H = +1/R). **Sign convention**: with these
+  conventions eq. (8) as printed points along ``-grad E_b`` (a bump of
+  high H has Lap H < 0 and is pushed back inward); this was decided by the
+  tests against ``jax.grad`` (tests/test_forces.py), which measure the
+  remaining difference: (8) is a discretised *continuum* variation, not the
+  gradient of the discrete energy, so it differs from ``-grad E_b`` by a
+  discretisation error that shrinks under refinement on smooth shapes.
+* `area` — eqs. (10)–(11), exact: the cotangent formula is the gradient of
+  the mesh area.
+* `volume` — eqs. (12)–(13), exact.
+* `adhesion` — eq. (16), the full membrane force ``-grad E_ad`` including the
+  variation of the mixed vertex areas, hand-derived (see
+  `geometry.weighted_area_gradient`); exact to round-off.
+* `adhesion_on_particle` — the reaction on the particle, Morse part only
+  (paper §2.5): ``F_p = sum_i morse'(d_i) A_i r_i``; with the areas held
+  fixed, this is ``-dE_ad/dc``.
+
+Autodiff mode: `autodiff` turns any energy into ``-jax.grad`` of it.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from . import energies as _E
+from .geometry import (Geometry, compute_geometry, laplace_beltrami, volume_gradient,
+                       weighted_area_gradient)
+
+__all__ = [
+    "FORCE_MODES", "bending", "area", "volume", "adhesion", "adhesion_on_particle",
+    "autodiff", "bending_from_geometry", "area_from_geometry", "volume_from_geometry",
+    "adhesion_from_geometry", "adhesion_on_particle_from_geometry", "unit_vectors",
+]
+
+#: the two ways a force can be computed
+FORCE_MODES = ("analytic", "autodiff")
+
+
+def autodiff(energy_fn):
+    """``-grad`` of ``energy_fn(vertices, *args)`` with respect to the vertices.
+
+    Example: ``forces.autodiff(energies.bending)(x, faces, kappa_b)`` is the
+    exact force of the discrete bending energy.
+    """
+    g = jax.grad(energy_fn)
+
+    def force(vertices, *args, **kwargs):
+        return -g(vertices, *args, **kwargs)
+
+    force.__name__ = f"autodiff_{getattr(energy_fn, '__name__', 'energy')}"
+    force.__doc__ = f"-grad of {getattr(energy_fn, '__name__', 'energy')} (autodiff mode)."
+    return force
+
+
+def unit_vectors(vertices, center):
+    """Unit vectors ``r_i = (x_i - c)/|x_i - c|`` ``(V, 3)`` and distances ``(V,)``."""
+    r = vertices - jnp.reshape(center, (1, 3))
+    dist = jnp.sqrt(jnp.sum(r * r, axis=-1))
+    return r / dist[:, None], dist
+
+
+# --------------------------------------------------------------------------
+# from a Geometry
+
+
+def bending_from_geometry(geom: Geometry, faces, kappa_b, H0=0.0):
+    """Eqs. (8)–(9) from a `Geometry`; ``(V, 3)``. (kappa_G gives no force.)"""
+    H, G = geom.H, geom.G
+    lapH = laplace_beltrami(H, None, faces, geom)
+    dens = 2.0 * kappa_b * (2.0 * (H - H0) * (H * H + H0 * H - G) + lapH)
+    return (dens * geom.vertex_area)[:, None] * geom.vertex_normal
+
+
+def area_from_geometry(geom: Geometry, kappa_a, A0):
+    """Eqs. (10)–(11): ``-kappa_a 2(A - A0)/A0 dA/dx_i``; ``(V, 3)``."""
+    return -(2.0 * kappa_a * (geom.area - A0) / A0) * (geom.K * geom.vertex_area[:, None])
+
+
+def volume_from_geometry(geom: Geometry, faces, kappa_v, V0):
+    """Eqs. (12)–(13): ``-kappa_v 2(V - V0)/V0 dV/dx_i``; ``(V, 3)``."""
+    return -(2.0 * kappa_v * (geom.volume - V0) / V0) * volume_gradient(None, faces, geom)
+
+
+def adhesion_from_geometry(geom: Geometry, vertices, faces, center, radius, U, rho,
+                           scale=1.0):
+    """Eq. (16), ``-grad E_ad`` with the area variation; ``(V, 3)``.
+
+    ``scale`` multiplies the whole force; the umbrella bias on chi uses it
+    (``grad E_bias = -k (chi - chi*) / (4 pi U R^2) grad E_ad``).
+    """
+    rhat, dist = unit_vectors(vertices, center)
+    d = dist - radius
+    direct = (_E.morse_derivative(d, U, rho) * geom.vertex_area)[:, None] * rhat
+    via_area = weighted_area_gradient(_E.morse(d, U, rho), vertices, faces, geom)
+    return -scale * (direct + via_area)
+
+
+def adhesion_on_particle_from_geometry(geom: Geometry, vertices, center, radius, U, rho):
+    """Reaction force on the particle, Morse part only (paper §2.5); ``(3,)``."""
+    rhat, dist = unit_vectors(vertices, center)
+    d = dist - radius
+    return jnp.sum((_E.morse_derivative(d, U, rho) * geom.vertex_area)[:, None] * rhat, axis=0)
+
+
+# --------------------------------------------------------------------------
+# public: same signatures as the energies
+
+
+def bending(vertices, faces, kappa_b, H0=0.0, kappa_G=0.0):
+    """Analytic bending force, eqs. (8)–(9); ``(V, 3)``. kappa_G adds no force."""
+    del kappa_G  # Gauss–Bonnet: its energy is constant on a closed mesh
+    return bending_from_geometry(compute_geometry(vertices, faces), faces, kappa_b, H0)
+
+
+def area(vertices, faces, kappa_a, A0):
+    """Analytic area force, eqs. (10)–(11); ``(V, 3)``."""
+    return area_from_geometry(compute_geometry(vertices, faces), kappa_a, A0)
+
+
+def volume(vertices, faces, kappa_v, V0):
+    """Analytic volume force, eqs. (12)–(13); ``(V, 3)``."""
+    return volume_from_geometry(compute_geometry(vertices, faces), faces, kappa_v, V0)
+
+
+def adhesion(vertices, faces, center, radius, U, rho):
+    """Analytic adhesion force on the membrane, eq. (16); ``(V, 3)``."""
+    return adhesion_from_geometry(compute_geometry(vertices, faces), vertices, faces, center,
+                                  radius, U, rho)
+
+
+def adhesion_on_particle(vertices, faces, center, radius, U, rho):
+    """Morse reaction force on the particle centre; ``(3,)``."""
+    return adhesion_on_particle_from_geometry(compute_geometry(vertices, faces), vertices,
+                                              center, radius, U, rho)
