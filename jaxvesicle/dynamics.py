@@ -1,0 +1,374 @@
+"""Overdamped dynamics (paper eq. 18) as pure functions and jitted step blocks.
+
+The model is split the way jit wants it:
+
+* `Terms` — *static* configuration: which energy terms a scene uses, the
+  force mode and the frame. Changing it recompiles; a scene compiles only
+  the terms it uses ("model only what a scene requires").
+* `Params` — *traced* parameters (moduli, targets, dt, drag, particle
+  radii and adhesion): sweeping them never recompiles.
+* `State` — the evolving pytree: membrane positions, particle centres, step
+  count and time.
+
+`run_block` advances a `State` by ``n_steps`` forward-Euler steps in one
+``lax.scan`` and returns end-of-block diagnostics (`BlockStats`). It never
+calls the host. Remeshing happens between blocks (see `jaxvesicle.remesh`
+and the driver in `jaxvesicle.driver`).
+
+Euler (eq. 18): ``x += dt f / gamma``; particles, in the space frame,
+``c += dt (f_p + f_ev) / gamma_p`` with the Morse-only reaction ``f_p``
+(paper §2.5); in the body frame they stay fixed.
+
+Umbrella bias on chi: ``E_bias = k_chi/2 (chi - chi*)^2``. Its membrane force
+is ``-k_chi (chi - chi*) dchi/dx = s f_ad`` with the scalar
+``s = -k_chi (chi - chi*) / (4 pi U R_p^2)``, so the biased adhesion force is
+``(1 + s) f_ad`` and, for momentum balance, the particle reaction is
+``(1 + s) f_p``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from . import energies as E
+from . import forces as Fo
+from .geometry import Geometry, compute_geometry, weighted_area_gradient
+
+__all__ = ["Terms", "Params", "State", "BlockStats", "make_params", "init_state",
+           "energy_terms", "total_energy", "compute_forces", "euler_step", "run_block",
+           "block_stats"]
+
+DEFAULT_K_CHI = 10.0
+"""Default umbrella stiffness k_chi (energy). 8 pi kappa_b = 0.25 with Table 1,
+so chi stays within ~0.05 of its target against dE/dchi ~ 0.5 while the rank-one
+bias stiffness keeps Euler stable at dt = 0.01 on the level-4 mesh."""
+
+DEFAULT_K_EV = 10.0
+"""Default particle–particle excluded-volume stiffness k_ev (energy / length^2)."""
+
+
+def _pytree(cls):
+    """Register a frozen dataclass whose fields are all pytree children."""
+    names = [f.name for f in dataclasses.fields(cls)]
+
+    def flatten(obj):
+        return tuple(getattr(obj, n) for n in names), None
+
+    def unflatten(aux, children):
+        return cls(*children)
+
+    jax.tree_util.register_pytree_node(cls, flatten, unflatten)
+    return cls
+
+
+@dataclasses.dataclass(frozen=True)
+class Terms:
+    """Static model configuration (hashable; part of the compiled program).
+
+    Attributes:
+      bending, area, volume: membrane terms (eqs. 1–3).
+      n_particles: number of particles P (0: no adhesion at all).
+      bias: umbrella bias on each particle's chi.
+      excluded_volume: particle–particle repulsion (needs P >= 2).
+      frame: ``"body"`` (particles fixed) or ``"space"`` (particles move).
+      force_mode: ``"analytic"`` (paper) or ``"autodiff"`` (exact gradient).
+    """
+
+    bending: bool = True
+    area: bool = True
+    volume: bool = False
+    n_particles: int = 0
+    bias: bool = False
+    excluded_volume: bool = False
+    frame: str = "body"
+    force_mode: str = "analytic"
+
+    def __post_init__(self):
+        if self.frame not in ("body", "space"):
+            raise ValueError(f"frame must be 'body' or 'space', got {self.frame!r}")
+        if self.force_mode not in Fo.FORCE_MODES:
+            raise ValueError(f"force_mode must be one of {Fo.FORCE_MODES}, got {self.force_mode!r}")
+        if self.n_particles < 0:
+            raise ValueError(f"n_particles must be >= 0, got {self.n_particles}")
+        if self.bias and self.n_particles == 0:
+            raise ValueError("a bias on chi needs at least one particle")
+        if self.excluded_volume and self.n_particles < 2:
+            raise ValueError("excluded volume needs at least two particles")
+
+    @property
+    def adhesion(self) -> bool:
+        return self.n_particles > 0
+
+    def names(self) -> tuple[str, ...]:
+        """The energy terms this configuration compiles."""
+        out = [n for n in ("bending", "area", "volume") if getattr(self, n)]
+        if self.adhesion:
+            out.append("adhesion")
+        if self.bias:
+            out.append("bias")
+        if self.excluded_volume:
+            out.append("excluded_volume")
+        return tuple(out)
+
+
+@_pytree
+@dataclasses.dataclass(frozen=True)
+class Params:
+    """Traced parameters (scalars are 0-d arrays; per-particle arrays are (P,)).
+
+    Units: lengths in R_v, energies absolute (Table 1: kappa_b = 0.01).
+    """
+
+    kappa_b: jax.Array
+    H0: jax.Array
+    kappa_G: jax.Array
+    kappa_a: jax.Array
+    A0: jax.Array
+    kappa_v: jax.Array
+    V0: jax.Array
+    gamma: jax.Array
+    dt: jax.Array
+    gamma_p: jax.Array
+    radius: jax.Array      # (P,)
+    U: jax.Array           # (P,) adhesion energy density
+    rho: jax.Array         # (P,)
+    chi_target: jax.Array  # (P,)
+    k_chi: jax.Array
+    k_ev: jax.Array
+
+
+def make_params(*, kappa_b=0.01, H0=0.0, kappa_G=0.0, kappa_a=1.0, A0=4.0 * jnp.pi,
+                kappa_v=0.0, V0=4.0 / 3.0 * jnp.pi, gamma=1.0, dt=0.01, gamma_p=100.0,
+                radius=(), u=2.0, rho=0.01, chi_target=None, k_chi=DEFAULT_K_CHI,
+                k_ev=DEFAULT_K_EV, dtype=jnp.float64) -> Params:
+    """`Params` with the paper's Table 1 defaults; validates before tracing.
+
+    ``radius`` is a sequence of particle radii (P,); ``u`` (reduced adhesion,
+    ``U = u kappa_b / R_p^2``), ``rho`` and ``chi_target`` are scalars or (P,).
+
+    Raises:
+      ValueError: non-positive moduli, radii, rho, dt, gamma or gamma_p, or a
+        target chi outside (0, 1).
+    """
+    import numpy as np
+
+    radius = np.atleast_1d(np.asarray(radius, dtype=np.float64)) if np.size(radius) else np.zeros(0)
+    P = radius.shape[0]
+
+    def per_particle(name, val):
+        a = np.broadcast_to(np.asarray(val, dtype=np.float64), (P,)).copy()
+        return a
+
+    for name, val in (("kappa_b", kappa_b), ("kappa_a", kappa_a), ("A0", A0), ("V0", V0),
+                      ("gamma", gamma), ("dt", dt), ("gamma_p", gamma_p)):
+        if not np.isfinite(val) or val <= 0:
+            raise ValueError(f"{name} must be positive and finite, got {val!r}")
+    for name, val in (("kappa_v", kappa_v), ("k_chi", k_chi), ("k_ev", k_ev)):
+        if not np.isfinite(val) or val < 0:
+            raise ValueError(f"{name} must be non-negative and finite, got {val!r}")
+    if (radius <= 0).any() or not np.isfinite(radius).all():
+        raise ValueError(f"particle radius must be positive, got {radius.tolist()}")
+    u = per_particle("u", u)
+    rho = per_particle("rho", rho)
+    if (rho <= 0).any():
+        raise ValueError(f"Morse range rho must be positive, got {rho.tolist()}")
+    if (u < 0).any():
+        raise ValueError(f"reduced adhesion u must be non-negative, got {u.tolist()}")
+    if chi_target is None:
+        chi_target = np.full((P,), 0.5)
+    chi_target = per_particle("chi_target", chi_target)
+    if ((chi_target <= 0) | (chi_target >= 1)).any():
+        raise ValueError(f"target wrapping fraction chi* must lie in (0, 1), got {chi_target.tolist()}")
+    U = u * kappa_b / np.where(radius > 0, radius, 1.0) ** 2
+    c = lambda a: jnp.asarray(a, dtype)  # noqa: E731
+    return Params(kappa_b=c(kappa_b), H0=c(H0), kappa_G=c(kappa_G), kappa_a=c(kappa_a), A0=c(A0),
+                  kappa_v=c(kappa_v), V0=c(V0), gamma=c(gamma), dt=c(dt), gamma_p=c(gamma_p),
+                  radius=c(radius), U=c(U), rho=c(rho), chi_target=c(chi_target),
+                  k_chi=c(k_chi), k_ev=c(k_ev))
+
+
+@_pytree
+@dataclasses.dataclass(frozen=True)
+class State:
+    """Evolving state: ``x (V, 3)``, ``centers (P, 3)``, ``step ()`` int, ``time ()``."""
+
+    x: jax.Array
+    centers: jax.Array
+    step: jax.Array
+    time: jax.Array
+
+
+def init_state(vertices, centers=None, *, dtype=None) -> State:
+    """A `State` at step 0 and time 0; ``centers`` is ``(P, 3)`` or None."""
+    x = jnp.asarray(vertices, dtype)
+    dtype = x.dtype
+    c = jnp.zeros((0, 3), dtype) if centers is None else jnp.asarray(centers, dtype).reshape(-1, 3)
+    return State(x=x, centers=c, step=jnp.asarray(0, jnp.int64 if jax.config.jax_enable_x64 else jnp.int32),
+                 time=jnp.asarray(0.0, dtype))
+
+
+@_pytree
+@dataclasses.dataclass(frozen=True)
+class BlockStats:
+    """End-of-block diagnostics (all traced; per window under vmap).
+
+    Attributes:
+      energies ``(7,)``: bending, area, volume, adhesion, bias, excluded
+        volume, total (total excludes the bias), in that order (`ENERGY_NAMES`).
+      chi ``(P,)``: wrapping fraction of each particle.
+      max_force: max_i |f_i| (force per vertex).
+      max_force_density: max_i |f_i| / A_i (force per area; mesh independent).
+      first_bad_step: global step at which positions first became non-finite
+        (-1 if none); the block stops updating from there.
+      n_inverted: faces whose normal opposes their corners' vertex normals.
+      area, volume: of the membrane.
+    """
+
+    energies: jax.Array
+    chi: jax.Array
+    max_force: jax.Array
+    max_force_density: jax.Array
+    first_bad_step: jax.Array
+    n_inverted: jax.Array
+    area: jax.Array
+    volume: jax.Array
+
+
+ENERGY_NAMES = ("E_bending", "E_area", "E_volume", "E_adhesion", "E_bias", "E_ev", "E_total")
+
+
+# --------------------------------------------------------------------------
+# energies and forces of the whole model
+
+
+def _distances(x, centers, radius):
+    """``(P, V)`` unit vectors' parts: r_hat ``(P, V, 3)`` and d ``(P, V)``."""
+    r = x[None, :, :] - centers[:, None, :]
+    dist = jnp.sqrt(jnp.sum(r * r, axis=-1))
+    return r / dist[..., None], dist - radius[:, None]
+
+
+def _chis(geom, x, centers, p: Params):
+    _, d = _distances(x, centers, p.radius)
+    e = jnp.sum(E.morse(d, 1.0, p.rho[:, None]) * geom.vertex_area[None, :], axis=1)
+    return -e / (4.0 * jnp.pi * p.radius ** 2)
+
+
+def energy_terms(x, centers, faces, p: Params, t: Terms, geom: Geometry | None = None):
+    """Energies by term ``(7,)`` (see `ENERGY_NAMES`) and chi ``(P,)``."""
+    g = compute_geometry(x, faces) if geom is None else geom
+    zero = jnp.zeros((), x.dtype)
+    eb = E.bending_from_geometry(g, p.kappa_b, p.H0, p.kappa_G) if t.bending else zero
+    ea = E.area_from_geometry(g, p.kappa_a, p.A0) if t.area else zero
+    ev = E.volume_from_geometry(g, p.kappa_v, p.V0) if t.volume else zero
+    if t.adhesion:
+        chi = _chis(g, x, centers, p)
+        ead = -jnp.sum(chi * 4.0 * jnp.pi * p.U * p.radius ** 2)
+    else:
+        chi = jnp.zeros((0,), x.dtype)
+        ead = zero
+    ebias = jnp.sum(E.umbrella_bias(chi, p.chi_target, p.k_chi)) if t.bias else zero
+    eev = E.excluded_volume(centers, p.radius, p.k_ev) if t.excluded_volume else zero
+    total = eb + ea + ev + ead + eev
+    return jnp.stack([eb, ea, ev, ead, ebias, eev, total]), chi
+
+
+def total_energy(x, centers, faces, p: Params, t: Terms):
+    """Total energy including the bias (the function autodiff differentiates)."""
+    e, _ = energy_terms(x, centers, faces, p, t)
+    return e[6] + e[4]
+
+
+def compute_forces(x, centers, faces, p: Params, t: Terms, geom: Geometry | None = None):
+    """Membrane forces ``(V, 3)`` and particle forces ``(P, 3)``.
+
+    Particle forces are the Morse-only reaction (times the bias factor) plus
+    excluded volume; they are returned in both frames (the integrator ignores
+    them in the body frame).
+    """
+    g = compute_geometry(x, faces) if geom is None else geom
+    P = t.n_particles
+    if t.adhesion:
+        rhat, d = _distances(x, centers, p.radius)
+        scale = jnp.ones((P,), x.dtype)
+        if t.bias:
+            chi = _chis(g, x, centers, p)
+            scale = 1.0 - p.k_chi * (chi - p.chi_target) / (4.0 * jnp.pi * p.U * p.radius ** 2)
+        dm = E.morse_derivative(d, p.U[:, None], p.rho[:, None]) * scale[:, None]   # (P, V)
+        direct = jnp.einsum("pv,pvk->pvk", dm * g.vertex_area[None, :], rhat)        # (P, V, 3)
+        f_particles = jnp.sum(direct, axis=1)
+    else:
+        f_particles = jnp.zeros((0, 3), x.dtype)
+    if t.excluded_volume:
+        f_particles = f_particles - jax.grad(E.excluded_volume)(centers, p.radius, p.k_ev)
+
+    if t.force_mode == "autodiff":
+        fx = -jax.grad(total_energy)(x, centers, faces, p, t)
+        return fx, f_particles
+
+    fx = jnp.zeros_like(x)
+    if t.bending:
+        fx = fx + Fo.bending_from_geometry(g, faces, p.kappa_b, p.H0)
+    if t.area:
+        fx = fx + Fo.area_from_geometry(g, p.kappa_a, p.A0)
+    if t.volume:
+        fx = fx + Fo.volume_from_geometry(g, faces, p.kappa_v, p.V0)
+    if t.adhesion:
+        w = jnp.sum(E.morse(d, p.U[:, None], p.rho[:, None]) * scale[:, None], axis=0)   # (V,)
+        fx = fx - jnp.sum(direct, axis=0) - weighted_area_gradient(w, x, faces, g)
+    return fx, f_particles
+
+
+def euler_step(state: State, faces, p: Params, t: Terms) -> State:
+    """One forward-Euler step of eq. (18)."""
+    fx, fc = compute_forces(state.x, state.centers, faces, p, t)
+    x = state.x + p.dt * fx / p.gamma
+    c = state.centers + p.dt * fc / p.gamma_p if t.frame == "space" else state.centers
+    return State(x=x, centers=c, step=state.step + 1, time=state.time + p.dt)
+
+
+def _n_inverted(g: Geometry, faces):
+    ref = jnp.sum(g.vertex_normal[faces], axis=1)
+    return jnp.sum(jnp.sum(g.face_normal * ref, axis=-1) <= 0.0)
+
+
+def block_stats(state: State, faces, p: Params, t: Terms, first_bad=None) -> BlockStats:
+    """Diagnostics of a state (energies, chi, forces, mesh sanity)."""
+    g = compute_geometry(state.x, faces)
+    e, chi = energy_terms(state.x, state.centers, faces, p, t, g)
+    fx, _ = compute_forces(state.x, state.centers, faces, p, t, g)
+    fn = jnp.sqrt(jnp.sum(fx * fx, axis=-1))
+    bad = jnp.asarray(-1, state.step.dtype) if first_bad is None else first_bad
+    return BlockStats(energies=e, chi=chi, max_force=jnp.max(fn),
+                      max_force_density=jnp.max(fn / g.vertex_area), first_bad_step=bad,
+                      n_inverted=_n_inverted(g, faces), area=g.area, volume=g.volume)
+
+
+@partial(jax.jit, static_argnames=("n_steps", "terms"))
+def run_block(state: State, faces, params: Params, *, n_steps: int, terms: Terms):
+    """Advance ``n_steps`` Euler steps in one ``lax.scan``; no host calls.
+
+    Args:
+      state: the `State`; faces: ``(F, 3)`` int32 (traced: a remesh does not
+        recompile); params: traced `Params`; n_steps, terms: static.
+
+    Returns:
+      ``(state, BlockStats)``. If positions become non-finite, the state
+      stops at the last finite step of the block and
+      ``stats.first_bad_step`` names the failing global step.
+    """
+    def body(carry, _):
+        s, bad = carry
+        s_new = euler_step(s, faces, params, terms)
+        ok = jnp.all(jnp.isfinite(s_new.x)) & jnp.all(jnp.isfinite(s_new.centers)) & (bad < 0)
+        s_out = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), s_new, s)
+        bad = jnp.where((bad < 0) & ~ok, s.step + 1, bad)
+        return (s_out, bad), None
+
+    bad0 = jnp.asarray(-1, state.step.dtype)
+    (state, bad), _ = jax.lax.scan(body, (state, bad0), None, length=n_steps)
+    return state, block_stats(state, faces, params, terms, bad)

@@ -1,0 +1,587 @@
+"""Host-side mesh regularisation: equiangulation (edge flips) and vertex averaging.
+
+Between jitted blocks of overdamped dynamics (SPEC §1, paper eq. 18) the host
+keeps the triangulation healthy, as the paper does:
+
+* **equiangulation** (a.k.a. T2 bond flipping): an edge ``a-b`` shared by the
+  triangles ``(a, b, c)`` and ``(b, a, d)`` is replaced by ``c-d`` when the
+  two corner angles opposite it sum to more than pi (the Delaunay criterion);
+* **vertex averaging**: each vertex moves towards the area-weighted mean of the
+  centroids of its incident faces.
+
+Neither operation changes the number of vertices or faces, so the batched
+arrays of an umbrella run keep their shapes (only the contents of ``faces``
+change, window by window).
+
+Everything here is plain numpy, vectorised over edges and vertices (the only
+Python loops run over flip passes and over windows). This module never
+imports jax: the jitted side must not depend on the host side (STYLE.md).
+
+Conventions (SPEC §1): ``vertices`` is ``(V, 3)`` float, ``faces`` ``(F, 3)``
+int32, counter-clockwise seen from outside (outward normals). Lengths are in
+the units of ``vertices`` (R_v = 1 in the paper's scenes); angles in radians
+unless a name ends in ``_deg``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+__all__ = [
+    "EdgeTopology",
+    "edge_topology",
+    "flip_edges",
+    "opposite_angle_sums",
+    "non_delaunay_edges",
+    "equiangulate",
+    "vertex_averaging",
+    "mesh_quality",
+    "regularize",
+    "regularize_batch",
+]
+
+#: Default slack on the Delaunay test ``alpha + beta > pi + DELAUNAY_TOL``: an
+#: edge of a (nearly) cocircular quad is left alone instead of flip-flopping.
+DELAUNAY_TOL = 1e-9
+
+#: A triangle whose doubled area is below this fraction of its squared longest
+#: edge (~ the sine of its smallest angle) counts as degenerate for a flip.
+DEGENERATE_TOL = 1e-10
+
+
+# --------------------------------------------------------------------------
+# Connectivity
+
+
+@dataclasses.dataclass(frozen=True)
+class EdgeTopology:
+    """Per-edge connectivity of a closed, oriented, edge-manifold mesh.
+
+    For edge ``e`` with endpoints ``(a, b) = edges[e]`` (always ``a < b``) and
+    opposite vertices ``(c, d) = opposite[e]``, the incident faces are
+
+    * ``faces[e, 0]``: the face that traverses ``a -> b``; its corners are
+      ``(a, b, c)`` up to rotation (counter-clockwise from outside);
+    * ``faces[e, 1]``: the face that traverses ``b -> a``, i.e. ``(b, a, d)``.
+
+    Flipping ``e`` replaces those two faces with ``(a, d, c)`` and ``(d, b, c)``,
+    which keeps the outward orientation (the quad boundary is a->d->b->c->a).
+
+    Attributes:
+      edges: ``(E, 2)`` int64 endpoints ``(a, b)``, ``a < b``; rows sorted
+        lexicographically (the same order as `jaxvesicle.mesh.edges_of`).
+      opposite: ``(E, 2)`` int64 opposite vertices ``(c, d)``.
+      faces: ``(E, 2)`` int64 incident face indices as described above.
+      face_edges: ``(F, 3)`` int64, the edge id of the side ``(f[i], f[i+1])``
+        of each face.
+      n_vertices: V.
+    """
+
+    edges: np.ndarray
+    opposite: np.ndarray
+    faces: np.ndarray
+    face_edges: np.ndarray
+    n_vertices: int
+
+    @property
+    def n_edges(self) -> int:
+        return int(self.edges.shape[0])
+
+    def degrees(self) -> np.ndarray:
+        """``(V,)`` number of edges at each vertex."""
+        return np.bincount(self.edges.reshape(-1), minlength=self.n_vertices)
+
+
+def _check_faces(faces, n_vertices=None) -> np.ndarray:
+    f = np.asarray(faces)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"faces must have shape (F, 3), got {f.shape}")
+    if not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"faces must be an integer array, got dtype {f.dtype}")
+    if f.size and (f.min() < 0 or (n_vertices is not None and f.max() >= n_vertices)):
+        raise ValueError(f"faces index out of range [0, {n_vertices}): min {int(f.min())}, "
+                         f"max {int(f.max())}")
+    return f.astype(np.int64)
+
+
+def _check_vertices(vertices) -> np.ndarray:
+    v = np.asarray(vertices)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices must have shape (V, 3), got {v.shape}")
+    if not np.issubdtype(v.dtype, np.floating):
+        raise ValueError(f"vertices must be a float array, got dtype {v.dtype}")
+    return v
+
+
+def edge_topology(faces, n_vertices: int | None = None) -> EdgeTopology:
+    """Edges of a closed oriented mesh with their opposite vertices and faces.
+
+    Args:
+      faces: ``(F, 3)`` integer array, counter-clockwise seen from outside.
+      n_vertices: V (default ``faces.max() + 1``).
+
+    Returns:
+      an `EdgeTopology` with ``E = 3F/2`` edges.
+
+    Raises:
+      ValueError: if some directed edge has no opposite twin (an open mesh) or
+        appears twice (non-manifold or inconsistently oriented); run
+        `jaxvesicle.mesh.validate_mesh` for a full diagnosis.
+    """
+    f = _check_faces(faces, n_vertices)
+    nv = int(f.max()) + 1 if n_vertices is None else int(n_vertices)
+    nf = f.shape[0]
+    src = f.reshape(-1)                       # half-edge h = 3*face + i: f[i] -> f[i+1]
+    dst = np.roll(f, -1, axis=1).reshape(-1)
+    opp = np.roll(f, -2, axis=1).reshape(-1)  # the corner opposite that side
+    key = src * nv + dst
+    order = np.argsort(key, kind="stable")
+    skey = key[order]
+    if skey.size > 1 and (skey[1:] == skey[:-1]).any():
+        k = int(skey[1:][skey[1:] == skey[:-1]][0])
+        raise ValueError(f"directed edge {[k // nv, k % nv]} appears in two faces: the mesh is "
+                         "non-manifold or inconsistently oriented")
+    fwd = np.flatnonzero(src < dst)           # one half-edge per undirected edge
+    twin_key = dst[fwd] * nv + src[fwd]
+    pos = np.clip(np.searchsorted(skey, twin_key), 0, skey.size - 1)
+    found = skey[pos] == twin_key
+    if not found.all():
+        i = fwd[np.argmax(~found)]
+        raise ValueError(f"edge {[int(src[i]), int(dst[i])]} has no opposite face: the mesh is "
+                         "open (or inconsistently oriented); close it before remeshing")
+    twin = order[pos]
+    if 2 * fwd.size != 3 * nf:
+        raise ValueError("mesh is not closed: every edge must belong to exactly two faces")
+    # Sort edges lexicographically by (a, b) for a stable, readable order.
+    eorder = np.argsort(src[fwd] * nv + dst[fwd], kind="stable")
+    fwd, twin = fwd[eorder], twin[eorder]
+    edges = np.stack([src[fwd], dst[fwd]], axis=1)
+    opposite = np.stack([opp[fwd], opp[twin]], axis=1)
+    efaces = np.stack([fwd // 3, twin // 3], axis=1)
+    half_edge_id = np.empty(3 * nf, dtype=np.int64)
+    half_edge_id[fwd] = np.arange(fwd.size)
+    half_edge_id[twin] = np.arange(fwd.size)
+    return EdgeTopology(edges, opposite, efaces, half_edge_id.reshape(nf, 3), nv)
+
+
+def flip_edges(faces, edges, *, topology: EdgeTopology | None = None, strict: bool = True):
+    """Flip a set of edges (purely combinatorial: no geometric test).
+
+    Edges are taken in the given order of priority. A flip is admissible when
+    (i) no higher-priority flip in the set shares one of its two faces,
+    (ii) the new edge ``c-d`` does not exist yet and is not created by a
+    higher-priority flip, and (iii) the endpoints ``a, b`` have degree >= 4,
+    so that they keep degree >= 3 (also after several flips in one call, see
+    `_admissible`). These keep the mesh closed, manifold, oriented and free of
+    duplicate edges.
+
+    Args:
+      faces: ``(F, 3)`` integer array (counter-clockwise from outside).
+      edges: ``(k,)`` edge ids into ``topology`` (default
+        ``edge_topology(faces)``), highest priority first.
+      topology: the `EdgeTopology` of ``faces``, if already computed.
+      strict: if True, raise ValueError when any given edge is inadmissible;
+        if False, flip the admissible ones and skip the rest.
+
+    Returns:
+      ``(new_faces, flipped)``: ``(F, 3)`` int32 faces and the ids of the
+      edges that were flipped (ids refer to the old ``topology``).
+    """
+    f = _check_faces(faces)
+    topo = edge_topology(f) if topology is None else topology
+    ids = np.asarray(edges, dtype=np.int64).reshape(-1)
+    if ids.size and (ids.min() < 0 or ids.max() >= topo.n_edges):
+        raise ValueError(f"edge ids must lie in [0, {topo.n_edges}), got min {int(ids.min())}, "
+                         f"max {int(ids.max())}")
+    accept = _admissible(topo, ids)
+    if strict and not accept.all():
+        bad = ids[~accept]
+        raise ValueError(f"{bad.size} of {ids.size} edges cannot be flipped together (shared "
+                         f"face, duplicate edge or a vertex left with degree < 3), e.g. edge "
+                         f"{int(bad[0])} {topo.edges[bad[0]].tolist()}; pass strict=False to skip them")
+    sel = ids[accept]
+    new = f.copy()
+    a, b = topo.edges[sel, 0], topo.edges[sel, 1]
+    c, d = topo.opposite[sel, 0], topo.opposite[sel, 1]
+    new[topo.faces[sel, 0]] = np.stack([a, d, c], axis=1)
+    new[topo.faces[sel, 1]] = np.stack([d, b, c], axis=1)
+    return new.astype(np.int32), sel
+
+
+def _admissible(topo: EdgeTopology, ids: np.ndarray) -> np.ndarray:
+    """Boolean mask over ``ids`` (priority order) of flips that can be done together."""
+    k = ids.size
+    if k == 0:
+        return np.zeros(0, dtype=bool)
+    nv = topo.n_vertices
+    nf = topo.face_edges.shape[0]
+    rank = np.arange(k)
+    # A repeated id keeps only its first (highest-priority) occurrence.
+    _, first = np.unique(ids, return_index=True)
+    ok = np.zeros(k, dtype=bool)
+    ok[first] = True
+    a, b = topo.edges[ids, 0], topo.edges[ids, 1]
+    c, d = topo.opposite[ids, 0], topo.opposite[ids, 1]
+    ok &= c != d
+    # (ii) the new edge must not exist already.
+    lo, hi = np.minimum(c, d), np.maximum(c, d)
+    new_key = lo * nv + hi
+    old_key = topo.edges[:, 0] * nv + topo.edges[:, 1]   # sorted (edges are lexsorted)
+    pos = np.clip(np.searchsorted(old_key, new_key), 0, old_key.size - 1)
+    ok &= old_key[pos] != new_key
+    # (iii) endpoints must start with degree >= 4. (Implied by (ii): the link
+    # of a degree-3 vertex is a triangle, so its flips would duplicate an
+    # edge; kept as the explicit statement of the rule.)
+    deg = topo.degrees()
+    ok &= (deg[a] >= 4) & (deg[b] >= 4)
+    # (i) independence: an edge wins a face if it has the best rank on it.
+    f0, f1 = topo.faces[ids, 0], topo.faces[ids, 1]
+    best = np.full(nf, k, dtype=np.int64)
+    np.minimum.at(best, f0[ok], rank[ok])
+    np.minimum.at(best, f1[ok], rank[ok])
+    ok &= (best[f0] == rank) & (best[f1] == rank)
+    # (ii') two flips must not create the same edge: keep the best-ranked one.
+    idx = np.flatnonzero(ok)
+    _, first = np.unique(new_key[idx], return_index=True)
+    keep = np.zeros(k, dtype=bool)
+    keep[idx[first]] = True
+    ok &= keep
+    # Degrees need no joint check: the flips removing edges at a vertex of
+    # degree n use disjoint pairs of its n faces, so at most n // 2 of them
+    # are taken, leaving ceil(n / 2) >= 3 edges for n >= 5; at a degree-4
+    # vertex two such flips would create the same edge, refused above.
+    return ok
+
+
+# --------------------------------------------------------------------------
+# Geometry helpers (float64 numpy)
+
+
+def _angle(u, w):
+    """Angle between row vectors ``u`` and ``w`` (robust atan2 form)."""
+    return np.arctan2(np.linalg.norm(np.cross(u, w), axis=-1), np.einsum("ij,ij->i", u, w))
+
+
+def _corner_angles(v, f):
+    """``(F, 3)`` interior angle at each corner of each face, radians."""
+    p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    return np.stack([_angle(p1 - p0, p2 - p0), _angle(p2 - p1, p0 - p1),
+                     _angle(p0 - p2, p1 - p2)], axis=1)
+
+
+def opposite_angle_sums(vertices, faces, *, topology: EdgeTopology | None = None) -> np.ndarray:
+    """``(E,)`` sum of the two corner angles opposite each edge (radians).
+
+    An edge is locally Delaunay when this sum is <= pi. Edge order is that of
+    ``topology`` (default ``edge_topology(faces)``).
+    """
+    v = np.asarray(_check_vertices(vertices), dtype=np.float64)
+    topo = edge_topology(faces, v.shape[0]) if topology is None else topology
+    a, b = v[topo.edges[:, 0]], v[topo.edges[:, 1]]
+    c, d = v[topo.opposite[:, 0]], v[topo.opposite[:, 1]]
+    return _angle(a - c, b - c) + _angle(a - d, b - d)
+
+
+def non_delaunay_edges(vertices, faces, *, tol: float = DELAUNAY_TOL,
+                       topology: EdgeTopology | None = None) -> np.ndarray:
+    """``(E,)`` bool: edges whose opposite angles sum to more than ``pi + tol``."""
+    return opposite_angle_sums(vertices, faces, topology=topology) > np.pi + tol
+
+
+def _flip_is_sound(v, topo, ids, degenerate_tol):
+    """``(k,)`` bool: geometric admissibility of flipping the edges ``ids``.
+
+    A flip is refused if either new triangle is degenerate, or if either new
+    normal points against either old normal (a fold).
+    """
+    a, b = v[topo.edges[ids, 0]], v[topo.edges[ids, 1]]
+    c, d = v[topo.opposite[ids, 0]], v[topo.opposite[ids, 1]]
+    n_old0 = np.cross(b - a, c - a)          # (a, b, c)
+    n_old1 = np.cross(a - b, d - b)          # (b, a, d)
+    n_new0 = np.cross(d - a, c - a)          # (a, d, c)
+    n_new1 = np.cross(b - d, c - d)          # (d, b, c)
+    dot = lambda x, y: np.einsum("ij,ij->i", x, y)  # noqa: E731
+    ok = ((dot(n_new0, n_old0) > 0) & (dot(n_new0, n_old1) > 0)
+          & (dot(n_new1, n_old0) > 0) & (dot(n_new1, n_old1) > 0))
+    l2 = lambda x: dot(x, x)  # noqa: E731
+    cd2 = l2(c - d)
+    longest0 = np.maximum(np.maximum(l2(d - a), l2(c - a)), cd2)
+    longest1 = np.maximum(np.maximum(l2(b - d), l2(c - b)), cd2)
+    # (A Delaunay-violating flip cannot produce a degenerate triangle: if a
+    # lay on c-d, the quad's angle at a would be pi and the angles at c and d
+    # would sum to less than pi. The test guards against round-off.)
+    ok &= np.linalg.norm(n_new0, axis=1) > degenerate_tol * longest0
+    ok &= np.linalg.norm(n_new1, axis=1) > degenerate_tol * longest1
+    return ok
+
+
+# --------------------------------------------------------------------------
+# Equiangulation
+
+
+def equiangulate(vertices, faces, *, max_passes: int = 50, tol: float = DELAUNAY_TOL,
+                 degenerate_tol: float = DEGENERATE_TOL, return_info: bool = False):
+    """Delaunay edge flips ("equiangulation", T2 bond flips) until none is left.
+
+    Each pass computes, for every edge ``a-b`` with opposite corners ``c`` and
+    ``d``, the violation ``(angle at c) + (angle at d) - pi``. Candidates are
+    edges with violation > ``tol`` whose flip is geometrically sound (neither
+    new triangle degenerate; no new normal pointing against an old one, i.e.
+    no fold). The new edge is then always Delaunay, so no edge flips back and
+    forth: the four corner angles of the quad ``a, d, b, c`` sum to at most
+    2 pi (equality for a planar quad), hence the angles at ``a`` and ``b``
+    opposite ``c-d`` sum to less than pi. Among the candidates an
+    independent set is flipped: an edge is flipped when its violation is the
+    largest (ties: lowest edge id) of all candidates touching either of its
+    faces, and when the combinatorial rules of `flip_edges` hold (no duplicate
+    edge, no vertex below degree 3). Passes repeat until no flip is possible or
+    ``max_passes`` is reached.
+
+    The vertices never move and V, F never change, so batched arrays keep
+    their shapes. Flipping changes the enclosed volume and area slightly on a
+    curved surface (the quad is not planar).
+
+    Args:
+      vertices: ``(V, 3)`` float positions.
+      faces: ``(F, 3)`` integer array, counter-clockwise seen from outside.
+      max_passes: upper bound on the number of flip passes (>= 0).
+      tol: slack in the Delaunay test, radians (cocircular quads are left).
+      degenerate_tol: minimum doubled area / squared longest edge of a new
+        triangle.
+      return_info: if True, also return a dict with ``n_passes``,
+        ``n_refused`` (edges still violating the Delaunay test: their flip was
+        refused by the rules above) and ``converged`` (False if stopped by
+        ``max_passes`` while flips were still possible).
+
+    Returns:
+      ``(new_faces, n_flipped)`` — ``(F, 3)`` int32 and the total number of
+      flips — plus the info dict if ``return_info``.
+    """
+    v = np.asarray(_check_vertices(vertices), dtype=np.float64)
+    f = _check_faces(faces, v.shape[0])
+    if int(max_passes) != max_passes or max_passes < 0:
+        raise ValueError(f"max_passes must be a non-negative integer, got {max_passes!r}")
+    n_flipped = 0
+    n_passes = 0
+    converged = False
+    n_refused = 0
+    for _ in range(int(max_passes) + 1):
+        topo = edge_topology(f, v.shape[0])
+        viol = opposite_angle_sums(v, f, topology=topo) - np.pi
+        cand = np.flatnonzero(viol > tol)
+        if cand.size:
+            cand = cand[_flip_is_sound(v, topo, cand, degenerate_tol)]
+        n_refused = int((viol > tol).sum()) - cand.size
+        if cand.size == 0:
+            converged = True
+            break
+        if n_passes == max_passes:
+            break
+        order = cand[np.lexsort((cand, -viol[cand]))]   # worst violation first
+        f, flipped = flip_edges(f, order, topology=topo, strict=False)
+        f = f.astype(np.int64)
+        n_passes += 1
+        n_flipped += flipped.size
+        if flipped.size == 0:   # every candidate blocked by the combinatorial rules
+            n_refused += cand.size
+            converged = True
+            break
+    out = f.astype(np.int32)
+    if return_info:
+        return out, n_flipped, {"n_passes": n_passes, "n_refused": n_refused,
+                                "converged": converged}
+    return out, n_flipped
+
+
+# --------------------------------------------------------------------------
+# Vertex averaging
+
+
+def _scatter_add(index, values, n):
+    """Sum rows of ``values`` (k, m) into ``n`` bins by ``index`` (bincount, vectorised)."""
+    return np.stack([np.bincount(index, weights=values[:, j], minlength=n)
+                     for j in range(values.shape[1])], axis=1)
+
+
+def vertex_averaging(vertices, faces, *, mode: str = "tangential", relax: float = 1.0):
+    """Move each vertex towards the area-weighted mean of its faces' centroids.
+
+    The target of vertex i is ``sum_t A_t c_t / sum_t A_t`` over the faces t
+    that contain i (``A_t`` area, ``c_t`` centroid): the paper's vertex
+    averaging, which evens out triangle sizes and angles. On a curved surface
+    that target lies inside the surface (a sphere shrinks by O(h^2)), so:
+
+    * ``mode="paper"``: move by the full displacement ``delta`` (the paper);
+    * ``mode="tangential"``: move by ``delta - (delta . n_i) n_i``, with
+      ``n_i`` the unit area-weighted vertex normal ``sum_t A_t n_t``. The
+      regularising (tangential) part is kept and the shrinking (normal) part
+      dropped, so area and volume change much less.
+
+    Args:
+      vertices: ``(V, 3)`` float positions.
+      faces: ``(F, 3)`` integer array (counter-clockwise from outside).
+      mode: ``"tangential"`` or ``"paper"``.
+      relax: fraction of the displacement applied, in (0, 1].
+
+    Returns:
+      ``(V, 3)`` new positions, same dtype as ``vertices``.
+    """
+    v_in = _check_vertices(vertices)
+    if mode not in ("tangential", "paper"):
+        raise ValueError(f"vertex averaging mode must be 'tangential' or 'paper', got {mode!r}")
+    if not (np.isfinite(relax) and 0.0 < relax <= 1.0):
+        raise ValueError(f"relax must lie in (0, 1], got {relax!r}")
+    v = np.asarray(v_in, dtype=np.float64)
+    f = _check_faces(faces, v.shape[0])
+    nv = v.shape[0]
+    p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    cr = np.cross(p1 - p0, p2 - p0)                 # 2 A_t n_t
+    area = 0.5 * np.linalg.norm(cr, axis=1)
+    centroid = (p0 + p1 + p2) / 3.0
+    idx = f.reshape(-1)
+    rep = lambda x: np.repeat(x, 3, axis=0)  # noqa: E731  (face value -> its 3 corners)
+    num = _scatter_add(idx, rep(area[:, None] * centroid), nv)
+    den = np.bincount(idx, weights=rep(area), minlength=nv)
+    delta = num / den[:, None] - v
+    if mode == "tangential":
+        n = _scatter_add(idx, rep(cr), nv)
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        delta -= np.einsum("ij,ij->i", delta, n)[:, None] * n
+    return (v + relax * delta).astype(v_in.dtype)
+
+
+# --------------------------------------------------------------------------
+# Quality report
+
+
+def mesh_quality(vertices, faces) -> dict:
+    """Summary numbers of triangle quality (host side, for logs and tests).
+
+    Returns a dict of Python scalars:
+      ``min_angle_deg``, ``max_angle_deg``: extreme corner angles (degrees);
+      ``max_edge_ratio``: longest / shortest edge over the whole mesh;
+      ``min_edge``, ``max_edge``, ``mean_edge``: edge lengths;
+      ``min_degree``, ``max_degree``: vertex valences;
+      ``n_obtuse``: faces with an angle > 90 degrees;
+      ``n_non_delaunay``: edges failing the Delaunay test (tol `DELAUNAY_TOL`);
+      ``area``, ``volume``: total area and enclosed volume (positive outward).
+    """
+    v = np.asarray(_check_vertices(vertices), dtype=np.float64)
+    f = _check_faces(faces, v.shape[0])
+    topo = edge_topology(f, v.shape[0])
+    ang = np.degrees(_corner_angles(v, f))
+    length = np.linalg.norm(v[topo.edges[:, 0]] - v[topo.edges[:, 1]], axis=1)
+    deg = topo.degrees()
+    p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    cr = np.cross(p1 - p0, p2 - p0)
+    return {
+        "min_angle_deg": float(ang.min()),
+        "max_angle_deg": float(ang.max()),
+        "max_edge_ratio": float(length.max() / length.min()),
+        "min_edge": float(length.min()),
+        "max_edge": float(length.max()),
+        "mean_edge": float(length.mean()),
+        "min_degree": int(deg.min()),
+        "max_degree": int(deg.max()),
+        "n_obtuse": int((ang.max(axis=1) > 90.0).sum()),
+        "n_non_delaunay": int(non_delaunay_edges(v, f, topology=topo).sum()),
+        "area": float(0.5 * np.linalg.norm(cr, axis=1).sum()),
+        "volume": float(np.einsum("ij,ij->i", p0, np.cross(p1, p2)).sum() / 6.0),
+    }
+
+
+# --------------------------------------------------------------------------
+# The host step between jitted blocks
+
+
+def regularize(vertices, faces, *, flips: bool = True, averaging: str | None = "tangential",
+               averaging_passes: int = 1, relax: float = 1.0, max_passes: int = 50):
+    """One host regularisation step: flips, vertex averaging, flips again.
+
+    Args:
+      vertices: ``(V, 3)`` float positions.
+      faces: ``(F, 3)`` integer array (counter-clockwise from outside).
+      flips: run `equiangulate` before and after the averaging.
+      averaging: ``"tangential"``, ``"paper"`` or None (no averaging); see
+        `vertex_averaging`.
+      averaging_passes: number of averaging sweeps (>= 0).
+      relax: averaging step fraction in (0, 1].
+      max_passes: flip passes per `equiangulate` call.
+
+    Returns:
+      ``(new_vertices, new_faces, info)``: ``(V, 3)`` (input dtype), ``(F, 3)``
+      int32, and a dict with ``n_flipped`` (total), ``n_refused`` (edges still
+      non-Delaunay at the end), ``flips_converged``, ``quality_before``,
+      ``quality_after`` (`mesh_quality` dicts), ``rel_area_change`` and
+      ``rel_volume_change`` (the shape change the step caused).
+    """
+    if averaging not in ("tangential", "paper", None, "none"):
+        raise ValueError(f"averaging must be 'tangential', 'paper' or None, got {averaging!r}")
+    if int(averaging_passes) != averaging_passes or averaging_passes < 0:
+        raise ValueError(f"averaging_passes must be a non-negative integer, got {averaging_passes!r}")
+    v = _check_vertices(vertices)
+    f = _check_faces(faces, v.shape[0])
+    q0 = mesh_quality(v, f)
+    n_flipped, n_refused, converged = 0, 0, True
+
+    def flip(v, f):
+        nonlocal n_flipped, n_refused, converged
+        f, n, inf = equiangulate(v, f, max_passes=max_passes, return_info=True)
+        n_flipped += n
+        n_refused = inf["n_refused"]
+        converged = inf["converged"]
+        return f
+
+    if flips:
+        f = flip(v, f)
+    if averaging not in (None, "none") and averaging_passes > 0:
+        for _ in range(int(averaging_passes)):
+            v = vertex_averaging(v, f, mode=averaging, relax=relax)
+        if flips:
+            f = flip(v, f)
+    q1 = mesh_quality(v, f)
+    info = {
+        "n_flipped": n_flipped,
+        "n_refused": n_refused,
+        "flips_converged": converged,
+        "quality_before": q0,
+        "quality_after": q1,
+        "rel_area_change": (q1["area"] - q0["area"]) / q0["area"],
+        "rel_volume_change": (q1["volume"] - q0["volume"]) / q0["volume"],
+    }
+    return v, np.asarray(f, dtype=np.int32), info
+
+
+def regularize_batch(vertices, faces, **kw):
+    """`regularize` applied window by window to a batch.
+
+    Args:
+      vertices: ``(W, V, 3)`` float positions of W windows (umbrella batch).
+      faces: ``(W, F, 3)`` integer faces, one triangulation per window (after
+        the first flips the windows' connectivities differ); a single
+        ``(F, 3)`` array is broadcast to all windows.
+      **kw: passed to `regularize`.
+
+    Returns:
+      ``(new_vertices (W, V, 3), new_faces (W, F, 3) int32, infos)`` with a
+      list of W info dicts. Shapes are unchanged, so the batch can go straight
+      back to the jitted block.
+    """
+    v = np.asarray(vertices)
+    f = np.asarray(faces)
+    if v.ndim != 3 or v.shape[2] != 3:
+        raise ValueError(f"batched vertices must have shape (W, V, 3), got {v.shape}")
+    if f.ndim == 2:
+        f = np.broadcast_to(f, (v.shape[0],) + f.shape)
+    if f.ndim != 3 or f.shape[2] != 3 or f.shape[0] != v.shape[0]:
+        raise ValueError(f"batched faces must have shape (W, F, 3) with W = {v.shape[0]}, "
+                         f"got {f.shape}")
+    out_v, out_f, infos = [], [], []
+    for w in range(v.shape[0]):
+        vw, fw, info = regularize(v[w], f[w], **kw)
+        out_v.append(vw)
+        out_f.append(fw)
+        infos.append(info)
+    return np.stack(out_v), np.stack(out_f), infos
