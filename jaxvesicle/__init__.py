@@ -20,6 +20,8 @@ from .geometry import Geometry as Geometry  # noqa: E402
 from .geometry import compute_geometry as compute_geometry  # noqa: E402
 from .mesh import Mesh as Mesh  # noqa: E402
 from .mesh import icosphere as icosphere  # noqa: E402
+from .mesh import spheroid as spheroid  # noqa: E402
+from .mesh import spheroid_with_reduced_volume as spheroid_with_reduced_volume  # noqa: E402
 from .mesh import load as load  # noqa: E402
 from .mesh import save as save  # noqa: E402
 from .mesh import validate_mesh as validate_mesh  # noqa: E402

@@ -38,6 +38,90 @@ def _cmd_info(args) -> int:
     return 0
 
 
+def _progress(quiet: bool, total: int, desc: str):
+    """A tqdm progress bar over steps (or a no-op when quiet)."""
+    if quiet:
+        return None, (lambda row: None)
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc=desc, unit="step", dynamic_ncols=True, file=sys.stderr)
+
+    def cb(row):
+        bar.update(row["step"] - bar.n)
+        post = {"E_b/8pi kb": f"{row['E_bending_norm']:.4f}", "v": f"{row['reduced_volume']:.4f}",
+                "|f.n|/A": f"{row['max_normal_force_density']:.2e}"}
+        chis = [k for k in row if k.startswith("chi_")]
+        for k in chis:
+            post[k] = f"{row[k]:.3f}"
+        bar.set_postfix(post, refresh=False)
+
+    return bar, cb
+
+
+def _cmd_relax(args) -> int:
+    import os
+    import time
+
+    import jax.numpy as jnp
+    import numpy as np
+
+    from . import driver, energies
+    from .mesh import Mesh, load, save
+
+    dtype = {"float64": jnp.float64, "float32": jnp.float32}[args.dtype]
+    v = args.reduced_volume
+    if not 0.0 < v <= 1.0:
+        raise ValueError(f"--reduced-volume must lie in (0, 1], got {v}")
+    start = args.start
+    if start not in ("sphere", "prolate", "oblate"):
+        if not os.path.exists(start):
+            raise ValueError(f"--from {start!r}: not 'sphere', 'prolate', 'oblate' or an existing mesh file")
+        start = load(start)
+    kappa_v = args.kappa_v if args.kappa_v is not None else (2.0 if v < 1.0 else 0.0)
+    os.makedirs(args.out, exist_ok=True)
+    bar, cb = _progress(args.quiet, args.max_steps, "relax")
+    kb = args.kappa_b
+
+    def callback(row):
+        row["E_bending_norm"] = row["E_bending"] / float(energies.energy_norm(kb))
+        cb(row)
+
+    t0 = time.perf_counter()
+    try:
+        res = driver.reduced_volume_vesicle(
+            v, level=args.level, start=start, kappa_b=kb, kappa_a=args.kappa_a, kappa_v=kappa_v,
+            route=args.route, force_mode=args.force_mode, dt=args.dt, max_steps=args.max_steps,
+            dtype=dtype, callback=callback)
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - t0
+    last = res.last
+    x = np.asarray(res.state.x, dtype=np.float64)
+    summary = {
+        "reduced_volume": last["reduced_volume"], "reduced_volume_target": v,
+        "E_bending_norm": last["E_bending"] / float(energies.energy_norm(kb)),
+        "E_total": last["E_total"], "E_bending": last["E_bending"], "E_area": last["E_area"],
+        "E_volume": last["E_volume"], "area": last["area"], "volume": last["volume"],
+        "steps": last["step"], "time": last["time"], "converged": res.converged,
+        "wall_time_s": wall, "compile_s": res.compile_s, "min_angle_deg": last["min_angle_deg"],
+        "max_edge_ratio": last["max_edge_ratio"], "level": args.level,
+        "start": args.start, "route": args.route, "force_mode": args.force_mode, "dtype": args.dtype,
+        "kappa_b": kb, "kappa_a": args.kappa_a, "kappa_v": kappa_v, "dt": args.dt,
+        "max_normal_force_density": last["max_normal_force_density"],
+        "energy_rate": last["energy_rate"],
+    }
+    save(Mesh(x, res.faces), os.path.join(args.out, "final.vtu"))
+    tmp = os.path.join(args.out, "summary.json.partial")
+    with open(tmp, "w") as fh:
+        json.dump(summary, fh, indent=2)
+    os.replace(tmp, os.path.join(args.out, "summary.json"))
+    if not args.quiet:
+        print(json.dumps({k: summary[k] for k in ("reduced_volume", "E_bending_norm", "steps",
+                                                  "converged", "wall_time_s")}, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxvesicle", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -48,6 +132,26 @@ def build_parser() -> argparse.ArgumentParser:
     pi.add_argument("--dtype", choices=["float64", "float32"], default="float64")
     pi.add_argument("--json", action="store_true", help="print JSON")
     pi.set_defaults(func=_cmd_info)
+
+    pr = sub.add_parser("relax", help="relax a particle-free vesicle at a reduced volume")
+    pr.add_argument("--reduced-volume", type=float, required=True,
+                    help="target reduced volume v = 6 sqrt(pi) V / A^1.5 in (0, 1]")
+    pr.add_argument("--level", type=int, default=3, help="icosphere level (default 3)")
+    pr.add_argument("--from", dest="start", default="oblate",
+                    help="start shape: sphere, prolate, oblate (default) or a mesh file")
+    pr.add_argument("--out", default="runs/relax", help="output folder (default runs/relax)")
+    pr.add_argument("--route", choices=["fire", "euler"], default="fire",
+                    help="fire (fast equilibrium, default) or euler (the paper's dynamics)")
+    pr.add_argument("--force-mode", choices=["analytic", "autodiff"], default="analytic")
+    pr.add_argument("--dtype", choices=["float64", "float32"], default="float64")
+    pr.add_argument("--kappa-b", type=float, default=0.01)
+    pr.add_argument("--kappa-a", type=float, default=1.0, help="area modulus (Table 1: 1.0)")
+    pr.add_argument("--kappa-v", type=float, default=None,
+                    help="volume modulus (default 2.0 when v < 1, as in the paper)")
+    pr.add_argument("--dt", type=float, default=0.01, help="time step (Table 1: 0.01)")
+    pr.add_argument("--max-steps", type=int, default=20000)
+    pr.add_argument("--quiet", action="store_true", help="no progress bar")
+    pr.set_defaults(func=_cmd_relax)
     return p
 
 

@@ -40,7 +40,13 @@ from .geometry import Geometry, compute_geometry, weighted_area_gradient
 
 __all__ = ["Terms", "Params", "State", "BlockStats", "make_params", "init_state",
            "energy_terms", "total_energy", "compute_forces", "euler_step", "run_block",
-           "block_stats"]
+           "block_stats", "FireState", "init_fire", "fire_step", "run_block_fire", "ENERGY_NAMES",
+           "ROUTES"]
+
+ROUTES = ("euler", "fire")
+"""Routes in time: ``"euler"`` is the paper's forward Euler (eq. 18, physical
+time); ``"fire"`` is the FIRE minimiser (same forces, same equilibria,
+fictitious time)."""
 
 DEFAULT_K_CHI = 10.0
 """Default umbrella stiffness k_chi (energy). 8 pi kappa_b = 0.25 with Table 1,
@@ -222,6 +228,9 @@ class BlockStats:
       chi ``(P,)``: wrapping fraction of each particle.
       max_force: max_i |f_i| (force per vertex).
       max_force_density: max_i |f_i| / A_i (force per area; mesh independent).
+      max_normal_force_density: max_i |f_i . n_i| / A_i, the part that changes
+        the shape (tangential forces only slide vertices within the fluid
+        membrane; remeshing redistributes them).
       first_bad_step: global step at which positions first became non-finite
         (-1 if none); the block stops updating from there.
       n_inverted: faces whose normal opposes their corners' vertex normals.
@@ -232,6 +241,7 @@ class BlockStats:
     chi: jax.Array
     max_force: jax.Array
     max_force_density: jax.Array
+    max_normal_force_density: jax.Array
     first_bad_step: jax.Array
     n_inverted: jax.Array
     area: jax.Array
@@ -344,7 +354,10 @@ def block_stats(state: State, faces, p: Params, t: Terms, first_bad=None) -> Blo
     fn = jnp.sqrt(jnp.sum(fx * fx, axis=-1))
     bad = jnp.asarray(-1, state.step.dtype) if first_bad is None else first_bad
     return BlockStats(energies=e, chi=chi, max_force=jnp.max(fn),
-                      max_force_density=jnp.max(fn / g.vertex_area), first_bad_step=bad,
+                      max_force_density=jnp.max(fn / g.vertex_area),
+                      max_normal_force_density=jnp.max(
+                          jnp.abs(jnp.sum(fx * g.vertex_normal, axis=-1)) / g.vertex_area),
+                      first_bad_step=bad,
                       n_inverted=_n_inverted(g, faces), area=g.area, volume=g.volume)
 
 
@@ -372,3 +385,94 @@ def run_block(state: State, faces, params: Params, *, n_steps: int, terms: Terms
     bad0 = jnp.asarray(-1, state.step.dtype)
     (state, bad), _ = jax.lax.scan(body, (state, bad0), None, length=n_steps)
     return state, block_stats(state, faces, params, terms, bad)
+
+
+# --------------------------------------------------------------------------
+# FIRE: a fast route to equilibrium (not the paper's dynamics)
+
+
+@_pytree
+@dataclasses.dataclass(frozen=True)
+class FireState:
+    """State of the FIRE minimiser (Bitzek et al. 2006, with the FIRE 2.0
+    backtracking of Guénolé et al. 2020).
+
+    Attributes:
+      state: the `State` (its ``time`` accumulates the fictitious FIRE time).
+      v ``(V, 3)``, vc ``(P, 3)``: fictitious velocities of vertices and particles.
+      dt, alpha: the adaptive step and mixing; n_pos: steps since the last
+        uphill (F . v <= 0) event.
+    """
+
+    state: State
+    v: jax.Array
+    vc: jax.Array
+    dt: jax.Array
+    alpha: jax.Array
+    n_pos: jax.Array
+
+
+FIRE_DEFAULTS = dict(dt_max_factor=10.0, n_min=5, f_inc=1.1, f_dec=0.5, alpha0=0.1, f_alpha=0.99)
+"""FIRE settings: dt_max = dt_max_factor * params.dt, the usual constants otherwise."""
+
+
+def init_fire(state: State, params: Params) -> FireState:
+    """A `FireState` at rest, starting with ``dt = params.dt``."""
+    return FireState(state=state, v=jnp.zeros_like(state.x), vc=jnp.zeros_like(state.centers),
+                     dt=jnp.asarray(params.dt, state.x.dtype),
+                     alpha=jnp.asarray(FIRE_DEFAULTS["alpha0"], state.x.dtype),
+                     n_pos=jnp.asarray(0, jnp.int32))
+
+
+def fire_step(fs: FireState, faces, p: Params, t: Terms) -> FireState:
+    """One FIRE step on the same forces as `euler_step` (drag as mass)."""
+    c = FIRE_DEFAULTS
+    s = fs.state
+    fx, fc = compute_forces(s.x, s.centers, faces, p, t)
+    fx = fx / p.gamma
+    move_c = t.frame == "space" and t.n_particles > 0
+    fc = fc / p.gamma_p if move_c else jnp.zeros_like(fc)
+    power = jnp.sum(fx * fs.v) + jnp.sum(fc * fs.vc)
+    up = power > 0
+    n_pos = jnp.where(up, fs.n_pos + 1, 0)
+    grow = up & (n_pos > c["n_min"])
+    dt_max = c["dt_max_factor"] * p.dt
+    dt = jnp.where(grow, jnp.minimum(fs.dt * c["f_inc"], dt_max),
+                   jnp.where(up, fs.dt, fs.dt * c["f_dec"]))
+    alpha = jnp.where(grow, fs.alpha * c["f_alpha"], jnp.where(up, fs.alpha, c["alpha0"]))
+    # uphill: step half back and stop
+    x = jnp.where(up, s.x, s.x - 0.5 * fs.dt * fs.v)
+    xc = jnp.where(up, s.centers, s.centers - 0.5 * fs.dt * fs.vc)
+    v = jnp.where(up, fs.v, 0.0) + dt * fx
+    vc = jnp.where(up, fs.vc, 0.0) + dt * fc
+    vnorm = jnp.sqrt(jnp.sum(v * v) + jnp.sum(vc * vc))
+    fnorm = jnp.sqrt(jnp.sum(fx * fx) + jnp.sum(fc * fc))
+    mix = vnorm / jnp.maximum(fnorm, 1e-300)
+    v = (1.0 - alpha) * v + alpha * mix * fx
+    vc = (1.0 - alpha) * vc + alpha * mix * fc
+    x = x + dt * v
+    xc = xc + dt * vc
+    new = State(x=x, centers=xc, step=s.step + 1, time=s.time + dt)
+    return FireState(state=new, v=v, vc=vc, dt=dt, alpha=alpha, n_pos=n_pos)
+
+
+@partial(jax.jit, static_argnames=("n_steps", "terms"))
+def run_block_fire(fs: FireState, faces, params: Params, *, n_steps: int, terms: Terms):
+    """``n_steps`` FIRE steps in one ``lax.scan``; returns ``(FireState, BlockStats)``.
+
+    FIRE reaches the equilibrium of the same forces, not the paper's dynamics:
+    its ``time`` is fictitious. Non-finite positions freeze the state as in
+    `run_block`.
+    """
+    def body(carry, _):
+        f, bad = carry
+        f_new = fire_step(f, faces, params, terms)
+        ok = (jnp.all(jnp.isfinite(f_new.state.x)) & jnp.all(jnp.isfinite(f_new.state.centers))
+              & (bad < 0))
+        f_out = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), f_new, f)
+        bad = jnp.where((bad < 0) & ~ok, f.state.step + 1, bad)
+        return (f_out, bad), None
+
+    bad0 = jnp.asarray(-1, fs.state.step.dtype)
+    (fs, bad), _ = jax.lax.scan(body, (fs, bad0), None, length=n_steps)
+    return fs, block_stats(fs.state, faces, params, terms, bad)

@@ -18,7 +18,7 @@ from typing import Any
 import jax
 import numpy as np
 
-__all__ = ["Mesh", "icosphere", "validate_mesh", "load", "save", "edges_of", "euler_characteristic"]
+__all__ = ["Mesh", "icosphere", "spheroid", "spheroid_with_reduced_volume", "validate_mesh", "load", "save", "edges_of", "euler_characteristic"]
 
 
 @jax.tree_util.register_pytree_node_class
@@ -338,3 +338,54 @@ def save(mesh: Mesh, path: str | os.PathLike, *, point_data: dict | None = None,
         kw["binary"] = True
     meshio.write(tmp, out, **kw)
     os.replace(tmp, path)
+
+
+def spheroid(level: int, aspect: float, *, area: float | None = 4.0 * np.pi,
+             dtype=np.float64) -> Mesh:
+    """Icosphere stretched along z into a spheroid with semi-axes (a, a, aspect * a).
+
+    ``aspect > 1``: prolate, ``< 1``: oblate. If ``area`` is given the mesh is
+    scaled so its (discrete) area equals it.
+    """
+    if not np.isfinite(aspect) or aspect <= 0:
+        raise ValueError(f"spheroid aspect must be positive, got {aspect!r}")
+    m = icosphere(level, dtype=np.float64)
+    v = m.vertices * np.array([1.0, 1.0, aspect])
+    if area is not None:
+        if area <= 0:
+            raise ValueError(f"area must be positive, got {area!r}")
+        a, b, c = v[m.faces[:, 0]], v[m.faces[:, 1]], v[m.faces[:, 2]]
+        A = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
+        v = v * np.sqrt(area / A)
+    return Mesh(v.astype(dtype), m.faces)
+
+
+def _reduced_volume_np(v, f):
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    A = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
+    V = np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0
+    return 6.0 * np.sqrt(np.pi) * V / A ** 1.5
+
+
+def spheroid_with_reduced_volume(level: int, v: float, kind: str = "oblate", *,
+                                 area: float = 4.0 * np.pi) -> Mesh:
+    """Prolate or oblate spheroid whose discrete reduced volume equals ``v``.
+
+    ``v = 6 sqrt(pi) V / A^(3/2)`` in (0, 1); the aspect ratio is found by
+    bisection on the mesh itself, so the start of a deflation is exact.
+    """
+    if not 0.0 < v < 1.0:
+        raise ValueError(f"reduced volume must lie in (0, 1), got {v!r}")
+    if kind not in ("oblate", "prolate"):
+        raise ValueError(f"kind must be 'oblate' or 'prolate', got {kind!r}")
+    base = icosphere(level)
+    lo, hi = (1e-3, 1.0) if kind == "oblate" else (1.0, 1e3)
+    for _ in range(100):
+        mid = np.sqrt(lo * hi)
+        rv = _reduced_volume_np(base.vertices * np.array([1.0, 1.0, mid]), base.faces)
+        # reduced volume grows towards aspect 1 on both branches
+        if (rv < v) == (kind == "oblate"):
+            lo = mid
+        else:
+            hi = mid
+    return spheroid(level, np.sqrt(lo * hi), area=area)

@@ -1,0 +1,285 @@
+"""The host loop: jitted step blocks, remeshing, convergence and divergence checks.
+
+This is the one place where the jitted side (`dynamics`) and the host side
+(`remesh`, I/O) meet::
+
+    repeat:
+        state, stats = run_block(state, faces, params)   # jitted lax.scan, no host calls
+        check stats: NaN / inverted faces / energy blow-up -> DivergenceError
+        record a history row (energies by term, forces, mesh quality)
+        every `remesh_every` blocks: flips + vertex averaging (numpy, V and F kept)
+        stop when converged or the step budget is spent
+
+Convergence (both must hold, on `patience` consecutive blocks):
+
+* ``max_normal_force_density = max_i |f_i . n_i| / A_i < f_tol`` — the
+  largest normal force per unit area (independent of mesh resolution, unlike
+  the per-vertex force). Only the normal part changes the shape: tangential
+  forces slide vertices within the fluid membrane, where the remesher
+  redistributes them, and they do not vanish on a remeshed mesh;
+* ``energy_rate = |E(t) - E(t - T_block)| / (|E(t)| T_block) < e_tol`` — the
+  relative change of the total energy (bias included) per unit time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time as _time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import dynamics as D
+from . import energies as E
+from . import remesh as R
+
+__all__ = ["DivergenceError", "RelaxResult", "relax", "DEFAULT_F_TOL", "DEFAULT_E_TOL",
+           "reduced_volume_vesicle", "volume_for_reduced_volume"]
+
+DEFAULT_F_TOL = 0.05
+"""Default tolerance on the normal force density (energy / length^3), 5 kappa_b / R_v^3
+with Table 1. Measured: a relaxed sphere reaches 1e-5, but on a remeshed
+discocyte at level 3 the analytic bending force (its Laplacian of H) keeps a
+noise floor of ~0.02-0.04 that flips and averaging re-create every remesh,
+so a tighter default would never be met; the energy rate is the sharp test."""
+
+DEFAULT_E_TOL = 1e-5
+"""Default tolerance on the relative energy change per unit time."""
+
+
+class DivergenceError(RuntimeError):
+    """A run diverged. ``.state``/``.faces`` hold the last good state, ``.block``
+    and ``.step`` say where, ``.history`` the rows so far."""
+
+    def __init__(self, msg, *, state, faces, block, step, history):
+        super().__init__(msg)
+        self.state, self.faces, self.block, self.step, self.history = state, faces, block, step, history
+
+
+@dataclasses.dataclass
+class RelaxResult:
+    """What `relax` returns.
+
+    Attributes:
+      state: final `dynamics.State`; faces: final ``(F, 3)`` int32 (after flips).
+      history: one dict per block (see `relax`).
+      converged: whether the convergence criterion was met.
+      reason: ``"converged"`` or ``"step budget"``.
+      wall_time_s: host wall time of the whole run; compile_s: of the first block.
+    """
+
+    state: D.State
+    faces: np.ndarray
+    history: list
+    converged: bool
+    reason: str
+    wall_time_s: float
+    compile_s: float
+
+    @property
+    def last(self) -> dict:
+        return self.history[-1]
+
+
+def _row(block, state, stats, dt_block, e_prev, quality, n_flipped, wall):
+    e = np.asarray(stats.energies)
+    row = {"block": block, "step": int(state.step), "time": float(state.time)}
+    row.update({k: float(v) for k, v in zip(D.ENERGY_NAMES, e)})
+    chi = np.asarray(stats.chi)
+    for i, c in enumerate(chi):
+        row[f"chi_{i}"] = float(c)
+    centers = np.asarray(state.centers)
+    for i, c in enumerate(centers):
+        row[f"center_{i}"] = c.tolist()
+    if centers.shape[0] == 2:
+        row["distance"] = float(np.linalg.norm(centers[0] - centers[1]))
+    etot = float(e[6] + e[4])
+    row["E_biased"] = etot
+    row["energy_rate"] = (abs(etot - e_prev) / (max(abs(etot), 1e-300) * max(dt_block, 1e-300))
+                          if e_prev is not None else math.inf)
+    row["max_force"] = float(stats.max_force)
+    row["max_force_density"] = float(stats.max_force_density)
+    row["max_normal_force_density"] = float(stats.max_normal_force_density)
+    row["area"] = float(stats.area)
+    row["volume"] = float(stats.volume)
+    row["reduced_volume"] = float(E.reduced_volume(stats.area, stats.volume))
+    row["min_angle_deg"] = quality["min_angle_deg"]
+    row["max_edge_ratio"] = quality["max_edge_ratio"]
+    row["n_flipped"] = n_flipped
+    row["wall_s"] = wall
+    return row
+
+
+def _quality(state, faces):
+    q = R.mesh_quality(np.asarray(state.x, dtype=np.float64), np.asarray(faces))
+    return q
+
+
+def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
+          block_steps: int = 100, max_steps: int = 100_000, remesh_every: int = 5,
+          averaging: str | None = "tangential", flips: bool = True,
+          f_tol: float = DEFAULT_F_TOL, e_tol: float = DEFAULT_E_TOL, patience: int = 2,
+          min_steps: int = 0, blowup: float = 100.0,
+          route: str = "euler",
+          callback: Callable[[dict], None] | None = None) -> RelaxResult:
+    """Run Euler blocks with host remeshing until converged or out of steps.
+
+    Args:
+      state: initial `dynamics.State`; faces: ``(F, 3)`` int32.
+      params, terms: the model (`dynamics.make_params`, `dynamics.Terms`).
+      block_steps: steps per jitted block (static; one compilation).
+      max_steps: step budget.
+      remesh_every: remesh after every this many blocks (0: never).
+      averaging: ``"tangential"`` (default: moves vertices within the tangent
+        plane, changing area/volume ~20x less than the paper's), ``"paper"``
+        or None; flips: run equiangulation.
+      f_tol, e_tol, patience: the convergence criterion (module docstring).
+      min_steps: do not stop before this many steps.
+      blowup: a total energy above ``E0 + blowup * max(|E0|, 8 pi kappa_b)``
+        is a divergence.
+      route: ``"euler"`` (the paper's forward Euler, physical time) or
+        ``"fire"`` (FIRE minimiser: the same forces and equilibria, many
+        fewer steps, fictitious time; see `dynamics.run_block_fire`).
+      callback: called with each history row (progress bars, checkpoints).
+
+    Returns:
+      a `RelaxResult`. Each history row holds ``block, step, time``, the
+      energies ``E_bending, E_area, E_volume, E_adhesion, E_bias, E_ev,
+      E_total`` (E_total excludes the bias), ``chi_i``, ``center_i``,
+      ``distance`` (two particles), ``energy_rate``, ``max_force``,
+      ``max_force_density``, ``max_normal_force_density``, ``area``, ``volume``, ``reduced_volume``,
+      ``min_angle_deg``, ``max_edge_ratio``, ``n_flipped``, ``wall_s``.
+
+    Raises:
+      DivergenceError: non-finite positions (with the step), inverted
+        triangles or an energy blow-up (with the block); holds the last
+        good state.
+    """
+    if block_steps < 1 or int(block_steps) != block_steps:
+        raise ValueError(f"block_steps must be a positive integer, got {block_steps!r}")
+    if max_steps < 1:
+        raise ValueError(f"max_steps must be positive, got {max_steps!r}")
+    if route not in D.ROUTES:
+        raise ValueError(f"route must be one of {D.ROUTES}, got {route!r}")
+    faces = jnp.asarray(faces, jnp.int32)
+    fire = D.init_fire(state, params) if route == "fire" else None
+    t_start = _time.perf_counter()
+    history: list = []
+    e0_stats = jax.jit(D.block_stats, static_argnames=("t",))(state, faces, params, terms)
+    e0 = float(e0_stats.energies[6] + e0_stats.energies[4])
+    scale = max(abs(e0), float(E.energy_norm(params.kappa_b)))
+    e_prev = e0
+    good_streak = 0
+    compile_s = 0.0
+    block = 0
+    n_flipped = 0
+    converged, reason = False, "step budget"
+    while int(state.step) < max_steps:
+        t0 = _time.perf_counter()
+        if fire is None:
+            new_state, stats = D.run_block(state, faces, params, n_steps=block_steps, terms=terms)
+        else:
+            new_fire, stats = D.run_block_fire(fire, faces, params, n_steps=block_steps, terms=terms)
+            new_state = new_fire.state
+        jax.block_until_ready(new_state.x)
+        dt_block = float(new_state.time) - float(state.time)
+        if block == 0:
+            compile_s = _time.perf_counter() - t0
+        bad = int(stats.first_bad_step)
+        etot = float(stats.energies[6] + stats.energies[4])
+        problem = None
+        if bad >= 0:
+            problem = f"positions became NaN/inf at step {bad}"
+        elif int(stats.n_inverted) > 0:
+            problem = f"{int(stats.n_inverted)} triangles inverted"
+        elif not math.isfinite(etot) or etot > e0 + blowup * scale:
+            problem = f"energy blew up ({etot:.4g}, started at {e0:.4g})"
+        if problem is not None:
+            last_step = bad - 1 if bad >= 0 else int(new_state.step)
+            raise DivergenceError(
+                f"diverged in block {block} (steps {int(state.step)}..{int(state.step) + block_steps}):"
+                f" {problem}. The last good state (step {int(state.step)}) is kept on the error. "
+                f"Try a smaller dt (now {float(params.dt):g}) or a coarser mesh.",
+                state=state, faces=np.asarray(faces), block=block, step=last_step, history=history)
+        state = new_state
+        if fire is not None:
+            fire = new_fire
+        q = _quality(state, faces)
+        row = _row(block, state, stats, dt_block, e_prev, q, n_flipped, _time.perf_counter() - t_start)
+        e_prev = etot
+        history.append(row)
+        if callback is not None:
+            callback(row)
+        ok = row["max_normal_force_density"] < f_tol and row["energy_rate"] < e_tol
+        good_streak = good_streak + 1 if ok else 0
+        block += 1
+        if good_streak >= patience and int(state.step) >= min_steps:
+            converged, reason = True, "converged"
+            break
+        if remesh_every and block % remesh_every == 0 and int(state.step) < max_steps:
+            x, f, info = R.regularize(np.asarray(state.x), np.asarray(faces), flips=flips,
+                                      averaging=averaging)
+            n_flipped += info["n_flipped"]
+            state = dataclasses.replace(state, x=jnp.asarray(x, state.x.dtype))
+            if fire is not None:
+                fire = dataclasses.replace(fire, state=state)
+            faces = jnp.asarray(f, jnp.int32)
+    return RelaxResult(state=state, faces=np.asarray(faces), history=history, converged=converged,
+                       reason=reason, wall_time_s=_time.perf_counter() - t_start, compile_s=compile_s)
+
+
+def volume_for_reduced_volume(v, area=4.0 * np.pi):
+    """``V0 = v A^(3/2) / (6 sqrt(pi))``: the volume of reduced volume v at area A."""
+    return float(v) * float(area) ** 1.5 / (6.0 * np.sqrt(np.pi))
+
+
+def reduced_volume_vesicle(v: float, *, level: int = 3, start="oblate", kappa_b: float = 0.01,
+                           kappa_a: float = 1.0, kappa_v: float = 2.0, A0: float = 4.0 * np.pi,
+                           route: str = "fire", force_mode: str = "analytic", dt: float = 0.01,
+                           max_steps: int = 20_000, block_steps: int = 100, dtype=jnp.float64,
+                           **relax_kw) -> RelaxResult:
+    """Relax a particle-free vesicle at reduced volume ``v`` (paper §3.3, ESI §2).
+
+    Args:
+      v: target reduced volume in (0, 1]; sets ``V0 = v A0^(3/2) / (6 sqrt pi)``.
+      level: icosphere level of the mesh.
+      start: ``"oblate"`` (gives the discocyte / biconcave shape at v = 0.65),
+        ``"prolate"``, ``"sphere"``, or a `Mesh` to start from. Spheroid
+        starts already have the target reduced volume.
+      kappa_a, kappa_v: area and volume penalty moduli. Table 1's (1, 2) are
+        the defaults; they are penalties, not constraints, so the reached v
+        differs from the target (measured at level 3, v = 0.65 from an
+        oblate start: v = 0.703, area -2.7%, volume +3.8%); stiff penalties
+        (100, 100) reach v within 0.1%.
+      route: ``"fire"`` (default: an equilibrium fast) or ``"euler"`` (the
+        paper's dynamics); other keywords go to `relax`.
+
+    Returns:
+      the `RelaxResult` of the relaxation (``.state.x``, ``.faces``).
+    """
+    from .mesh import Mesh, icosphere, spheroid_with_reduced_volume
+
+    if not 0.0 < v <= 1.0:
+        raise ValueError(f"reduced volume must lie in (0, 1], got {v!r}")
+    if isinstance(start, Mesh):
+        mesh = start
+    elif start == "sphere" or v >= 0.999:
+        mesh = icosphere(level)
+        m = np.asarray(mesh.vertices)
+        f = np.asarray(mesh.faces)
+        a = 0.5 * np.linalg.norm(np.cross(m[f[:, 1]] - m[f[:, 0]], m[f[:, 2]] - m[f[:, 0]]), axis=1).sum()
+        mesh = Mesh(m * np.sqrt(A0 / a), f)
+    elif start in ("oblate", "prolate"):
+        mesh = spheroid_with_reduced_volume(level, v, start, area=A0)
+    else:
+        raise ValueError(f"start must be 'sphere', 'oblate', 'prolate' or a Mesh, got {start!r}")
+    V0 = volume_for_reduced_volume(v, A0)
+    terms = D.Terms(bending=True, area=True, volume=kappa_v > 0, force_mode=force_mode)
+    params = D.make_params(kappa_b=kappa_b, kappa_a=kappa_a, A0=A0, kappa_v=kappa_v, V0=V0, dt=dt,
+                           dtype=dtype)
+    state = D.init_state(np.asarray(mesh.vertices), dtype=dtype)
+    return relax(state, mesh.faces, params, terms, route=route, max_steps=max_steps,
+                 block_steps=block_steps, **relax_kw)

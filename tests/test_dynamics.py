@@ -1,0 +1,175 @@
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxvesicle as jv
+from jaxvesicle import driver, dynamics as D, energies, remesh
+
+
+def _ellipsoid_state(level, aspect=1.3):
+    m = jv.icosphere(level)
+    return D.init_state(m.vertices * np.array([1.0, 1.0, aspect])), m.faces
+
+
+def test_euler_block_is_eq18():
+    s, f = _ellipsoid_state(2)
+    t = D.Terms()
+    p = D.make_params(dt=0.005)
+    fx, _ = D.compute_forces(s.x, s.centers, jnp.asarray(f), p, t)
+    s1, _ = D.run_block(s, f, p, n_steps=1, terms=t)
+    np.testing.assert_allclose(s1.x, s.x + 0.005 * fx / 1.0, rtol=1e-14, atol=1e-16)
+    assert int(s1.step) == 1 and float(s1.time) == pytest.approx(0.005)
+
+
+def test_ellipsoid_relaxes_with_monotone_energy():
+    s, f = _ellipsoid_state(2)
+    t = D.Terms(bending=True, area=True)
+    p = D.make_params()
+    res = driver.relax(s, f, p, t, block_steps=200, max_steps=6000, remesh_every=0, e_tol=0.0)
+    e = np.array([r["E_total"] for r in res.history])
+    assert np.all(np.diff(e) <= 1e-12 * abs(e[0])), "energy increased between blocks"
+    x = np.asarray(res.state.x)
+    ext = np.ptp(x, axis=0)
+    assert ext[2] / ext[0] < 1.3 - 0.05  # aspect shrinks towards 1
+    assert res.history[-1]["E_bending"] < res.history[0]["E_bending"]
+
+
+def test_fire_and_euler_reach_the_same_sphere():
+    s, f = _ellipsoid_state(2, 1.15)
+    t = D.Terms(bending=True, area=True)
+    p = D.make_params()
+    fire = driver.relax(s, f, p, t, route="fire", max_steps=5000, remesh_every=0, f_tol=1e-4, e_tol=1e-6)
+    assert fire.converged
+    eul = driver.relax(s, f, p, t, route="euler", block_steps=500, max_steps=40000, remesh_every=0,
+                       f_tol=1e-4, e_tol=1e-6)
+    assert fire.last["step"] * 5 < eul.last["step"]
+    np.testing.assert_allclose(fire.last["E_total"], eul.last["E_total"], rtol=2e-3)
+
+
+def test_remesh_does_not_retrace():
+    s, f = _ellipsoid_state(2, 1.5)
+    t = D.Terms(bending=True, area=True)
+    p = D.make_params()
+    D.run_block(s, f, p, n_steps=3, terms=t)
+    before = D.run_block._cache_size()
+    x, f2, info = remesh.regularize(np.asarray(s.x), f)
+    s2 = D.State(x=jnp.asarray(x), centers=s.centers, step=s.step, time=s.time)
+    p2 = D.make_params(kappa_b=0.02, dt=0.005)  # new parameter values, same shapes
+    D.run_block(s2, f2, p2, n_steps=3, terms=t)
+    assert D.run_block._cache_size() == before
+
+
+def test_divergence_is_reported_with_last_good_state():
+    s, f = _ellipsoid_state(2)
+    t = D.Terms(bending=True, area=True)
+    p = D.make_params(dt=50.0)
+    with pytest.raises(driver.DivergenceError, match=r"diverged in block 0 .*smaller dt") as exc:
+        driver.relax(s, f, p, t, block_steps=50, max_steps=500)
+    err = exc.value
+    assert bool(jnp.all(jnp.isfinite(err.state.x)))
+    assert err.block == 0
+
+
+def test_nan_step_is_named():
+    s, f = _ellipsoid_state(2)
+    t = D.Terms(bending=True, area=True)
+    p = D.make_params(dt=1e6)
+    s1, st = D.run_block(s, f, p, n_steps=20, terms=t)
+    assert int(st.first_bad_step) > 0
+    assert bool(jnp.all(jnp.isfinite(s1.x)))
+
+
+def test_body_frame_particle_is_fixed_space_frame_moves():
+    m = jv.icosphere(2)
+    c0 = np.array([[0.0, 0.0, 1.29]])
+    for frame, moves in (("body", False), ("space", True)):
+        t = D.Terms(n_particles=1, frame=frame)
+        p = D.make_params(radius=[0.3])
+        s = D.init_state(m.vertices, c0)
+        s1, st = D.run_block(s, m.faces, p, n_steps=20, terms=t)
+        moved = float(jnp.max(jnp.abs(s1.centers - c0)))
+        assert (moved > 0) == moves
+        assert float(st.chi[0]) > 0
+
+
+def test_bias_pulls_chi_towards_target():
+    m = jv.icosphere(3)
+    c0 = np.array([[0.0, 0.0, 1.3]])
+    t_free = D.Terms(n_particles=1)
+    t_bias = D.Terms(n_particles=1, bias=True)
+    p = D.make_params(radius=[0.3], chi_target=0.3, k_chi=1.0)
+    s = D.init_state(m.vertices, c0)
+    s_free, st_free = D.run_block(s, m.faces, p, n_steps=300, terms=t_free)
+    s_bias, st_bias = D.run_block(s, m.faces, p, n_steps=300, terms=t_bias)
+    assert float(st_bias.chi[0]) > float(st_free.chi[0])
+
+
+def test_terms_compile_only_what_is_used():
+    assert D.Terms().names() == ("bending", "area")
+    assert D.Terms(volume=True, n_particles=2, bias=True, excluded_volume=True).names() == (
+        "bending", "area", "volume", "adhesion", "bias", "excluded_volume")
+    with pytest.raises(ValueError, match="needs at least two particles"):
+        D.Terms(n_particles=1, excluded_volume=True)
+    with pytest.raises(ValueError, match="frame must be"):
+        D.Terms(frame="lab")
+
+
+@pytest.mark.parametrize("kw,msg", [
+    (dict(dt=0.0), "dt must be positive"), (dict(kappa_b=-1.0), "kappa_b must be positive"),
+    (dict(gamma=0.0), "gamma must be positive"), (dict(radius=[-0.3]), "radius must be positive"),
+    (dict(radius=[0.3], rho=0.0), "rho must be positive"),
+    (dict(radius=[0.3], chi_target=1.0), r"chi\* must lie in \(0, 1\)"),
+    (dict(radius=[0.3], chi_target=0.0), r"chi\* must lie in \(0, 1\)"),
+    (dict(kappa_v=-2.0), "kappa_v must be non-negative"),
+])
+def test_make_params_rejects_bad_input(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        D.make_params(**kw)
+
+
+def test_deflation_reaches_reduced_volume_and_is_biconcave():
+    # stiff penalties: Table 1's kappa_a = 1, kappa_v = 2 reach v = 0.703 instead (see README)
+    res = driver.reduced_volume_vesicle(0.65, level=3, kappa_a=100.0, kappa_v=100.0)
+    assert res.converged
+    assert abs(res.last["reduced_volume"] - 0.65) / 0.65 < 0.01
+    x = np.asarray(res.state.x)
+    r = np.hypot(x[:, 0], x[:, 1])
+    centre = np.ptp(x[r < 0.25, 2])
+    rim = np.ptp(x[:, 2])
+    assert centre < 0.8 * rim, "discocyte must be thinner at the centre than at the rim"
+
+
+def test_table1_penalties_miss_the_target_volume_as_documented():
+    res = driver.reduced_volume_vesicle(0.65, level=3)
+    assert 0.68 < res.last["reduced_volume"] < 0.72  # measured 0.703
+
+
+def test_sphere_relaxes_back_to_8pi_kappa():
+    res = driver.reduced_volume_vesicle(1.0, level=3, start="sphere")
+    eb = res.last["E_bending"] / float(energies.energy_norm(0.01))
+    assert abs(eb - 1.0) < 6e-3  # level-3 discretisation: 0.9953 on the icosphere
+
+
+def test_cli_relax_writes_summary(tmp_path):
+    from jaxvesicle.cli import main
+
+    rc = main(["relax", "--reduced-volume", "0.9", "--level", "2", "--from", "prolate",
+               "--out", str(tmp_path), "--quiet", "--kappa-a", "100", "--kappa-v", "100"])
+    assert rc == 0
+    s = json.loads((tmp_path / "summary.json").read_text())
+    for k in ("reduced_volume", "E_bending_norm", "E_total", "area", "volume", "steps", "time",
+              "converged", "wall_time_s", "min_angle_deg"):
+        assert k in s
+    assert abs(s["reduced_volume"] - 0.9) < 0.01
+    m = jv.load(tmp_path / "final.vtu")
+    assert m.n_faces == 320
+
+
+def test_cli_relax_bad_input(tmp_path, capsys):
+    from jaxvesicle.cli import main
+
+    assert main(["relax", "--reduced-volume", "1.5", "--out", str(tmp_path)]) == 2
+    assert "--reduced-volume must lie in (0, 1]" in capsys.readouterr().err
