@@ -1,0 +1,206 @@
+"""Umbrella windows over the wrapping fraction as one vmapped batch (paper §3.1).
+
+Each window is one vesicle with its own positions, its own faces (after
+flips the connectivity differs per window) and its own target chi*. A
+block advances every window at once: ``jax.vmap`` of the jitted FIRE or
+Euler block over the window axis. Between blocks the host remeshes each
+window and updates each window's status; a window that diverges is frozen at
+its last good state and flagged, and does not stop the others.
+
+Target ramp: the harmonic bias ``k_chi/2 (chi - chi*)^2`` multiplies the
+adhesion force by ``1 - k_chi (chi - chi*) / (4 pi U R^2)``; far from the
+target this makes the Morse well so stiff that a step of dt = 0.01 diverges.
+The host therefore moves each window's *effective* target towards chi* by at
+most `ramp` per block (``chi*_eff = clip(chi*, chi - ramp, chi + ramp)``);
+the energy is always the harmonic bias of SPEC §1, and a window only counts
+as converged once its effective target equals chi*.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from functools import lru_cache
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import dynamics as D
+from . import energies as E
+from . import remesh as R
+from .mesh import icosphere
+
+__all__ = ["WindowBatch", "single_particle_windows", "run_windows", "DEFAULT_RAMP"]
+
+DEFAULT_RAMP = 0.1
+"""Largest change of a window's effective target per block (see module docstring)."""
+
+
+@dataclasses.dataclass
+class WindowBatch:
+    """Host-side description of W windows.
+
+    Attributes:
+      state: `dynamics.State` with a leading window axis (x ``(W, V, 3)``,
+        centers ``(W, P, 3)``).
+      faces: ``(W, F, 3)`` int32. params: `dynamics.Params` with leaf shapes
+        ``(W, ...)``. terms: the shared static `dynamics.Terms`.
+      targets: ``(W, P)`` the chi* of each window.
+    """
+
+    state: D.State
+    faces: np.ndarray
+    params: D.Params
+    terms: D.Terms
+    targets: np.ndarray
+
+
+def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2.0, rho=0.01,
+                            k_chi=D.DEFAULT_K_CHI, force_mode="analytic", dtype=jnp.float64,
+                            **param_kw) -> WindowBatch:
+    """One particle touching a unit spherical vesicle, one window per target.
+
+    Args:
+      targets: chi* values, each in (0, 1).
+      radius: particle radius R_p (C_r = +R_p outside, -R_p inside).
+      side: ``"outside"`` (centre at (0, 0, 1 + R_p)) or ``"inside"``
+        (centre at (0, 0, 1 - R_p)). Body frame: the particle is fixed.
+      level: icosphere level; other keywords go to `dynamics.make_params`
+        (Table 1 defaults, kappa_v = 0).
+    """
+    targets = np.atleast_1d(np.asarray(targets, dtype=np.float64))
+    if targets.ndim != 1 or targets.size == 0:
+        raise ValueError(f"targets must be a non-empty list of chi* values, got {targets!r}")
+    if side not in ("outside", "inside"):
+        raise ValueError(f"side must be 'outside' or 'inside', got {side!r}")
+    if not (0 < radius < 1):
+        raise ValueError(f"particle radius must lie in (0, 1) (the vesicle radius is 1), got {radius!r}")
+    W = targets.size
+    mesh = icosphere(level)
+    c = np.array([0.0, 0.0, 1.0 + radius if side == "outside" else 1.0 - radius])
+    p1 = D.make_params(radius=[radius], u=u, rho=rho, k_chi=k_chi, dtype=dtype, **param_kw)
+    for t in targets:
+        D.make_params(radius=[radius], chi_target=t)  # validates each target
+    params = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (W,) + a.shape), p1)
+    params = dataclasses.replace(params, chi_target=jnp.asarray(targets[:, None], dtype))
+    x = np.broadcast_to(mesh.vertices, (W,) + mesh.vertices.shape)
+    state = D.State(x=jnp.asarray(x, dtype), centers=jnp.asarray(np.broadcast_to(c, (W, 1, 3)), dtype),
+                    step=jnp.zeros((W,), jnp.int64), time=jnp.zeros((W,), dtype))
+    faces = np.broadcast_to(mesh.faces, (W,) + mesh.faces.shape).copy()
+    terms = D.Terms(bending=True, area=True, n_particles=1, bias=True, frame="body",
+                    force_mode=force_mode)
+    return WindowBatch(state=state, faces=faces, params=params, terms=terms, targets=targets[:, None])
+
+
+@lru_cache(maxsize=None)
+def _batched_block(route: str, n_steps: int, terms: D.Terms):
+    if route == "fire":
+        fn = lambda fs, f, p: D.run_block_fire(fs, f, p, n_steps=n_steps, terms=terms)  # noqa: E731
+    else:
+        fn = lambda s, f, p: D.run_block(s, f, p, n_steps=n_steps, terms=terms)  # noqa: E731
+    return jax.jit(jax.vmap(fn))
+
+
+def _take(tree, i):
+    return jax.tree_util.tree_map(lambda a: a[i], tree)
+
+
+def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=20_000,
+                remesh_every=5, ramp=DEFAULT_RAMP, f_tol=0.05, e_tol=1e-5, patience=2,
+                callback=None):
+    """Run every window to convergence (or the step budget) in one batch.
+
+    Returns:
+      a list of W dicts, one per window: ``chi_target, chi, E_total,
+      E_bending, E_area, E_volume, E_adhesion, E_bias, E_total_norm,
+      E_bending_norm, steps, converged, status`` (status: ``"converged"``,
+      ``"step budget"`` or ``"diverged: ..."``), plus ``x`` and ``faces`` of
+      the final mesh. ``E_total`` excludes the bias; ``*_norm`` divide by
+      8 pi kappa_b.
+    """
+    W = batch.targets.shape[0]
+    state, faces, params, terms = batch.state, np.asarray(batch.faces), batch.params, batch.terms
+    kb = float(np.asarray(params.kappa_b)[0])
+    norm = float(E.energy_norm(kb))
+    if route == "fire":
+        carry = jax.vmap(D.init_fire)(state, params)
+    elif route == "euler":
+        carry = state
+    else:
+        raise ValueError(f"route must be one of {D.ROUTES}, got {route!r}")
+    block = _batched_block(route, int(block_steps), terms)
+    status = ["running"] * W
+    streak = np.zeros(W, int)
+    e_prev = np.full(W, np.nan)
+    t_prev = np.zeros(W)
+    chi = np.zeros(W)
+    eff = np.clip(batch.targets[:, 0], 0.0, ramp)  # chi starts near 0
+    stats = None
+    n_blocks = 0
+    while any(s == "running" for s in status):
+        p_eff = dataclasses.replace(params, chi_target=jnp.asarray(eff[:, None], params.chi_target.dtype))
+        new_carry, st = block(carry, jnp.asarray(faces), p_eff)
+        new_state = new_carry.state if route == "fire" else new_carry
+        n_blocks += 1
+        bad = np.asarray(st.first_bad_step)
+        inv = np.asarray(st.n_inverted)
+        en = np.asarray(st.energies)
+        tnow = np.asarray(new_state.time)
+        chi_new = np.asarray(st.chi)[:, 0]
+        keep_old = np.zeros(W, bool)
+        for w in range(W):
+            if status[w] != "running":
+                keep_old[w] = True
+                continue
+            if bad[w] >= 0 or inv[w] > 0 or not np.all(np.isfinite(en[w])):
+                why = (f"NaN/inf at step {bad[w]}" if bad[w] >= 0 else
+                       f"{inv[w]} triangles inverted" if inv[w] > 0 else "non-finite energy")
+                status[w] = f"diverged: {why} (block {n_blocks})"
+                keep_old[w] = True
+                continue
+            etot = en[w, 6] + en[w, 4]
+            rate = abs(etot - e_prev[w]) / max(abs(etot), 1e-300) / max(tnow[w] - t_prev[w], 1e-300)
+            e_prev[w], t_prev[w], chi[w] = etot, tnow[w], chi_new[w]
+            at_target = eff[w] == batch.targets[w, 0]
+            ok = at_target and rate < e_tol and float(np.asarray(st.max_normal_force_density)[w]) < f_tol
+            streak[w] = streak[w] + 1 if ok else 0
+            if streak[w] >= patience:
+                status[w] = "converged"
+            elif int(np.asarray(new_state.step)[w]) >= max_steps:
+                status[w] = "step budget"
+            eff[w] = float(np.clip(batch.targets[w, 0], chi[w] - ramp, chi[w] + ramp))
+        if keep_old.any():
+            m = jnp.asarray(keep_old)
+            new_carry = jax.tree_util.tree_map(
+                lambda a, b: jnp.where(m.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), new_carry, carry)
+            st = jax.tree_util.tree_map(
+                lambda a, b: jnp.where(m.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), st, stats) \
+                if stats is not None else st
+        carry, stats = new_carry, st
+        if callback is not None:
+            callback({"block": n_blocks, "status": list(status), "chi": chi.copy(), "targets_eff": eff.copy()})
+        if remesh_every and n_blocks % remesh_every == 0 and any(s == "running" for s in status):
+            cur = carry.state if route == "fire" else carry
+            xs = np.asarray(cur.x)
+            new_x, new_f = xs.copy(), faces.copy()
+            for w in range(W):
+                if status[w] == "running":
+                    new_x[w], new_f[w], _ = R.regularize(xs[w], faces[w])
+            faces = new_f
+            cur = dataclasses.replace(cur, x=jnp.asarray(new_x, cur.x.dtype))
+            carry = dataclasses.replace(carry, state=cur) if route == "fire" else cur
+    final = carry.state if route == "fire" else carry
+    out = []
+    en = np.asarray(stats.energies)
+    for w in range(W):
+        e = dict(zip(D.ENERGY_NAMES, map(float, en[w])))
+        out.append({
+            "chi_target": float(batch.targets[w, 0]), "chi": float(np.asarray(stats.chi)[w, 0]),
+            "E_total": e["E_total"], "E_bending": e["E_bending"], "E_area": e["E_area"],
+            "E_volume": e["E_volume"], "E_adhesion": e["E_adhesion"], "E_bias": e["E_bias"],
+            "E_total_norm": e["E_total"] / norm, "E_bending_norm": e["E_bending"] / norm,
+            "steps": int(np.asarray(final.step)[w]), "converged": status[w] == "converged",
+            "status": status[w], "x": np.asarray(final.x)[w], "faces": faces[w],
+        })
+    return out

@@ -1,0 +1,42 @@
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxvesicle import umbrella as U
+
+
+def test_windows_are_a_batch_with_own_faces_and_targets():
+    b = U.single_particle_windows([0.2, 0.4, 0.6], radius=0.3, side="inside", level=2)
+    assert b.state.x.shape == (3, 162, 3) and b.faces.shape == (3, 320, 3)
+    np.testing.assert_allclose(np.asarray(b.params.chi_target)[:, 0], [0.2, 0.4, 0.6])
+    np.testing.assert_allclose(np.asarray(b.state.centers)[0, 0], [0, 0, 0.7])
+
+
+def test_a_diverging_window_does_not_stop_the_others():
+    # level 3: the Morse well's Euler limit there is dt ~ 0.02 (level 2: ~0.006)
+    b = U.single_particle_windows([0.1, 0.1], radius=0.3, level=3)
+    dt = np.array([0.01, 1e4])
+    b = dataclasses.replace(b, params=dataclasses.replace(b.params, dt=jnp.asarray(dt)))
+    out = U.run_windows(b, route="euler", block_steps=20, max_steps=100, remesh_every=2)
+    assert out[1]["status"].startswith("diverged")
+    assert out[0]["status"] in ("converged", "step budget")
+    assert np.isfinite(out[0]["E_total"]) and np.all(np.isfinite(out[1]["x"]))
+
+
+def test_batch_equals_single_window_runs():
+    both = U.run_windows(U.single_particle_windows([0.1, 0.15], level=2), block_steps=20, max_steps=200,
+                         remesh_every=0)
+    one = U.run_windows(U.single_particle_windows([0.15], level=2), block_steps=20, max_steps=200,
+                        remesh_every=0)
+    np.testing.assert_allclose(both[1]["x"], one[0]["x"], rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("kw,msg", [(dict(targets=[0.0]), r"chi\* must lie in \(0, 1\)"),
+                                    (dict(targets=[1.2]), r"chi\* must lie in \(0, 1\)"),
+                                    (dict(targets=[0.5], side="above"), "side must be"),
+                                    (dict(targets=[0.5], radius=-0.2), "radius must lie in")])
+def test_bad_window_input(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        U.single_particle_windows(level=1, **kw)
