@@ -102,14 +102,27 @@ def _batched_block(route: str, n_steps: int, terms: D.Terms):
     return jax.jit(jax.vmap(fn))
 
 
+def _push_out(x, centers, radii):
+    """Project vertices that lie inside a particle radially onto its surface."""
+    x = x.copy()
+    for c, r in zip(centers, radii):
+        v = x - c
+        n = np.linalg.norm(v, axis=1)
+        inside = n < r
+        x[inside] = c + v[inside] * (r / n[inside])[:, None]
+    return x
+
+
 def _take(tree, i):
     return jax.tree_util.tree_map(lambda a: a[i], tree)
 
 
 def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=20_000,
-                remesh_every=5, ramp=DEFAULT_RAMP, f_tol=0.05, e_tol=1e-5, patience=2,
+                remesh_every=5, averaging="tangential", flips=True, ramp=DEFAULT_RAMP, f_tol=0.05, e_tol=1e-5, patience=2,
                 callback=None):
     """Run every window to convergence (or the step budget) in one batch.
+
+    ``averaging``/``flips`` configure the host remesh (`remesh.regularize`).
 
     Returns:
       a list of W dicts, one per window: ``chi_target, chi, E_total,
@@ -130,6 +143,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     else:
         raise ValueError(f"route must be one of {D.ROUTES}, got {route!r}")
     block = _batched_block(route, int(block_steps), terms)
+    radii = np.asarray(params.radius)
     status = ["running"] * W
     streak = np.zeros(W, int)
     e_prev = np.full(W, np.nan)
@@ -186,7 +200,12 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
             new_x, new_f = xs.copy(), faces.copy()
             for w in range(W):
                 if status[w] == "running":
-                    new_x[w], new_f[w], _ = R.regularize(xs[w], faces[w])
+                    new_x[w], new_f[w], _ = R.regularize(xs[w], faces[w], flips=flips,
+                                                         averaging=averaging)
+                    # averaging at the kinked contact line pushes vertices into the
+                    # particle (measured: NaN at step ~2100 at level 4): put any
+                    # vertex that ended inside back on the particle surface
+                    new_x[w] = _push_out(new_x[w], np.asarray(cur.centers)[w], radii[w])
             faces = new_f
             cur = dataclasses.replace(cur, x=jnp.asarray(new_x, cur.x.dtype))
             carry = dataclasses.replace(carry, state=cur) if route == "fire" else cur

@@ -40,3 +40,11 @@ def test_batch_equals_single_window_runs():
 def test_bad_window_input(kw, msg):
     with pytest.raises(ValueError, match=msg):
         U.single_particle_windows(level=1, **kw)
+
+
+def test_push_out_puts_inside_vertices_on_the_particle():
+    x = np.array([[0.0, 0.0, 1.05], [0.0, 0.0, 1.5], [0.1, 0.0, 1.0]])
+    y = U._push_out(x, np.array([[0.0, 0.0, 1.3]]), np.array([0.3]))
+    d = np.linalg.norm(y - np.array([0.0, 0.0, 1.3]), axis=1)
+    np.testing.assert_allclose(d[[0, 2]], 0.3)
+    np.testing.assert_array_equal(y[1], x[1])
