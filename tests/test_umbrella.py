@@ -43,7 +43,7 @@ def test_bad_window_input(kw, msg):
 
 
 def test_push_out_puts_inside_vertices_on_the_particle():
-    x = np.array([[0.0, 0.0, 1.05], [0.0, 0.0, 1.5], [0.1, 0.0, 1.0]])
+    x = np.array([[0.0, 0.0, 1.05], [0.0, 0.0, 1.7], [0.1, 0.0, 1.1]])  # in, out, in
     y = U._push_out(x, np.array([[0.0, 0.0, 1.3]]), np.array([0.3]))
     d = np.linalg.norm(y - np.array([0.0, 0.0, 1.3]), axis=1)
     np.testing.assert_allclose(d[[0, 2]], 0.3)
