@@ -265,7 +265,7 @@ def _distances(x, centers, radius):
 def _chis(geom, x, centers, p: Params):
     _, d = _distances(x, centers, p.radius)
     e = jnp.sum(E.morse(d, 1.0, p.rho[:, None]) * geom.vertex_area[None, :], axis=1)
-    return -e / (4.0 * jnp.pi * p.radius ** 2)
+    return E.chi_from_unit_adhesion(e, p.radius)
 
 
 def energy_terms(x, centers, faces, p: Params, t: Terms, geom: Geometry | None = None):

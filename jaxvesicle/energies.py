@@ -24,7 +24,7 @@ from .geometry import Geometry, compute_geometry
 __all__ = [
     "morse", "morse_derivative", "MORSE_LINEAR_BELOW", "adhesion_strength",
     "energy_norm", "bending", "area", "volume", "adhesion", "wrapping_fraction",
-    "umbrella_bias", "excluded_volume", "reduced_volume",
+    "umbrella_bias", "excluded_volume", "reduced_volume", "chi_from_unit_adhesion",
     "bending_from_geometry", "area_from_geometry", "volume_from_geometry",
     "adhesion_from_geometry", "wrapping_fraction_from_geometry",
 ]
@@ -107,11 +107,16 @@ def adhesion_from_geometry(geom: Geometry, vertices, center, radius, U, rho):
     return jnp.sum(morse(d, U, rho) * geom.vertex_area)
 
 
+def chi_from_unit_adhesion(e_unit, radius):
+    """``chi = -E_ad / (4 pi U R_p^2)`` from ``e_unit = E_ad / U`` (the one place
+    the normalisation of the wrapping fraction is written)."""
+    return -e_unit / (4.0 * jnp.pi * radius ** 2)
+
+
 def wrapping_fraction_from_geometry(geom: Geometry, vertices, center, radius, rho):
     """``chi = -E_ad / (4 pi U R_p^2)``; independent of U (0 free, 1 fully wrapped)."""
     d = _distance(vertices, center, radius)
-    e = jnp.sum(morse(d, 1.0, rho) * geom.vertex_area)
-    return -e / (4.0 * jnp.pi * radius ** 2)
+    return chi_from_unit_adhesion(jnp.sum(morse(d, 1.0, rho) * geom.vertex_area), radius)
 
 
 # --------------------------------------------------------------------------
