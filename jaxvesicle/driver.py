@@ -260,18 +260,14 @@ def reduced_volume_vesicle(v: float, *, level: int = 3, start="oblate", kappa_b:
     Returns:
       the `RelaxResult` of the relaxation (``.state.x``, ``.faces``).
     """
-    from .mesh import Mesh, icosphere, spheroid_with_reduced_volume
+    from .mesh import Mesh, spheroid, spheroid_with_reduced_volume
 
     if not 0.0 < v <= 1.0:
         raise ValueError(f"reduced volume must lie in (0, 1], got {v!r}")
     if isinstance(start, Mesh):
         mesh = start
     elif start == "sphere" or v >= 0.999:
-        mesh = icosphere(level)
-        m = np.asarray(mesh.vertices)
-        f = np.asarray(mesh.faces)
-        a = 0.5 * np.linalg.norm(np.cross(m[f[:, 1]] - m[f[:, 0]], m[f[:, 2]] - m[f[:, 0]]), axis=1).sum()
-        mesh = Mesh(m * np.sqrt(A0 / a), f)
+        mesh = spheroid(level, 1.0, area=A0)  # a sphere scaled to the area A0
     elif start in ("oblate", "prolate"):
         mesh = spheroid_with_reduced_volume(level, v, start, area=A0)
     else:

@@ -257,9 +257,8 @@ ENERGY_NAMES = ("E_bending", "E_area", "E_volume", "E_adhesion", "E_bias", "E_ev
 
 def _distances(x, centers, radius):
     """``(P, V)`` unit vectors' parts: r_hat ``(P, V, 3)`` and d ``(P, V)``."""
-    r = x[None, :, :] - centers[:, None, :]
-    dist = jnp.sqrt(jnp.sum(r * r, axis=-1))
-    return r / dist[..., None], dist - radius[:, None]
+    rhat, dist = jax.vmap(Fo.unit_vectors, in_axes=(None, 0))(x, centers)
+    return rhat, dist - radius[:, None]
 
 
 def _chis(geom, x, centers, p: Params):
