@@ -149,6 +149,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     e_prev = np.full(W, np.nan)
     t_prev = np.zeros(W)
     chi = np.zeros(W)
+    rates = np.full(W, np.inf)
     eff = np.clip(batch.targets[:, 0], 0.0, ramp)  # chi starts near 0
     stats = None
     n_blocks = 0
@@ -176,6 +177,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
             etot = en[w, 6] + en[w, 4]
             rate = abs(etot - e_prev[w]) / max(abs(etot), 1e-300) / max(tnow[w] - t_prev[w], 1e-300)
             e_prev[w], t_prev[w], chi[w] = etot, tnow[w], chi_new[w]
+            rates[w] = rate
             at_target = eff[w] == batch.targets[w, 0]
             ok = at_target and rate < e_tol and float(np.asarray(st.max_normal_force_density)[w]) < f_tol
             streak[w] = streak[w] + 1 if ok else 0
@@ -193,7 +195,11 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                 if stats is not None else st
         carry, stats = new_carry, st
         if callback is not None:
-            callback({"block": n_blocks, "status": list(status), "chi": chi.copy(), "targets_eff": eff.copy()})
+            callback({"block": n_blocks, "status": list(status), "chi": chi.copy(),
+                      "targets_eff": eff.copy(), "energy_rate": rates.copy(),
+                      "max_normal_force_density": np.asarray(st.max_normal_force_density).copy(),
+                      "energies": np.asarray(st.energies).copy(),
+                      "step": np.asarray(new_state.step).copy()})
         if remesh_every and n_blocks % remesh_every == 0 and any(s == "running" for s in status):
             cur = carry.state if route == "fire" else carry
             xs = np.asarray(cur.x)
@@ -208,7 +214,11 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                     new_x[w] = _push_out(new_x[w], np.asarray(cur.centers)[w], radii[w])
             faces = new_f
             cur = dataclasses.replace(cur, x=jnp.asarray(new_x, cur.x.dtype))
-            carry = dataclasses.replace(carry, state=cur) if route == "fire" else cur
+            if route == "fire":  # a remesh moves vertices: restart FIRE's inertia
+                carry = dataclasses.replace(carry, state=cur, v=jnp.zeros_like(carry.v),
+                                            alpha=jnp.full_like(carry.alpha, D.FIRE_DEFAULTS["alpha0"]))
+            else:
+                carry = cur
     final = carry.state if route == "fire" else carry
     out = []
     en = np.asarray(stats.energies)
