@@ -247,7 +247,8 @@ def reduced_volume_vesicle(v: float, *, level: int = 3, start="oblate", kappa_b:
       v: target reduced volume in (0, 1]; sets ``V0 = v A0^(3/2) / (6 sqrt pi)``.
       level: icosphere level of the mesh.
       start: ``"oblate"`` (gives the discocyte / biconcave shape at v = 0.65),
-        ``"prolate"``, ``"sphere"``, or a `Mesh` to start from. Spheroid
+        ``"prolate"``, ``"sphere"``, ``"cup"`` (a bent oblate, for the
+        stomatocyte branch; see `mesh.cup`), or a `Mesh` to start from. Spheroid
         starts already have the target reduced volume.
       kappa_a, kappa_v: area and volume penalty moduli. Table 1's (1, 2) are
         the defaults; they are penalties, not constraints, so the reached v
@@ -260,7 +261,7 @@ def reduced_volume_vesicle(v: float, *, level: int = 3, start="oblate", kappa_b:
     Returns:
       the `RelaxResult` of the relaxation (``.state.x``, ``.faces``).
     """
-    from .mesh import Mesh, spheroid, spheroid_with_reduced_volume
+    from .mesh import Mesh, cup, spheroid, spheroid_with_reduced_volume
 
     if not 0.0 < v <= 1.0:
         raise ValueError(f"reduced volume must lie in (0, 1], got {v!r}")
@@ -270,8 +271,10 @@ def reduced_volume_vesicle(v: float, *, level: int = 3, start="oblate", kappa_b:
         mesh = spheroid(level, 1.0, area=A0)  # a sphere scaled to the area A0
     elif start in ("oblate", "prolate"):
         mesh = spheroid_with_reduced_volume(level, v, start, area=A0)
+    elif start == "cup":
+        mesh = cup(level, v, area=A0)
     else:
-        raise ValueError(f"start must be 'sphere', 'oblate', 'prolate' or a Mesh, got {start!r}")
+        raise ValueError(f"start must be 'sphere', 'oblate', 'prolate', 'cup' or a Mesh, got {start!r}")
     V0 = volume_for_reduced_volume(v, A0)
     terms = D.Terms(bending=True, area=True, volume=kappa_v > 0, force_mode=force_mode)
     params = D.make_params(kappa_b=kappa_b, kappa_a=kappa_a, A0=A0, kappa_v=kappa_v, V0=V0, dt=dt,

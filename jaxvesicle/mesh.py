@@ -18,7 +18,7 @@ from typing import Any
 import jax
 import numpy as np
 
-__all__ = ["Mesh", "icosphere", "spheroid", "spheroid_with_reduced_volume", "validate_mesh", "load", "save", "edges_of", "euler_characteristic"]
+__all__ = ["Mesh", "icosphere", "spheroid", "spheroid_with_reduced_volume", "cup", "validate_mesh", "load", "save", "edges_of", "euler_characteristic"]
 
 
 @jax.tree_util.register_pytree_node_class
@@ -389,3 +389,21 @@ def spheroid_with_reduced_volume(level: int, v: float, kind: str = "oblate", *,
         else:
             hi = mid
     return spheroid(level, np.sqrt(lo * hi), area=area)
+
+
+def cup(level: int, v: float, *, bend: float = 0.4, area: float = 4.0 * np.pi) -> Mesh:
+    """A cup-shaped start for the stomatocyte branch.
+
+    The oblate spheroid of reduced volume ``v`` bent along z by
+    ``z += bend * (x^2 + y^2)`` (up-down symmetry broken), rescaled to ``area``.
+    Its reduced volume is no longer exactly ``v``; the volume penalty sets it.
+    """
+    if bend <= 0:
+        raise ValueError(f"bend must be positive, got {bend!r}")
+    m = spheroid_with_reduced_volume(level, v, "oblate", area=area)
+    x = np.asarray(m.vertices, dtype=np.float64).copy()
+    x[:, 2] += bend * (x[:, 0] ** 2 + x[:, 1] ** 2)
+    f = m.faces
+    a, b, c = x[f[:, 0]], x[f[:, 1]], x[f[:, 2]]
+    A = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
+    return Mesh(x * np.sqrt(area / A), f)

@@ -1,0 +1,218 @@
+"""The vesicle shape diagram without particles (the paper's ESI §2).
+
+Relaxes particle-free vesicles (H0 = 0, kappa_b = 0.01) at reduced volumes
+v on three branches — prolate (prolate spheroid start), oblate/discocyte
+(oblate spheroid start) and stomatocyte (cup start, `jaxvesicle.mesh.cup`) —
+with FIRE, and compares E_b/(8 pi kappa_b) with the axisymmetric reference
+minimisers of ``shared/reference/shapes_h0.csv``.
+
+Penalties: eqs. (2)-(3) are penalties, not constraints. Table 1's
+kappa_a = 1, kappa_v = 2 let the bending energy move v by several per cent
+(see ``--stiffness-study``), so the diagram uses kappa_a = kappa_v = 100
+(``--kappa``) and reports the reached v beside the target.
+
+Run:
+  python benchmarks/shape_diagram.py --levels 3 4 --out runs/shape_diagram
+  python benchmarks/shape_diagram.py --stiffness-study
+
+Writes ``OUT/shape_diagram.csv``, ``OUT/shape_diagram.png`` and
+``OUT/shape_diagram.md`` (the table, errors per level, branch crossings).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import pathlib
+import time
+
+import numpy as np
+
+from jaxvesicle import driver
+
+BRANCH_START = {"prolate": "prolate", "oblate": "oblate", "stomatocyte": "cup"}
+HERE = pathlib.Path(__file__).resolve().parent
+# beyond the reference rows: where the branches cross, both must be computed
+EXTRA_V = {"prolate": [], "oblate": [0.57, 0.56, 0.55], "stomatocyte": [0.59, 0.57, 0.56]}
+
+
+def find_reference() -> pathlib.Path:
+    """The reference table: ``$JAXVESICLE_REFERENCE`` or ``../shared/reference``."""
+    env = os.environ.get("JAXVESICLE_REFERENCE")
+    cands = [pathlib.Path(env)] if env else []
+    cands += [HERE.parent.parent / "shared" / "reference" / "shapes_h0.csv",
+              HERE.parent / "tests" / "data" / "shapes_h0.csv"]  # a verbatim copy
+    for c in cands:
+        if c.is_file():
+            return c
+    raise FileNotFoundError("shapes_h0.csv not found: set JAXVESICLE_REFERENCE to its path")
+
+
+def load_reference(path=None) -> dict:
+    """``{branch: {v: E_b/(8 pi kappa_b)}}`` from shapes_h0.csv (empty cells skipped)."""
+    path = find_reference() if path is None else path
+    ref = {b: {} for b in BRANCH_START}
+    with open(path) as fh:
+        rows = [ln for ln in fh if not ln.startswith("#")]
+    for row in csv.DictReader(rows):
+        v = float(row["v"])
+        for b in BRANCH_START:
+            if row.get(b):
+                ref[b][v] = float(row[b])
+    return ref
+
+
+def asymmetry(x) -> float:
+    """Up-down asymmetry of the shape along z, 0 for a mirror-symmetric one."""
+    z = x[:, 2] - x[:, 2].mean()
+    return float(abs(z.max() + z.min()) / (z.max() - z.min()))
+
+
+def centre_to_rim(x) -> float:
+    """Thickness at the axis over the full thickness (< 1: biconcave)."""
+    r = np.hypot(x[:, 0], x[:, 1])
+    near = r < 0.25 * r.max()
+    return float(np.ptp(x[near, 2]) / np.ptp(x[:, 2])) if near.sum() > 1 else float("nan")
+
+
+def run_point(v, branch, level, kappa, max_steps):
+    t0 = time.perf_counter()
+    row = {"level": level, "branch": branch, "v_target": v}
+    try:
+        res = driver.reduced_volume_vesicle(v, level=level, start=BRANCH_START[branch], kappa_a=kappa,
+                                            kappa_v=kappa, max_steps=max_steps)
+        x = np.asarray(res.state.x)
+        row.update(v_reached=res.last["reduced_volume"],
+                   E_b_norm=res.last["E_bending"] / (8 * np.pi * 0.01),
+                   steps=res.last["step"], converged=res.converged,
+                   status=(res.reason if branch != "stomatocyte" or asymmetry(x) > 0.02
+                           else f"{res.reason}; the cup opened into a symmetric discocyte"),
+                   asymmetry=asymmetry(x), centre_to_rim=centre_to_rim(x),
+                   min_angle_deg=res.last["min_angle_deg"])
+    except driver.DivergenceError as err:
+        why = str(err).split(": ", 1)[1].split(".", 1)[0]
+        status = (f"stopped: neck below mesh resolution ({why})" if branch == "stomatocyte"
+                  else f"stopped: {why}")
+        row.update(v_reached=float("nan"), E_b_norm=float("nan"), steps=err.step, converged=False,
+                   status=status, asymmetry=float("nan"), centre_to_rim=float("nan"),
+                   min_angle_deg=float("nan"))
+    row["wall_s"] = time.perf_counter() - t0
+    return row
+
+
+def crossings(rows, ref, level):
+    """v where two branches' computed energies cross (linear interpolation)."""
+    out = {}
+    for a, b in (("prolate", "oblate"), ("oblate", "stomatocyte")):
+        ea = {r["v_target"]: r["E_b_norm"] for r in rows if r["level"] == level and r["branch"] == a}
+        eb = {r["v_target"]: r["E_b_norm"] for r in rows if r["level"] == level and r["branch"] == b}
+        vs = sorted(v for v in ea if v in eb and np.isfinite(ea[v]) and np.isfinite(eb[v]))
+        found = None
+        for v1, v2 in zip(vs, vs[1:]):
+            d1, d2 = ea[v1] - eb[v1], ea[v2] - eb[v2]
+            if d1 == 0 or d1 * d2 < 0:
+                found = v1 + (v2 - v1) * d1 / (d1 - d2) if d1 != d2 else v1
+        out[f"{a}/{b}"] = found
+    return out
+
+
+def plot(rows, ref, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    colors = {"prolate": "tab:blue", "oblate": "tab:orange", "stomatocyte": "tab:green"}
+    marks = {3: "o", 4: "s", 5: "^", 6: "D"}
+    for b, c in colors.items():
+        vs = sorted(ref[b])
+        ax.plot(vs, [ref[b][v] for v in vs], "-", color=c, lw=1.5, label=f"{b} (reference)")
+        for level in sorted({r["level"] for r in rows}):
+            pts = [(r["v_reached"], r["E_b_norm"]) for r in rows
+                   if r["branch"] == b and r["level"] == level and np.isfinite(r["E_b_norm"])]
+            if pts:
+                px, py = zip(*pts)
+                ax.plot(px, py, marks.get(level, "x"), color=c, mfc="none", ms=5,
+                        label=f"{b}, level {level}")
+    ax.set_xlabel("reduced volume v (reached)")
+    ax.set_ylabel(r"$E_b / 8\pi\kappa_b$")
+    ax.set_title("Shape diagram, H0 = 0")
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def stiffness_study(level=3, v=0.65):
+    print(f"penalty stiffness vs reached v (level {level}, oblate start, target v = {v})")
+    print("| kappa_a | kappa_v | v reached | rel. error | E_b/(8 pi kappa_b) | steps |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    for ka, kv in ((1.0, 2.0), (10.0, 10.0), (100.0, 100.0), (1000.0, 1000.0)):
+        res = driver.reduced_volume_vesicle(v, level=level, kappa_a=ka, kappa_v=kv, max_steps=40000)
+        vr = res.last["reduced_volume"]
+        print(f"| {ka:g} | {kv:g} | {vr:.4f} | {(vr - v) / v:+.2%} | "
+              f"{res.last['E_bending'] / (8 * np.pi * 0.01):.4f} | {res.last['step']} |")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--levels", type=int, nargs="+", default=[3, 4])
+    ap.add_argument("--branches", nargs="+", default=list(BRANCH_START), choices=list(BRANCH_START))
+    ap.add_argument("--vs", type=float, nargs="+", default=None,
+                    help="reduced volumes (default: every v of the reference for that branch)")
+    ap.add_argument("--kappa", type=float, default=100.0, help="kappa_a = kappa_v (default 100)")
+    ap.add_argument("--max-steps", type=int, default=40000)
+    ap.add_argument("--out", default="runs/shape_diagram")
+    ap.add_argument("--stiffness-study", action="store_true", help="only the penalty-stiffness table")
+    a = ap.parse_args(argv)
+    if a.stiffness_study:
+        stiffness_study()
+        return
+    ref = load_reference()
+    os.makedirs(a.out, exist_ok=True)
+    rows = []
+    for level in a.levels:
+        for b in a.branches:
+            vs = a.vs if a.vs is not None else sorted(set(ref[b]) | set(EXTRA_V[b]), reverse=True)
+            for v in vs:
+                r = run_point(v, b, level, a.kappa, a.max_steps)
+                rv = ref[b].get(v)
+                r["E_b_ref"] = rv if rv is not None else float("nan")
+                r["rel_error"] = (r["E_b_norm"] - rv) / rv if rv is not None else float("nan")
+                rows.append(r)
+                print(f"level {level} {b:11s} v={v:.2f}: v_reached={r['v_reached']:.4f} "
+                      f"E_b={r['E_b_norm']:.4f} ref={r['E_b_ref']:.4f} err={r['rel_error']:+.2%} "
+                      f"{r['status']} ({r['steps']} steps, {r['wall_s']:.1f} s)", flush=True)
+    keys = ["level", "branch", "v_target", "v_reached", "E_b_norm", "E_b_ref", "rel_error", "steps",
+            "converged", "status", "asymmetry", "centre_to_rim", "min_angle_deg", "wall_s"]
+    with open(os.path.join(a.out, "shape_diagram.csv"), "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r[k] for k in keys})
+    plot(rows, ref, os.path.join(a.out, "shape_diagram.png"))
+    lines = ["| level | branch | v target | v reached | E_b/(8 pi kb) | reference | error | status |",
+             "|---:|---|---:|---:|---:|---:|---:|---|"]
+    for r in rows:
+        lines.append(f"| {r['level']} | {r['branch']} | {r['v_target']:.2f} | {r['v_reached']:.4f} | "
+                     f"{r['E_b_norm']:.4f} | {r['E_b_ref']:.4f} | {r['rel_error']:+.2%} | {r['status']} |")
+    lines += ["", "| level | mean abs. error | max abs. error | prolate/oblate crossing | oblate/stomatocyte crossing |",
+              "|---:|---:|---:|---:|---:|"]
+    for level in a.levels:
+        errs = [abs(r["rel_error"]) for r in rows if r["level"] == level and np.isfinite(r["rel_error"])]
+        cr = crossings(rows, ref, level)
+        fmt = lambda c: "none found" if c is None else f"{c:.3f}"  # noqa: E731
+        lines.append(f"| {level} | {np.mean(errs):.2%} | {np.max(errs):.2%} | "
+                     f"{fmt(cr['prolate/oblate'])} | {fmt(cr['oblate/stomatocyte'])} |" if errs else
+                     f"| {level} | n/a | n/a | n/a | n/a |")
+    text = "\n".join(lines)
+    with open(os.path.join(a.out, "shape_diagram.md"), "w") as fh:
+        fh.write(text + "\n")
+    print()
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,46 @@
+"""Two points of the shape diagram at level 3 against the axisymmetric reference.
+
+Tolerance: `benchmarks/shape_diagram.py --levels 3` measured level-3 errors of
+-0.97% to -2.54% over both branches (the coarse mesh underestimates E_b);
+3% bounds that with margin, and the sign is asserted too.
+"""
+import csv
+import pathlib
+
+import numpy as np
+import pytest
+
+from jaxvesicle import driver
+
+REF = pathlib.Path(__file__).parent / "data" / "shapes_h0.csv"  # copy of shared/reference
+
+
+def _reference():
+    rows = [ln for ln in REF.read_text().splitlines() if not ln.startswith("#")]
+    return {float(r["v"]): r for r in csv.DictReader(rows)}
+
+
+@pytest.mark.parametrize("v,branch,start", [(0.9, "prolate", "prolate"), (0.65, "oblate", "oblate")])
+def test_level3_shape_energy_against_reference(v, branch, start):
+    ref = float(_reference()[v][branch])
+    res = driver.reduced_volume_vesicle(v, level=3, start=start, kappa_a=100.0, kappa_v=100.0,
+                                        max_steps=20000)
+    assert res.converged
+    eb = res.last["E_bending"] / (8 * np.pi * 0.01)
+    err = (eb - ref) / ref
+    assert -0.03 < err < 0.0, f"E_b/(8 pi kb) = {eb:.4f}, reference {ref:.4f}"
+    assert abs(res.last["reduced_volume"] - v) < 0.002
+    x = np.asarray(res.state.x)
+    if branch == "oblate":  # the discocyte is biconcave: thinner at the centre than at the rim
+        r = np.hypot(x[:, 0], x[:, 1])
+        assert np.ptp(x[r < 0.25 * r.max(), 2]) < 0.8 * np.ptp(x[:, 2])
+    else:  # prolate: elongated along z
+        ext = np.ptp(x, axis=0)
+        assert ext[2] > 1.3 * ext[0]
+
+
+def test_cup_start_that_closes_is_stopped_with_a_clear_status():
+    # level 3 cannot resolve the stomatocyte's neck: the run must stop, not return a wrong shape
+    with pytest.raises(driver.DivergenceError, match="triangles inverted|NaN"):
+        driver.reduced_volume_vesicle(0.6, level=3, start="cup", kappa_a=100.0, kappa_v=100.0,
+                                      max_steps=20000)
