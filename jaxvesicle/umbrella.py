@@ -113,14 +113,38 @@ def _push_out(x, centers, radii):
     return x
 
 
+def _window_placer(devices, W):
+    """A function placing a pytree with a leading window axis on the devices."""
+    if devices is None:
+        return lambda tree: tree
+    devices = list(devices)
+    if not devices:
+        raise ValueError("devices must be a non-empty sequence of JAX devices")
+    if W % len(devices):
+        raise ValueError(f"{W} windows cannot be split evenly over {len(devices)} devices: use a "
+                         f"multiple of {len(devices)} windows")
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    sharding = NamedSharding(Mesh(np.array(devices), ("window",)), PartitionSpec("window"))
+    return lambda tree: jax.device_put(tree, sharding)
+
+
 def _take(tree, i):
     return jax.tree_util.tree_map(lambda a: a[i], tree)
 
 
 def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=20_000,
                 remesh_every=5, averaging="tangential", flips=True, ramp=DEFAULT_RAMP, f_tol=0.05, e_tol=1e-5, patience=2,
-                callback=None):
+                devices=None, callback=None):
     """Run every window to convergence (or the step budget) in one batch.
+
+    ``devices``: None (default device) or a sequence of JAX devices (e.g.
+    ``jax.devices()``); the window axis is then sharded over a
+    ``jax.sharding.Mesh(devices, ("window",))`` and each device advances its
+    share of the windows. W must be a multiple of the number of devices.
+    Results equal the single-device run to round-off. For several GPUs or
+    hosts, call ``jax.distributed.initialize()`` first and pass
+    ``jax.devices()`` (all processes' devices).
 
     ``averaging``/``flips`` configure the host remesh (`remesh.regularize`).
 
@@ -143,6 +167,8 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     else:
         raise ValueError(f"route must be one of {D.ROUTES}, got {route!r}")
     block = _batched_block(route, int(block_steps), terms)
+    place = _window_placer(devices, W)
+    carry = place(carry)
     radii = np.asarray(params.radius)
     status = ["running"] * W
     streak = np.zeros(W, int)
@@ -155,7 +181,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     n_blocks = 0
     while any(s == "running" for s in status):
         p_eff = dataclasses.replace(params, chi_target=jnp.asarray(eff[:, None], params.chi_target.dtype))
-        new_carry, st = block(carry, jnp.asarray(faces), p_eff)
+        new_carry, st = block(carry, place(jnp.asarray(faces)), place(p_eff))
         new_state = new_carry.state if route == "fire" else new_carry
         n_blocks += 1
         bad = np.asarray(st.first_bad_step)

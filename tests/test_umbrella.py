@@ -48,3 +48,39 @@ def test_push_out_puts_inside_vertices_on_the_particle():
     d = np.linalg.norm(y - np.array([0.0, 0.0, 1.3]), axis=1)
     np.testing.assert_allclose(d[[0, 2]], 0.3)
     np.testing.assert_array_equal(y[1], x[1])
+
+
+SHARD_SCRIPT = r"""
+import jax, numpy as np
+import jaxvesicle as jv
+from jaxvesicle import umbrella as U
+assert len(jax.devices()) == 2, jax.devices()
+kw = dict(block_steps=20, max_steps=100, remesh_every=2)
+one = U.run_windows(U.single_particle_windows([0.1, 0.2], level=2), **kw)
+two = U.run_windows(U.single_particle_windows([0.1, 0.2], level=2), devices=jax.devices(), **kw)
+for a, b in zip(one, two):
+    np.testing.assert_allclose(a["x"], b["x"], rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(a["faces"], b["faces"])
+    assert a["status"] == b["status"]
+print("SHARDED-OK")
+"""
+
+
+def test_windows_sharded_over_two_host_devices():
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "SHARDED-OK" in out.stdout
+
+
+def test_uneven_sharding_is_refused():
+    import jax
+
+    b = U.single_particle_windows([0.1, 0.2, 0.3], level=1)
+    with pytest.raises(ValueError, match="cannot be split evenly over 2 devices"):
+        U.run_windows(b, devices=[jax.devices()[0]] * 2, max_steps=1)
