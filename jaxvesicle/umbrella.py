@@ -129,13 +129,23 @@ def _window_placer(devices, W):
     return lambda tree: jax.device_put(tree, sharding)
 
 
+def _stats_template(W, terms, dtype):
+    """A `BlockStats` of the right structure (for rebuilding a checkpoint)."""
+    z = jnp.zeros((W,), dtype)
+    return D.BlockStats(energies=jnp.zeros((W, 7), dtype), chi=jnp.zeros((W, terms.n_particles), dtype),
+                        max_force=z, max_force_density=z, max_normal_force_density=z,
+                        first_bad_step=jnp.zeros((W,), jnp.int64), n_inverted=jnp.zeros((W,), jnp.int64),
+                        area=z, volume=z)
+
+
 def _take(tree, i):
     return jax.tree_util.tree_map(lambda a: a[i], tree)
 
 
 def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=20_000,
-                remesh_every=5, averaging="tangential", flips=True, ramp=DEFAULT_RAMP, f_tol=0.05, e_tol=1e-5, patience=2,
-                devices=None, callback=None):
+                remesh_every=5, averaging="tangential", flips=True, ramp=DEFAULT_RAMP,
+                f_tol=math.inf, e_tol=1e-4, patience=2,
+                devices=None, callback=None, checkpoint=None, resume=None):
     """Run every window to convergence (or the step budget) in one batch.
 
     ``devices``: None (default device) or a sequence of JAX devices (e.g.
@@ -147,6 +157,18 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     ``jax.devices()`` (all processes' devices).
 
     ``averaging``/``flips`` configure the host remesh (`remesh.regularize`).
+
+    Convergence of a window: its effective target has reached chi*, and the
+    relative change of its biased energy per unit time stays below
+    ``e_tol`` for ``patience`` blocks. The normal force density is reported
+    but not required below ``f_tol`` for windows: at the contact line it
+    carries the stiff Morse well and every remesh re-perturbs it (measured
+    0.2-300 at level 4 while the energy had settled); pass ``f_tol`` to use it.
+
+    ``checkpoint(arrays)`` is called after every block with a dict of numpy
+    arrays holding the whole loop state; ``resume=arrays`` continues from such
+    a dict (same batch and options) and gives the same result as an
+    uninterrupted run.
 
     Returns:
       a list of W dicts, one per window: ``chi_target, chi, E_total,
@@ -179,6 +201,18 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     eff = np.clip(batch.targets[:, 0], 0.0, ramp)  # chi starts near 0
     stats = None
     n_blocks = 0
+    if resume is not None:
+        leaves, tdef = jax.tree_util.tree_flatten(carry)
+        carry = place(jax.tree_util.tree_unflatten(
+            tdef, [jnp.asarray(resume[f"carry_{i}"], a.dtype) for i, a in enumerate(leaves)]))
+        sleaves, sdef = jax.tree_util.tree_flatten(_stats_template(W, terms, state.x.dtype))
+        stats = jax.tree_util.tree_unflatten(sdef, [jnp.asarray(resume[f"stats_{i}"], a.dtype)
+                                                    for i, a in enumerate(sleaves)])
+        faces = np.asarray(resume["faces"]).copy()
+        status = [str(x) for x in resume["status"]]
+        streak, e_prev, t_prev = resume["streak"].copy(), resume["e_prev"].copy(), resume["t_prev"].copy()
+        chi, rates, eff = resume["chi"].copy(), resume["rates"].copy(), resume["eff"].copy()
+        n_blocks = int(resume["n_blocks"])
     while any(s == "running" for s in status):
         p_eff = dataclasses.replace(params, chi_target=jnp.asarray(eff[:, None], params.chi_target.dtype))
         new_carry, st = block(carry, place(jnp.asarray(faces)), place(p_eff))
@@ -245,6 +279,13 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                                             alpha=jnp.full_like(carry.alpha, D.FIRE_DEFAULTS["alpha0"]))
             else:
                 carry = cur
+        if checkpoint is not None:
+            arrays = {f"carry_{i}": np.asarray(a) for i, a in enumerate(jax.tree_util.tree_leaves(carry))}
+            arrays.update({f"stats_{i}": np.asarray(a) for i, a in enumerate(jax.tree_util.tree_leaves(stats))})
+            arrays.update(faces=faces, status=np.asarray(status, dtype=object).astype(str),
+                          streak=streak, e_prev=e_prev, t_prev=t_prev, chi=chi, rates=rates, eff=eff,
+                          n_blocks=np.asarray(n_blocks))
+            checkpoint(arrays)
     final = carry.state if route == "fire" else carry
     out = []
     en = np.asarray(stats.energies)

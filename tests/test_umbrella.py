@@ -84,3 +84,29 @@ def test_uneven_sharding_is_refused():
     b = U.single_particle_windows([0.1, 0.2, 0.3], level=1)
     with pytest.raises(ValueError, match="cannot be split evenly over 2 devices"):
         U.run_windows(b, devices=[jax.devices()[0]] * 2, max_steps=1)
+
+
+def test_resume_from_checkpoint_gives_the_same_result(tmp_path):
+    from jaxvesicle import io
+
+    kw = dict(block_steps=20, max_steps=120, remesh_every=2)
+    full = U.run_windows(U.single_particle_windows([0.1, 0.2], level=2), **kw)
+    saved = []
+
+    class Stop(Exception):
+        pass
+
+    def ckpt(arrays):
+        io.write_run(tmp_path / "run.h5", {"test": 1}, arrays, [])
+        saved.append(1)
+        if len(saved) == 3:
+            raise Stop  # interrupted after block 3
+
+    with pytest.raises(Stop):
+        U.run_windows(U.single_particle_windows([0.1, 0.2], level=2), checkpoint=ckpt, **kw)
+    meta, arrays, hist, attrs = io.read_run(tmp_path / "run.h5")
+    assert meta == {"test": 1} and "jax_version" in attrs
+    resumed = U.run_windows(U.single_particle_windows([0.1, 0.2], level=2), resume=arrays, **kw)
+    for a, b in zip(full, resumed):
+        np.testing.assert_array_equal(a["x"], b["x"])
+        assert a["status"] == b["status"] and a["steps"] == b["steps"]
