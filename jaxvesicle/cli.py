@@ -122,6 +122,47 @@ def _cmd_relax(args) -> int:
     return 0
 
 
+def _cmd_landscape(args) -> int:
+    import jax
+
+    from . import landscape
+
+    opts = {k: getattr(args, k) for k in landscape.DEFAULTS if getattr(args, k, None) is not None}
+    if not args.resume:
+        landscape.parse_targets(opts.get("targets", landscape.DEFAULTS["targets"]))  # fail early
+    devices = jax.devices() if args.devices == "all" else None
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(desc="landscape", unit="block", dynamic_ncols=True, file=sys.stderr)
+
+    def progress(info):
+        if bar is None:
+            return
+        import numpy as np
+
+        bar.update(1)
+        running = sum(s == "running" for s in info["status"])
+        bar.set_postfix({"step": int(np.max(info["step"])), "running": running,
+                         "max|f.n|/A": f"{float(np.max(info['max_normal_force_density'])):.2g}",
+                         "chi": " ".join(f"{c:.2f}" for c in info["chi"])}, refresh=False)
+
+    try:
+        rows = landscape.run_landscape(args.out, resume=args.resume, devices=devices, progress=progress,
+                                       **opts)
+    finally:
+        if bar is not None:
+            bar.close()
+    if not args.quiet:
+        print(f"{'chi*':>6} {'chi':>7} {'E_tot/8pikb':>12} {'E_b/8pikb':>10}  status")
+        for r in rows:
+            print(f"{r['chi_target']:6.3f} {r['chi']:7.4f} {r['E_total_norm']:12.4f} "
+                  f"{r['E_bending_norm']:10.4f}  {r['status']}")
+        print(f"wrote {args.out}/landscape.csv, landscape.png, window_*.vtu, run.h5")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxvesicle", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -152,6 +193,29 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--max-steps", type=int, default=20000)
     pr.add_argument("--quiet", action="store_true", help="no progress bar")
     pr.set_defaults(func=_cmd_relax)
+
+    from .landscape import DEFAULTS as LD
+
+    pl = sub.add_parser("landscape", help="umbrella windows over chi: the energy landscape (Fig. 3)")
+    pl.add_argument("--radius", type=float, help=f"particle radius R_p (default {LD['radius']})")
+    pl.add_argument("--side", choices=["outside", "inside"], help="particle outside (C_r > 0) or inside")
+    pl.add_argument("--level", type=int, help=f"icosphere level (default {LD['level']})")
+    pl.add_argument("--targets", help="chi* list '0.1,0.5' or range 'start:stop:step' "
+                                      f"(default {LD['targets']})")
+    pl.add_argument("--dtype", choices=["float64", "float32"])
+    pl.add_argument("--force-mode", choices=["analytic", "autodiff"])
+    pl.add_argument("--route", choices=["fire", "euler"], help="fire (default) or euler (paper)")
+    pl.add_argument("--max-steps", type=int, help=f"step budget per window (default {LD['max_steps']})")
+    pl.add_argument("--block-steps", type=int, help="steps per jitted block (default 100)")
+    pl.add_argument("--remesh-every", type=int, help="blocks between remeshes (default 5)")
+    pl.add_argument("--k-chi", type=float, help=f"umbrella stiffness (default {LD['k_chi']})")
+    pl.add_argument("--e-tol", type=float, help="energy-rate tolerance (default 1e-4)")
+    pl.add_argument("--out", default="runs/landscape", help="output folder (default runs/landscape)")
+    pl.add_argument("--resume", action="store_true", help="continue the run in --out from run.h5")
+    pl.add_argument("--devices", choices=["one", "all"], default="one",
+                    help="shard windows over all JAX devices (default: one device)")
+    pl.add_argument("--quiet", action="store_true")
+    pl.set_defaults(func=_cmd_landscape)
     return p
 
 

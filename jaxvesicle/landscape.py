@@ -1,0 +1,110 @@
+"""The landscape job: umbrella windows -> landscape.csv, landscape.png, meshes, run.h5.
+
+Host side: it builds the windows (`umbrella`), runs them with checkpoints
+after every block into ``OUT/run.h5`` (`io`), and writes the results. A run
+interrupted at any point resumes from ``run.h5`` (``resume=True``) to the
+same result.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+from . import io, umbrella
+from .mesh import Mesh, save
+
+__all__ = ["LANDSCAPE_COLUMNS", "DEFAULTS", "parse_targets", "run_landscape"]
+
+LANDSCAPE_COLUMNS = ["chi_target", "chi", "E_total", "E_bending", "E_area", "E_volume", "E_adhesion",
+                     "E_bias", "E_total_norm", "E_bending_norm", "steps", "converged", "status"]
+"""Columns of landscape.csv (E_total excludes the bias; *_norm divide by 8 pi kappa_b)."""
+
+DEFAULTS = dict(radius=0.3, side="outside", level=4, targets="0.1:0.9:0.1", dtype="float64",
+                force_mode="analytic", route="fire", max_steps=10000, block_steps=100,
+                remesh_every=5, k_chi=umbrella.D.DEFAULT_K_CHI, u=2.0, rho=0.01, e_tol=1e-4)
+"""The embedded default job: R_p = 0.3 outside, level 4, chi* = 0.1 .. 0.9."""
+
+
+def parse_targets(text) -> list:
+    """``"0.1,0.3,0.5"`` or a range ``"start:stop:step"`` (stop included) -> floats in (0, 1)."""
+    if isinstance(text, (list, tuple)):
+        vals = [float(t) for t in text]
+    elif ":" in str(text):
+        parts = str(text).split(":")
+        if len(parts) != 3:
+            raise ValueError(f"--targets range must be start:stop:step, got {text!r}")
+        a, b, s = map(float, parts)
+        if s <= 0:
+            raise ValueError(f"--targets step must be positive, got {s}")
+        vals = list(np.round(np.arange(a, b + 0.5 * s, s), 10))
+    else:
+        try:
+            vals = [float(t) for t in str(text).split(",") if t.strip()]
+        except ValueError:
+            raise ValueError(f"--targets must be numbers separated by commas or start:stop:step, got {text!r}") from None
+    if not vals:
+        raise ValueError("--targets is empty")
+    bad = [v for v in vals if not 0.0 < v < 1.0]
+    if bad:
+        raise ValueError(f"target wrapping fractions chi* must lie in (0, 1), got {bad}")
+    return vals
+
+
+def run_landscape(out: str, *, resume: bool = False, devices=None, progress=None, **options) -> list:
+    """Run the landscape job into the folder ``out``; returns the CSV rows.
+
+    ``options`` are those of `DEFAULTS`. ``progress(info)`` is called after
+    every block. With ``resume=True`` the options stored in ``out/run.h5``
+    are used and the run continues from its last completed block.
+    """
+    import jax.numpy as jnp
+
+    os.makedirs(out, exist_ok=True)
+    h5 = os.path.join(out, "run.h5")
+    state = None
+    history: list = []
+    if resume:
+        if not os.path.exists(h5):
+            raise ValueError(f"--resume: {h5} does not exist; start the run without --resume")
+        meta, state, history, _ = io.read_run(h5)
+        opts = meta["options"]
+    else:
+        opts = dict(DEFAULTS)
+        unknown = set(options) - set(DEFAULTS)
+        if unknown:
+            raise ValueError(f"unknown landscape options {sorted(unknown)}")
+        opts.update({k: v for k, v in options.items() if v is not None})
+    targets = parse_targets(opts["targets"])
+    dtype = {"float64": jnp.float64, "float32": jnp.float32}.get(opts["dtype"])
+    if dtype is None:
+        raise ValueError(f"dtype must be float64 or float32, got {opts['dtype']!r}")
+    batch = umbrella.single_particle_windows(
+        targets, radius=opts["radius"], side=opts["side"], level=opts["level"], u=opts["u"],
+        rho=opts["rho"], k_chi=opts["k_chi"], force_mode=opts["force_mode"], dtype=dtype)
+    meta = {"job": "landscape", "options": opts, "targets": targets}
+    t0 = time.perf_counter()
+
+    def checkpoint(arrays):
+        # stats_0 is BlockStats.energies (W, 7); column 6 is E_total (bias excluded)
+        history.append({"block": int(arrays["n_blocks"]), "chi": arrays["chi"].astype(float),
+                        "E_total": np.asarray(arrays["stats_0"])[:, 6].astype(float),
+                        "energy_rate": arrays["rates"].astype(float),
+                        "wall_s": time.perf_counter() - t0})
+        io.write_run(h5, meta, arrays, history)
+
+    rows = umbrella.run_windows(
+        batch, route=opts["route"], block_steps=int(opts["block_steps"]),
+        max_steps=int(opts["max_steps"]), remesh_every=int(opts["remesh_every"]),
+        e_tol=float(opts["e_tol"]), devices=devices, callback=progress, checkpoint=checkpoint,
+        resume=state)
+    for i, r in enumerate(rows):
+        save(Mesh(np.asarray(r["x"], np.float64), r["faces"]), os.path.join(out, f"window_{i:02d}.vtu"))
+    io.write_csv(os.path.join(out, "landscape.csv"), rows, LANDSCAPE_COLUMNS)
+    from .plots import plot_landscape
+
+    plot_landscape(rows, os.path.join(out, "landscape.png"),
+                   title=f"R_p = {opts['radius']} {opts['side']}, level {opts['level']}")
+    return [{k: r[k] for k in LANDSCAPE_COLUMNS} for r in rows]

@@ -1,0 +1,69 @@
+import csv
+
+import numpy as np
+import pytest
+
+import jaxvesicle as jv
+from jaxvesicle import io, landscape
+from jaxvesicle.cli import main
+
+SMALL = dict(level=2, targets="0.1,0.2", max_steps=120, block_steps=20, remesh_every=2)
+
+
+def test_parse_targets():
+    assert landscape.parse_targets("0.1:0.9:0.1") == pytest.approx([0.1 * i for i in range(1, 10)])
+    assert landscape.parse_targets("0.2,0.4") == [0.2, 0.4]
+    with pytest.raises(ValueError, match=r"must lie in \(0, 1\)"):
+        landscape.parse_targets("0.5,1.0")
+    with pytest.raises(ValueError, match="start:stop:step"):
+        landscape.parse_targets("0.1:0.5")
+    with pytest.raises(ValueError, match="numbers separated by commas"):
+        landscape.parse_targets("a,b")
+
+
+def test_cli_landscape_writes_every_output(tmp_path):
+    rc = main(["landscape", "--level", "2", "--targets", "0.1,0.2", "--max-steps", "120",
+               "--block-steps", "20", "--out", str(tmp_path), "--quiet"])
+    assert rc == 0
+    rows = list(csv.DictReader(open(tmp_path / "landscape.csv")))
+    assert len(rows) == 2
+    for col in ["chi_target", "chi", "E_total", "E_bending", "E_area", "E_volume", "E_adhesion", "E_bias",
+                "E_total_norm", "E_bending_norm", "steps", "converged"]:
+        assert col in rows[0]
+    r = rows[0]
+    np.testing.assert_allclose(float(r["E_total_norm"]), float(r["E_total"]) / (8 * np.pi * 0.01))
+    # E_total excludes the bias
+    parts = sum(float(r[k]) for k in ("E_bending", "E_area", "E_volume", "E_adhesion"))
+    np.testing.assert_allclose(float(r["E_total"]), parts, rtol=1e-12)
+    assert (tmp_path / "landscape.png").stat().st_size > 1000
+    m = jv.load(tmp_path / "window_01.vtu")
+    assert m.n_faces == 320
+    meta, arrays, hist, attrs = io.read_run(tmp_path / "run.h5")
+    assert meta["options"]["level"] == 2 and meta["targets"] == [0.1, 0.2]
+    for k in ("jaxvesicle_version", "jax_version", "device"):
+        assert k in attrs
+    assert len(hist) == int(arrays["n_blocks"]) and np.asarray(hist[0]["chi"]).shape == (2,)
+
+
+def test_interrupted_landscape_resumes_to_the_same_result(tmp_path):
+    full = landscape.run_landscape(str(tmp_path / "full"), **SMALL)
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_4(info):
+        if info["block"] == 4:
+            raise Stop
+
+    with pytest.raises(Stop):
+        landscape.run_landscape(str(tmp_path / "cut"), progress=stop_after_4, **SMALL)
+    assert not (tmp_path / "cut" / "landscape.csv").exists()
+    _, arrays, hist, _ = io.read_run(tmp_path / "cut" / "run.h5")
+    assert int(arrays["n_blocks"]) == 3 and len(hist) == 3  # every completed block is on disk
+    resumed = landscape.run_landscape(str(tmp_path / "cut"), resume=True)
+    assert resumed == full
+
+
+def test_resume_without_run_file_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="does not exist; start the run without --resume"):
+        landscape.run_landscape(str(tmp_path), resume=True)
