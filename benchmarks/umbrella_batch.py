@@ -1,0 +1,64 @@
+"""Throughput of umbrella windows in one vmapped batch.
+
+Run:  python benchmarks/umbrella_batch.py [--level 4] [--batches 1 4 8 16] [--steps 50]
+
+For each batch size W it builds W single-particle windows (R_p = 0.3 outside)
+and times one jitted, vmapped block of `--steps` steps (warm-up first,
+compile time apart, `block_until_ready`, median of `--repeats`), for the
+Euler and FIRE routes. It prints the wall time per window-step and its ratio
+to the lone window (W = 1) measured in the same run: batching pays when the
+ratio is below 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+
+from jaxvesicle import dynamics as D
+from jaxvesicle import umbrella as U
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--level", type=int, default=4)
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 4, 8, 16])
+    ap.add_argument("--steps", type=int, default=50)
+    ap.add_argument("--repeats", type=int, default=5)
+    a = ap.parse_args(argv)
+    print(f"jax {jax.__version__}, backend {jax.default_backend()}, devices {jax.devices()}, "
+          f"cores {os.cpu_count()}, level {a.level}, {a.steps} steps per block")
+    print("| route | W | compile_s | block_ms | ms per window-step | ratio to W=1 |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for route in ("euler", "fire"):
+        base = None
+        for W in a.batches:
+            b = U.single_particle_windows([0.1 + 0.8 * i / max(W - 1, 1) for i in range(W)], level=a.level)
+            block = U._batched_block(route, a.steps, b.terms)
+            carry = jax.vmap(D.init_fire)(b.state, b.params) if route == "fire" else b.state
+            faces = jnp.asarray(b.faces)
+            t0 = time.perf_counter()
+            carry, st = block(carry, faces, b.params)
+            jax.block_until_ready(st.energies)
+            compile_s = time.perf_counter() - t0
+            ts = []
+            for _ in range(a.repeats):
+                t0 = time.perf_counter()
+                carry, st = block(carry, faces, b.params)
+                jax.block_until_ready(st.energies)
+                ts.append(time.perf_counter() - t0)
+            med = statistics.median(ts)
+            per = med / (W * a.steps)
+            base = per if W == 1 else base
+            ratio = f"{per / base:.2f}" if base else "n/a"
+            print(f"| {route} | {W} | {compile_s:.2f} | {1e3 * med:.1f} | {1e3 * per:.3f} | {ratio} |",
+                  flush=True)
+
+
+if __name__ == "__main__":
+    main()
