@@ -67,3 +67,23 @@ def test_interrupted_landscape_resumes_to_the_same_result(tmp_path):
 def test_resume_without_run_file_is_refused(tmp_path):
     with pytest.raises(ValueError, match="does not exist; start the run without --resume"):
         landscape.run_landscape(str(tmp_path), resume=True)
+
+
+def test_level4_outside_windows_physics():
+    """E_b/(8 pi kb) -> 1 at small chi and grows with chi (paper Fig. 3b).
+
+    Measured in the default job (10,000 steps): chi* = 0.1 -> chi 0.113,
+    E_b norm 1.001; chi* = 0.5 -> chi 0.483, E_b norm 1.488 (converged).
+    """
+    from jaxvesicle import umbrella as U
+
+    rows = U.run_windows(U.single_particle_windows([0.1, 0.5], radius=0.3, side="outside", level=4),
+                         max_steps=6000)
+    low, mid = rows
+    assert abs(low["E_bending_norm"] - 1.0) < 0.02
+    assert abs(low["chi"] - 0.1) < 0.03
+    assert not mid["status"].startswith("diverged")
+    assert abs(mid["chi"] - 0.5) < 0.05
+    assert mid["E_bending_norm"] > low["E_bending_norm"] + 0.3
+    # the adhesion energy is -U chi 4 pi R^2 = -u kb chi 4 pi with u = 2
+    np.testing.assert_allclose(mid["E_adhesion"], -2.0 * 0.01 * mid["chi"] * 4 * np.pi, rtol=1e-10)
