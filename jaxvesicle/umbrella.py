@@ -144,7 +144,7 @@ def _take(tree, i):
 
 def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=20_000,
                 remesh_every=5, averaging="tangential", flips=True, ramp=DEFAULT_RAMP,
-                f_tol=math.inf, e_tol=1e-4, patience=2,
+                f_tol=math.inf, e_tol=1e-4, chi_tol=2e-3, patience=2,
                 devices=None, callback=None, checkpoint=None, resume=None):
     """Run every window to convergence (or the step budget) in one batch.
 
@@ -160,7 +160,9 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
 
     Convergence of a window: its effective target has reached chi*, and the
     relative change of its biased energy per unit time stays below
-    ``e_tol`` for ``patience`` blocks. The normal force density is reported
+    ``e_tol`` and chi changes by less than ``chi_tol`` per block, for
+    ``patience`` blocks (the energy rate alone let a window that was still
+    wrapping stop early: FIRE's fictitious time grows fast). The normal force density is reported
     but not required below ``f_tol`` for windows: at the contact line it
     carries the stiff Morse well and every remesh re-perturbs it (measured
     0.2-300 at level 4 while the energy had settled); pass ``f_tol`` to use it.
@@ -236,10 +238,12 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                 continue
             etot = en[w, 6] + en[w, 4]
             rate = abs(etot - e_prev[w]) / max(abs(etot), 1e-300) / max(tnow[w] - t_prev[w], 1e-300)
+            dchi = abs(chi_new[w] - chi[w])
             e_prev[w], t_prev[w], chi[w] = etot, tnow[w], chi_new[w]
             rates[w] = rate
             at_target = eff[w] == batch.targets[w, 0]
-            ok = at_target and rate < e_tol and float(np.asarray(st.max_normal_force_density)[w]) < f_tol
+            ok = (at_target and rate < e_tol and dchi < chi_tol
+                  and float(np.asarray(st.max_normal_force_density)[w]) < f_tol)
             streak[w] = streak[w] + 1 if ok else 0
             if streak[w] >= patience:
                 status[w] = "converged"
