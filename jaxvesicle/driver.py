@@ -35,6 +35,7 @@ import numpy as np
 from . import dynamics as D
 from . import energies as E
 from . import remesh as R
+from .mesh import validate_mesh
 
 __all__ = ["DivergenceError", "RelaxResult", "relax", "DEFAULT_F_TOL", "DEFAULT_E_TOL",
            "reduced_volume_vesicle", "volume_for_reduced_volume"]
@@ -164,6 +165,7 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
         raise ValueError(f"max_steps must be positive, got {max_steps!r}")
     if route not in D.ROUTES:
         raise ValueError(f"route must be one of {D.ROUTES}, got {route!r}")
+    validate_mesh(np.asarray(state.x), np.asarray(faces))  # before anything compiles
     faces = jnp.asarray(faces, jnp.int32)
     fire = D.init_fire(state, params) if route == "fire" else None
     t_start = _time.perf_counter()

@@ -173,3 +173,10 @@ def test_cli_relax_bad_input(tmp_path, capsys):
 
     assert main(["relax", "--reduced-volume", "1.5", "--out", str(tmp_path)]) == 2
     assert "--reduced-volume must lie in (0, 1]" in capsys.readouterr().err
+
+
+def test_relax_validates_the_mesh_first():
+    m = jv.icosphere(2)
+    s = D.init_state(m.vertices)
+    with pytest.raises(ValueError, match="oriented inward"):
+        driver.relax(s, m.faces[:, ::-1], D.make_params(), D.Terms(), max_steps=10)
