@@ -163,6 +163,68 @@ def _cmd_landscape(args) -> int:
     return 0
 
 
+def _cmd_scenes(args) -> int:
+    from .scenes import SCENE_DIR, shipped_scenes
+
+    sc = shipped_scenes()
+    w = max(len(n) for n in sc)
+    for name, desc in sc.items():
+        print(f"{name:<{w}}  {desc}")
+    if not args.quiet:
+        print(f"\n{len(sc)} scenes in {SCENE_DIR}; run one with `jaxvesicle run NAME --out DIR`")
+    return 0
+
+
+def _cmd_run(args) -> int:
+    import os
+
+    from . import scenes
+
+    if args.resume:
+        scene = None
+        out = args.out
+        if out is None:
+            raise ValueError("--resume needs --out DIR (the folder of the interrupted run)")
+        if args.level is not None:
+            raise ValueError("--resume continues the stored scene: drop --level")
+    else:
+        scene = scenes.load_scene(args.scene)
+        if args.level is not None:
+            scene = scene.with_level(args.level)
+        out = args.out or os.path.join("runs", scene.name)
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(desc="run", unit="step", dynamic_ncols=True, file=sys.stderr)
+
+    def progress(row):
+        if bar is None:
+            return
+        bar.update(row["step"] - bar.n)
+        post = {"stage": row["stage"], "t": f"{row['time']:.4g}",
+                "max|f.n|/A": f"{row['max_normal_force_density']:.2g}",
+                "E_b/8pi kb": f"{row['E_bending_norm']:.3f}"}
+        for k in row:
+            if k.startswith("chi_") and k != "chi_target_eff":
+                post[k] = f"{row[k]:.3f}"
+        if "distance" in row:
+            post["d"] = f"{row['distance']:.3f}"
+        bar.set_postfix(post, refresh=False)
+
+    try:
+        summary = scenes.run_scene(scene if scene is not None else args.scene, out, resume=args.resume,
+                                   progress=progress)
+    finally:
+        if bar is not None:
+            bar.close()
+    if not args.quiet:
+        keys = ("chi", "distance", "E_bending_norm", "E_total_norm", "reduced_volume", "converged", "stages")
+        print(json.dumps({k: summary[k] for k in keys}, indent=2))
+        print(f"wrote {out}/timeseries.csv, summary.json, final.vtu, snapshots/, run.h5")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxvesicle", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -216,16 +278,81 @@ def build_parser() -> argparse.ArgumentParser:
                     help="shard windows over all JAX devices (default: one device)")
     pl.add_argument("--quiet", action="store_true")
     pl.set_defaults(func=_cmd_landscape)
+
+    prun = sub.add_parser("run", help="run a scene file or a shipped scene (see `jaxvesicle scenes`)")
+    prun.add_argument("scene", help="a scene file (TOML) or the name of a shipped scene")
+    prun.add_argument("--out", help="output folder (default runs/<scene name>)")
+    prun.add_argument("--level", type=int, help="override the icosphere level of the scene")
+    prun.add_argument("--resume", action="store_true", help="continue the run in --out from run.h5")
+    prun.add_argument("--quiet", action="store_true", help="no progress bar")
+    prun.set_defaults(func=_cmd_run)
+
+    psc = sub.add_parser("scenes", help="list the shipped scenes, one line each")
+    psc.add_argument("--quiet", action="store_true", help="names and descriptions only")
+    psc.set_defaults(func=_cmd_scenes)
     return p
 
 
+class _Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM, raised in the main thread so that the same cleanup runs for both."""
+
+    def __init__(self, signum):
+        super().__init__(f"signal {signum}")
+        self.signum = signum
+
+
+_SIGNAL = {"signum": None, "handled": False}
+
+
+def _on_signal(signum, frame):
+    # Python prints and swallows an exception raised while a weakref or __del__
+    # callback runs (seen: the run then finished with status 0), so while the
+    # interrupt is pending it is raised again every 0.5 s (SIGALRM) until main sees it.
+    import signal
+
+    if _SIGNAL["handled"]:
+        return
+    if signum != getattr(signal, "SIGALRM", None):
+        _SIGNAL["signum"] = _SIGNAL["signum"] or signum
+        if hasattr(signal, "setitimer"):
+            signal.setitimer(signal.ITIMER_REAL, 0.5, 0.5)
+    if _SIGNAL["signum"] is not None:
+        raise _Interrupted(_SIGNAL["signum"])
+
+
 def main(argv=None) -> int:
+    """Run the command line; exit status 0 ok, 2 bad input, 130 SIGINT, 143 SIGTERM."""
+    import signal
+    import threading
+
     args = build_parser().parse_args(argv)
+    old = {}
+    if threading.current_thread() is threading.main_thread():  # signal handlers: main thread only
+        _SIGNAL.update(signum=None, handled=False)
+        for name in ("SIGINT", "SIGTERM", "SIGALRM"):
+            if hasattr(signal, name):
+                old[name] = signal.signal(getattr(signal, name), _on_signal)
     try:
         return args.func(args)
     except ValueError as err:
         print(f"jaxvesicle: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        _SIGNAL["handled"] = True
+        term = _SIGNAL["signum"] == getattr(signal, "SIGTERM", None)
+        if hasattr(args, "resume"):
+            how = (f"every completed block is in {args.out}/run.h5 (written atomically); "
+                   f"resume with --resume --out {args.out}")
+        else:
+            how = "this command keeps no checkpoint; run it again"
+        print(f"jaxvesicle: interrupted ({'SIGTERM' if term else 'SIGINT'}): {how}", file=sys.stderr)
+        return 143 if term else 130
+    finally:
+        _SIGNAL["handled"] = True
+        if hasattr(signal, "setitimer") and old:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+        for name, h in old.items():
+            signal.signal(getattr(signal, name), h)
 
 
 if __name__ == "__main__":

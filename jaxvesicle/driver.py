@@ -35,10 +35,12 @@ import numpy as np
 from . import dynamics as D
 from . import energies as E
 from . import remesh as R
+from .checks import check_particles
 from .mesh import validate_mesh
 
 __all__ = ["DivergenceError", "RelaxResult", "relax", "DEFAULT_F_TOL", "DEFAULT_E_TOL",
-           "reduced_volume_vesicle", "volume_for_reduced_volume"]
+           "reduced_volume_vesicle", "volume_for_reduced_volume", "push_out_of_particles",
+           "relax_checkpoint_keys"]
 
 DEFAULT_F_TOL = 0.05
 """Default tolerance on the normal force density (energy / length^3), 5 kappa_b / R_v^3
@@ -124,8 +126,10 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
           averaging: str | None = "tangential", flips: bool = True,
           f_tol: float = DEFAULT_F_TOL, e_tol: float = DEFAULT_E_TOL, patience: int = 2,
           min_steps: int = 0, blowup: float = 100.0,
-          route: str = "euler",
-          callback: Callable[[dict], None] | None = None) -> RelaxResult:
+          route: str = "euler", bias_ramp: float | None = None,
+          callback: Callable[[dict], None] | None = None,
+          checkpoint: Callable[[dict], None] | None = None,
+          resume: dict | None = None) -> RelaxResult:
     """Run Euler blocks with host remeshing until converged or out of steps.
 
     Args:
@@ -144,7 +148,18 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
       route: ``"euler"`` (the paper's forward Euler, physical time) or
         ``"fire"`` (FIRE minimiser: the same forces and equilibria, many
         fewer steps, fictitious time; see `dynamics.run_block_fire`).
-      callback: called with each history row (progress bars, checkpoints).
+      bias_ramp: with a bias (``terms.bias``), move each particle's
+        *effective* target towards ``params.chi_target`` by at most this much
+        per block (``clip(chi*, chi - ramp, chi + ramp)``), as the umbrella
+        windows do: far from its target the harmonic bias makes the Morse
+        well too stiff for dt = 0.01. The run converges only once every
+        effective target equals its chi*. None: no ramp.
+      callback: called with each history row (progress bars).
+      checkpoint: called after every block (after any remesh) with a dict
+        of numpy arrays and scalars holding the whole loop state (see
+        `relax_checkpoint_keys`); ``resume=`` that dict continues the run
+        with the same arguments and gives the same result as an
+        uninterrupted run (bit-identical on the same machine).
 
     Returns:
       a `RelaxResult`. Each history row holds ``block, step, time``, the
@@ -165,7 +180,12 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
         raise ValueError(f"max_steps must be positive, got {max_steps!r}")
     if route not in D.ROUTES:
         raise ValueError(f"route must be one of {D.ROUTES}, got {route!r}")
+    if bias_ramp is not None and not bias_ramp > 0:
+        raise ValueError(f"bias_ramp must be positive (or None), got {bias_ramp!r}")
     validate_mesh(np.asarray(state.x), np.asarray(faces))  # before anything compiles
+    if terms.adhesion:
+        check_particles(np.asarray(state.x), np.asarray(faces), np.asarray(state.centers),
+                        np.asarray(params.radius), np.asarray(params.rho), where=" (relax start)")
     faces = jnp.asarray(faces, jnp.int32)
     fire = D.init_fire(state, params) if route == "fire" else None
     t_start = _time.perf_counter()
@@ -178,13 +198,25 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
     compile_s = 0.0
     block = 0
     n_flipped = 0
+    target = np.asarray(params.chi_target, np.float64)
+    ramped = bool(terms.bias and bias_ramp is not None)
+    eff = (np.clip(target, np.asarray(e0_stats.chi) - bias_ramp, np.asarray(e0_stats.chi) + bias_ramp)
+           if ramped else target.copy())
+    if resume is not None:
+        state, fire, faces = _restore(resume, state, fire)
+        block, e_prev, good_streak = int(resume["block"]), float(resume["e_prev"]), int(resume["good_streak"])
+        n_flipped, e0, scale = int(resume["n_flipped"]), float(resume["e0"]), float(resume["scale"])
+        eff = np.asarray(resume["eff"], np.float64).copy()
+        history = list(resume["history"])
     converged, reason = False, "step budget"
     while int(state.step) < max_steps:
         t0 = _time.perf_counter()
+        p_blk = (dataclasses.replace(params, chi_target=jnp.asarray(eff, params.chi_target.dtype))
+                 if ramped else params)
         if fire is None:
-            new_state, stats = D.run_block(state, faces, params, n_steps=block_steps, terms=terms)
+            new_state, stats = D.run_block(state, faces, p_blk, n_steps=block_steps, terms=terms)
         else:
-            new_fire, stats = D.run_block_fire(fire, faces, params, n_steps=block_steps, terms=terms)
+            new_fire, stats = D.run_block_fire(fire, faces, p_blk, n_steps=block_steps, terms=terms)
             new_state = new_fire.state
         jax.block_until_ready(new_state.x)
         dt_block = float(new_state.time) - float(state.time)
@@ -215,9 +247,15 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
         history.append(row)
         if callback is not None:
             callback(row)
-        ok = row["max_normal_force_density"] < f_tol and row["energy_rate"] < e_tol
+        at_target = bool(np.all(eff == target))
+        if ramped:
+            row["chi_target_eff"] = eff.tolist()
+        ok = row["max_normal_force_density"] < f_tol and row["energy_rate"] < e_tol and at_target
         good_streak = good_streak + 1 if ok else 0
         block += 1
+        if ramped:
+            chi_now = np.asarray(stats.chi, np.float64)
+            eff = np.clip(target, chi_now - bias_ramp, chi_now + bias_ramp)
         if good_streak >= patience and int(state.step) >= min_steps:
             converged, reason = True, "converged"
             break
@@ -225,12 +263,65 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
             x, f, info = R.regularize(np.asarray(state.x), np.asarray(faces), flips=flips,
                                       averaging=averaging)
             n_flipped += info["n_flipped"]
+            if terms.adhesion:  # averaging at a contact line can push vertices into a particle
+                x = push_out_of_particles(x, np.asarray(state.centers), np.asarray(params.radius))
             state = dataclasses.replace(state, x=jnp.asarray(x, state.x.dtype))
-            if fire is not None:
-                fire = dataclasses.replace(fire, state=state)
+            if fire is not None:  # a remesh moves vertices: restart FIRE's inertia
+                fire = dataclasses.replace(fire, state=state, v=jnp.zeros_like(fire.v),
+                                           alpha=jnp.full_like(fire.alpha, D.FIRE_DEFAULTS["alpha0"]))
             faces = jnp.asarray(f, jnp.int32)
+        if checkpoint is not None:
+            checkpoint(_pack(state, fire, faces, block=block, e_prev=e_prev, good_streak=good_streak,
+                             n_flipped=n_flipped, e0=e0, scale=scale, eff=eff, history=history))
     return RelaxResult(state=state, faces=np.asarray(faces), history=history, converged=converged,
                        reason=reason, wall_time_s=_time.perf_counter() - t_start, compile_s=compile_s)
+
+
+def push_out_of_particles(x, centers, radii):
+    """Project membrane vertices that lie inside a particle radially onto its surface.
+
+    Host side (numpy). ``x (V, 3)``, ``centers (P, 3)``, ``radii (P,)``; returns a copy.
+    Vertex averaging at the kinked contact line can move vertices inside a
+    particle, where the Morse repulsion is huge; this puts them back.
+    """
+    x = np.array(x, dtype=np.float64, copy=True)
+    for c, r in zip(np.asarray(centers, np.float64), np.asarray(radii, np.float64)):
+        v = x - c
+        n = np.linalg.norm(v, axis=1)
+        inside = n < r
+        x[inside] = c + v[inside] * (r / n[inside])[:, None]
+    return x
+
+
+relax_checkpoint_keys = ("state_x", "state_centers", "state_step", "state_time", "faces", "block",
+                         "e_prev", "good_streak", "n_flipped", "e0", "scale", "eff", "history",
+                         "fire_v", "fire_vc", "fire_dt", "fire_alpha", "fire_n_pos")
+"""Keys of the dict `relax` hands to ``checkpoint`` (the fire_* ones only on the FIRE route)."""
+
+
+def _pack(state, fire, faces, **scalars):
+    out = {"state_x": np.asarray(state.x), "state_centers": np.asarray(state.centers),
+           "state_step": np.asarray(state.step), "state_time": np.asarray(state.time),
+           "faces": np.asarray(faces)}
+    if fire is not None:
+        out.update(fire_v=np.asarray(fire.v), fire_vc=np.asarray(fire.vc), fire_dt=np.asarray(fire.dt),
+                   fire_alpha=np.asarray(fire.alpha), fire_n_pos=np.asarray(fire.n_pos))
+    scalars["history"] = list(scalars["history"])
+    out.update(scalars)
+    return out
+
+
+def _restore(d, state, fire):
+    dt = state.x.dtype
+    st = D.State(x=jnp.asarray(d["state_x"], dt), centers=jnp.asarray(d["state_centers"], dt),
+                 step=jnp.asarray(d["state_step"], state.step.dtype), time=jnp.asarray(d["state_time"], dt))
+    if fire is not None:
+        if "fire_v" not in d:
+            raise ValueError("resume: the checkpoint has no FIRE state; resume with the route it was run with")
+        fire = D.FireState(state=st, v=jnp.asarray(d["fire_v"], dt), vc=jnp.asarray(d["fire_vc"], dt),
+                           dt=jnp.asarray(d["fire_dt"], dt), alpha=jnp.asarray(d["fire_alpha"], dt),
+                           n_pos=jnp.asarray(d["fire_n_pos"], jnp.int32))
+    return st, fire, jnp.asarray(d["faces"], jnp.int32)
 
 
 def volume_for_reduced_volume(v, area=4.0 * np.pi):

@@ -16,7 +16,8 @@ calls the host. Remeshing happens between blocks (see `jaxvesicle.remesh`
 and the driver in `jaxvesicle.driver`).
 
 Euler (eq. 18): ``x += dt f / gamma``; particles, in the space frame,
-``c += dt (f_p + f_ev) / gamma_p`` with the Morse-only reaction ``f_p``
+``c += dt mu_p (f_p + f_ev)`` (mobility ``mu_p = 1 / gamma_p``, per particle;
+``mu_p = 0`` holds a particle fixed) with the Morse-only reaction ``f_p``
 (paper §2.5); in the body frame they stay fixed.
 
 Umbrella bias on chi: ``E_bias = k_chi/2 (chi - chi*)^2``. Its membrane force
@@ -138,7 +139,7 @@ class Params:
     V0: jax.Array
     gamma: jax.Array
     dt: jax.Array
-    gamma_p: jax.Array
+    mobility: jax.Array    # (P,) particle mobility 1/gamma_p (0: held fixed)
     radius: jax.Array      # (P,)
     U: jax.Array           # (P,) adhesion energy density
     rho: jax.Array         # (P,)
@@ -149,12 +150,15 @@ class Params:
 
 def make_params(*, kappa_b=0.01, H0=0.0, kappa_G=0.0, kappa_a=1.0, A0=4.0 * jnp.pi,
                 kappa_v=0.0, V0=4.0 / 3.0 * jnp.pi, gamma=1.0, dt=0.01, gamma_p=100.0,
-                radius=(), u=2.0, rho=0.01, chi_target=None, k_chi=DEFAULT_K_CHI,
+                mobility=None, radius=(), u=2.0, rho=0.01, chi_target=None, k_chi=DEFAULT_K_CHI,
                 k_ev=DEFAULT_K_EV, dtype=jnp.float64) -> Params:
     """`Params` with the paper's Table 1 defaults; validates before tracing.
 
     ``radius`` is a sequence of particle radii (P,); ``u`` (reduced adhesion,
-    ``U = u kappa_b / R_p^2``), ``rho`` and ``chi_target`` are scalars or (P,).
+    ``U = u kappa_b / R_p^2``), ``rho``, ``chi_target``, ``gamma_p`` (particle
+    drag, Table 1: 100) and ``mobility`` are scalars or (P,). ``mobility``
+    (= 1/gamma_p; 0 holds a particle fixed in the space frame) overrides
+    ``gamma_p`` when given.
 
     Raises:
       ValueError: non-positive moduli, radii, rho, dt, gamma or gamma_p, or a
@@ -170,7 +174,7 @@ def make_params(*, kappa_b=0.01, H0=0.0, kappa_G=0.0, kappa_a=1.0, A0=4.0 * jnp.
         return a
 
     for name, val in (("kappa_b", kappa_b), ("kappa_a", kappa_a), ("A0", A0), ("V0", V0),
-                      ("gamma", gamma), ("dt", dt), ("gamma_p", gamma_p)):
+                      ("gamma", gamma), ("dt", dt)):
         if not np.isfinite(val) or val <= 0:
             raise ValueError(f"{name} must be positive and finite, got {val!r}")
     for name, val in (("kappa_v", kappa_v), ("k_chi", k_chi), ("k_ev", k_ev)):
@@ -184,6 +188,15 @@ def make_params(*, kappa_b=0.01, H0=0.0, kappa_G=0.0, kappa_a=1.0, A0=4.0 * jnp.
         raise ValueError(f"Morse range rho must be positive, got {rho.tolist()}")
     if (u < 0).any():
         raise ValueError(f"reduced adhesion u must be non-negative, got {u.tolist()}")
+    if mobility is None:
+        gp = per_particle("gamma_p", gamma_p)
+        if (gp <= 0).any() or not np.isfinite(gp).all():
+            raise ValueError(f"particle drag gamma_p must be positive and finite, got {gp.tolist()}")
+        mobility = 1.0 / gp
+    mobility = per_particle("mobility", mobility)
+    if (mobility < 0).any() or not np.isfinite(mobility).all():
+        raise ValueError(f"particle mobility must be >= 0 and finite (0 holds a particle fixed), "
+                         f"got {mobility.tolist()}")
     if chi_target is None:
         chi_target = np.full((P,), 0.5)
     chi_target = per_particle("chi_target", chi_target)
@@ -192,7 +205,7 @@ def make_params(*, kappa_b=0.01, H0=0.0, kappa_G=0.0, kappa_a=1.0, A0=4.0 * jnp.
     U = u * kappa_b / np.where(radius > 0, radius, 1.0) ** 2
     c = lambda a: jnp.asarray(a, dtype)  # noqa: E731
     return Params(kappa_b=c(kappa_b), H0=c(H0), kappa_G=c(kappa_G), kappa_a=c(kappa_a), A0=c(A0),
-                  kappa_v=c(kappa_v), V0=c(V0), gamma=c(gamma), dt=c(dt), gamma_p=c(gamma_p),
+                  kappa_v=c(kappa_v), V0=c(V0), gamma=c(gamma), dt=c(dt), mobility=c(mobility),
                   radius=c(radius), U=c(U), rho=c(rho), chi_target=c(chi_target),
                   k_chi=c(k_chi), k_ev=c(k_ev))
 
@@ -336,7 +349,7 @@ def euler_step(state: State, faces, p: Params, t: Terms) -> State:
     """One forward-Euler step of eq. (18)."""
     fx, fc = compute_forces(state.x, state.centers, faces, p, t)
     x = state.x + p.dt * fx / p.gamma
-    c = state.centers + p.dt * fc / p.gamma_p if t.frame == "space" else state.centers
+    c = state.centers + p.dt * p.mobility[:, None] * fc if t.frame == "space" else state.centers
     return State(x=x, centers=c, step=state.step + 1, time=state.time + p.dt)
 
 
@@ -430,7 +443,7 @@ def fire_step(fs: FireState, faces, p: Params, t: Terms) -> FireState:
     fx, fc = compute_forces(s.x, s.centers, faces, p, t)
     fx = fx / p.gamma
     move_c = t.frame == "space" and t.n_particles > 0
-    fc = fc / p.gamma_p if move_c else jnp.zeros_like(fc)
+    fc = p.mobility[:, None] * fc if move_c else jnp.zeros_like(fc)
     power = jnp.sum(fx * fs.v) + jnp.sum(fc * fs.vc)
     up = power > 0
     n_pos = jnp.where(up, fs.n_pos + 1, 0)

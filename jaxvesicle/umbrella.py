@@ -29,6 +29,7 @@ import numpy as np
 from . import dynamics as D
 from . import energies as E
 from . import remesh as R
+from .checks import check_particles
 from .mesh import icosphere
 
 __all__ = ["WindowBatch", "single_particle_windows", "run_windows", "DEFAULT_RAMP"]
@@ -79,6 +80,8 @@ def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2
     W = targets.size
     mesh = icosphere(level)
     c = np.array([0.0, 0.0, 1.0 + radius if side == "outside" else 1.0 - radius])
+    check_particles(mesh.vertices, mesh.faces, c[None], [radius], rho,
+                    where=f" (umbrella windows, {side})")  # before anything compiles
     p1 = D.make_params(radius=[radius], u=u, rho=rho, k_chi=k_chi, dtype=dtype, **param_kw)
     for t in targets:
         D.make_params(radius=[radius], chi_target=t)  # validates each target

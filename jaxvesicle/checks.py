@@ -1,0 +1,224 @@
+"""Host-side checks of a scene before anything compiles (numpy only).
+
+`check_particles` looks at where spherical particles sit relative to a
+closed membrane mesh and refuses starts that make no physical sense, with a
+message that names the particle, the measured distance and the fix:
+
+* **encloses**: every membrane vertex lies inside the particle;
+* **overlap**: a membrane vertex lies deeper than ``overlap_tol`` inside the
+  particle (default `OVERLAP_TOL_RHO` rho: the Morse repulsion there is
+  ``U (e^4 - 2 e^2) ~ 40 U`` per area, far up the repulsive wall);
+* **straddles**: the particle centre lies closer than half a radius to the
+  membrane *surface* (the triangles, not only the vertices), i.e. the
+  membrane cuts through the particle between vertices; this is what a mesh
+  too coarse for a small particle gives;
+* **too far** (a `ParticleWarning`, not an error): the nearest membrane
+  vertex is farther than ``far_tol`` from the particle surface (default
+  `FAR_RHO` rho). The Morse attraction acts on vertices and decays as
+  ``exp(-d / rho)``; at 10 rho it is below 5e-5 of its range and no other force
+  brings the membrane to the particle, so it will never wrap.
+
+This module never imports jax and is never called from jitted code: the
+scene loader, `umbrella.single_particle_windows` and `driver.relax` call it
+on concrete arrays before the first block is traced.
+
+Lengths are in the units of the vertices (R_v = 1 in the paper's scenes).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+__all__ = ["ParticleWarning", "check_particles", "OVERLAP_TOL_RHO", "FAR_RHO",
+           "STRADDLE_FRACTION", "point_surface_distance", "winding_number"]
+
+OVERLAP_TOL_RHO = 2.0
+"""Default overlap tolerance in units of rho: membrane vertices may start up
+to ``2 rho`` inside a particle (a relaxed contact zone sits within ~rho of
+d = 0; anything deeper is an overlapping start)."""
+
+FAR_RHO = 10.0
+"""Default distance (in units of rho) between the particle surface and the
+nearest membrane vertex beyond which a `ParticleWarning` says the particle
+will never wrap (the Morse attraction there is below ``e^-10 ~ 5e-5`` of its
+range)."""
+
+STRADDLE_FRACTION = 0.5
+"""A particle centre closer than ``STRADDLE_FRACTION * R_p`` to the membrane
+surface straddles the membrane (it is neither inside nor outside)."""
+
+
+class ParticleWarning(UserWarning):
+    """A particle placement that runs but cannot give the intended physics
+    (e.g. a particle so far from the membrane that it will never wrap)."""
+
+
+def winding_number(vertices, faces, point) -> float:
+    """Generalised winding number of a closed mesh around ``point`` (float).
+
+    Sum of the signed solid angles of the triangles (van Oosterom and
+    Strackee 1983) over 4 pi: ~1 inside an outward-oriented closed mesh,
+    ~0 outside.
+
+    Args:
+      vertices: ``(V, 3)``; faces: ``(F, 3)`` int; point: ``(3,)``.
+    """
+    v = np.asarray(vertices, dtype=np.float64) - np.asarray(point, dtype=np.float64)[None, :]
+    f = np.asarray(faces)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    la, lb, lc = (np.linalg.norm(u, axis=1) for u in (a, b, c))
+    num = np.einsum("ij,ij->i", a, np.cross(b, c))
+    den = (la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", a, c) * lb
+           + np.einsum("ij,ij->i", b, c) * la)
+    return float(np.sum(2.0 * np.arctan2(num, den)) / (4.0 * np.pi))
+
+
+def point_surface_distance(vertices, faces, point) -> float:
+    """Euclidean distance from ``point (3,)`` to the closest point of the
+    triangles ``(vertices (V, 3), faces (F, 3))``; exact, vectorised over faces
+    (closest point on a triangle by Voronoi regions, Ericson 2005, §5.1.5).
+    Degenerate (zero-area) triangles fall back to their vertices' distance."""
+    p = np.asarray(point, dtype=np.float64)
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    ab, ac, ap = b - a, c - a, p - a
+    dot = lambda x, y: np.einsum("ij,ij->i", x, y)  # noqa: E731
+    d1, d2 = dot(ab, ap), dot(ac, ap)
+    bp, cp = p - b, p - c
+    d3, d4 = dot(ab, bp), dot(ac, bp)
+    d5, d6 = dot(ab, cp), dot(ac, cp)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # interior by default, then the Voronoi regions of edges and vertices
+        denom = va + vb + vc
+        q = a + ab * (vb / denom)[:, None] + ac * (vc / denom)[:, None]
+        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        on_bc = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
+        q = np.where(on_bc[:, None], b + t_bc[:, None] * (c - b), q)
+        t_ac = d2 / (d2 - d6)
+        on_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+        q = np.where(on_ac[:, None], a + t_ac[:, None] * ac, q)
+        t_ab = d1 / (d1 - d3)
+        on_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+        q = np.where(on_ab[:, None], a + t_ab[:, None] * ab, q)
+    q = np.where(((d6 >= 0) & (d5 <= d6))[:, None], c, q)
+    q = np.where(((d3 >= 0) & (d4 <= d3))[:, None], b, q)
+    q = np.where(((d1 <= 0) & (d2 <= 0))[:, None], a, q)
+    dist = np.linalg.norm(q - p, axis=1)
+    corner = np.min(np.stack([np.linalg.norm(x - p, axis=1) for x in (a, b, c)]), axis=0)
+    dist = np.where(np.isfinite(dist), np.minimum(dist, corner), corner)
+    return float(dist.min())
+
+
+def _as_particles(centers, radii, rho):
+    c = np.asarray(centers, dtype=np.float64)
+    if c.size == 0:
+        return np.zeros((0, 3)), np.zeros(0), np.zeros(0)
+    c = c.reshape(-1, 3) if c.ndim == 1 else c
+    if c.ndim != 2 or c.shape[1] != 3:
+        raise ValueError(f"particle centres must have shape (P, 3), got {np.shape(centers)}")
+    P = c.shape[0]
+    r = np.atleast_1d(np.asarray(radii, dtype=np.float64))
+    if r.shape != (P,):
+        raise ValueError(f"{P} particle centres need {P} radii, got radii of shape {r.shape}; "
+                         "give one radius per particle")
+    rh = np.broadcast_to(np.asarray(rho, dtype=np.float64), (P,))
+    bad = ~np.isfinite(c).all(axis=1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"particle {i}: centre {c[i].tolist()} is not finite; give finite coordinates")
+    bad = ~(np.isfinite(r) & (r > 0))
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"particle {i}: radius must be positive and finite, got {r[i]!r}")
+    bad = ~(np.isfinite(rh) & (rh > 0))
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"particle {i}: Morse range rho must be positive and finite, got {rh[i]!r}")
+    return c, r, rh
+
+
+def check_particles(vertices, faces, centers, radii, rho=0.01, *, where: str = "",
+                    overlap_tol=None, far_tol=None) -> list:
+    """Check particle placements against a closed membrane before compiling.
+
+    Args:
+      vertices: ``(V, 3)`` membrane positions; faces: ``(F, 3)`` int
+        (closed, outward oriented; see `mesh.validate_mesh`).
+      centers: ``(P, 3)`` particle centres; radii: ``(P,)`` radii R_p;
+      rho: Morse range, scalar or ``(P,)`` (length).
+      where: text put after "particle i" in messages (e.g. ``" in scene
+        wrapping.toml"``) so the user knows which input is meant.
+      overlap_tol: deepest allowed start penetration of a membrane vertex into
+        a particle (length); default ``OVERLAP_TOL_RHO * rho``.
+      far_tol: farthest gap (length) between the particle surface and the
+        nearest vertex before a `ParticleWarning`; default ``FAR_RHO * rho``.
+
+    Returns:
+      one dict per particle: ``index``, ``side`` (``"outside"`` or
+      ``"inside"`` the membrane, from the winding number of its centre),
+      ``gap`` (nearest vertex distance minus R_p; negative: penetration),
+      ``surface_distance`` (centre to the nearest point of the triangles).
+
+    Raises:
+      ValueError: bad shapes or values; a particle that encloses the
+        membrane, overlaps it (a vertex deeper than ``overlap_tol``) or
+        straddles it (centre within ``STRADDLE_FRACTION * R_p`` of the
+        surface). Each message names the particle index, the measured
+        distance and the fix.
+
+    Warns:
+      ParticleWarning: a particle farther than ``far_tol`` from the membrane.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"membrane vertices must have shape (V, 3), got {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"membrane faces must have shape (F, 3), got {f.shape}")
+    c, r, rh = _as_particles(centers, radii, rho)
+    out = []
+    for i in range(c.shape[0]):
+        name = f"particle {i}{where}"
+        R = r[i]
+        dist = np.linalg.norm(v - c[i], axis=1)
+        gap = float(dist.min() - R)
+        j = int(np.argmin(dist))
+        tol = OVERLAP_TOL_RHO * rh[i] if overlap_tol is None else float(overlap_tol)
+        far = FAR_RHO * rh[i] if far_tol is None else float(far_tol)
+        if np.all(dist < R):
+            need = float(dist.max())
+            raise ValueError(
+                f"{name} (radius {R:g}, centre {c[i].tolist()}) encloses the whole membrane: its "
+                f"farthest vertex is {need:.4g} from the centre; a particle must touch the "
+                f"membrane from outside or inside: use a radius below {need:.4g} and place it "
+                f"against the membrane")
+        if -gap > tol:
+            raise ValueError(
+                f"{name} (radius {R:g}) overlaps the membrane: vertex {j} lies {-gap:.4g} inside "
+                f"the particle, deeper than the tolerance {tol:.3g} ({tol / rh[i]:g} rho); move "
+                f"the centre {-gap:.4g} farther from the membrane (so that it touches it) or "
+                f"use a radius of at most {R + gap:.4g}")
+        sd = point_surface_distance(v, f, c[i])
+        if sd < STRADDLE_FRACTION * R:
+            raise ValueError(
+                f"{name} (radius {R:g}) straddles the membrane: its centre is only {sd:.4g} from "
+                f"the membrane surface (less than {STRADDLE_FRACTION:g} R_p), so the membrane cuts "
+                f"through the particle between vertices (mesh too coarse for this particle?); "
+                f"place the centre at least R_p = {R:g} from the surface, on one side, or refine "
+                f"the mesh")
+        side = "inside" if winding_number(v, f, c[i]) > 0.5 else "outside"
+        if gap > far:
+            warnings.warn(
+                f"{name} (radius {R:g}, {side}) is {gap:.4g} from the nearest membrane vertex "
+                f"({gap / rh[i]:.3g} rho > {far / rh[i]:g} rho): the Morse attraction "
+                f"(range rho = {rh[i]:g}) is negligible there and it will never wrap; move it "
+                f"to within a few rho of the membrane (touching: centre R_p from the surface)",
+                ParticleWarning, stacklevel=2)
+        out.append({"index": i, "side": side, "gap": gap, "surface_distance": sd})
+    return out

@@ -1,0 +1,882 @@
+"""Scenes as files: a TOML description of a vesicle, its particles and a protocol.
+
+Host side. A scene file (parsed with the standard library's `tomllib`)
+describes one experiment of the paper (§3.2–3.3) or a new one::
+
+    name = "biconcave-sequential"
+    description = "a particle in the top dimple, then a second one below (Figs. 6, 8a)"
+
+    [vesicle]            # the membrane before any particle
+    level = 4            # icosphere level, or: mesh = "my_vesicle.vtu" (relative to the file)
+    reduced_volume = 0.65  # relax to this v first (1: the sphere, the default)
+    start = "oblate"     # start shape of that relaxation: oblate, prolate, cup
+
+    [membrane]           # moduli (Table 1 defaults)
+    kappa_b = 0.01
+    kappa_a = 1.0
+    kappa_v = 2.0        # 0: no volume term is compiled
+
+    [dynamics]
+    frame = "space"      # particles move (space) or stay fixed (body)
+    route = "euler"      # the paper's forward Euler (physical time), or "fire"
+    dt = 0.01
+
+    [[particles]]
+    radius = 0.3
+    site = "top"         # or position = [x, y, z]
+    stage = 1            # the stage at which it appears (1-based)
+
+    [[particles]]
+    radius = 0.3
+    site = "bottom"
+    stage = 2
+
+    [[stages]]
+    name = "first particle settles"
+    max_time = 300.0     # budget in time units (or max_steps); a stage ends when converged
+
+    [[stages]]
+    name = "second particle"
+    max_time = 300.0
+
+Sites are computed from the current shape when the particle appears, along a
+ray from the membrane's centroid: ``top``/``bottom`` (along +z/-z: the
+dimple of a biconcave vesicle, the pole of a sphere), ``waist`` (in the
+xy plane at ``azimuth`` degrees), ``outside``/``inside`` (along
+``direction``). The particle touches the membrane from its ``side``
+(``outside`` by default; the ``inside`` site implies the inside): its centre
+is moved along the normal until the nearest membrane vertex sits at the
+Morse minimum (d = ``gap``, default 0).
+
+Every mistake (an unknown key, a missing radius, a particle inside the
+membrane, an unknown site) raises `SceneError` naming the file, the key and
+the fix, before anything compiles. A scene compiles only the energy terms it
+uses (`stage_terms`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import math
+import os
+import pathlib
+import time as _time
+import tomllib
+from typing import Any, Callable
+
+import numpy as np
+
+from . import dynamics as D
+from . import energies as E
+
+__all__ = ["SceneError", "Scene", "ParticleSpec", "StageSpec", "load_scene", "parse_scene",
+           "shipped_scenes", "scene_path", "site_center", "stage_terms", "run_scene",
+           "TIMESERIES_BASE_COLUMNS", "SITES"]
+
+SITES = ("top", "bottom", "waist", "outside", "inside")
+"""Named particle sites (module docstring)."""
+
+SCENE_DIR = pathlib.Path(__file__).resolve().parent / "scene_files"
+
+TIMESERIES_BASE_COLUMNS = ["time", "step", "stage", "block"]
+"""First columns of timeseries.csv; then ``chi_0 .. chi_{P-1}`` (empty before a
+particle appears), ``distance`` (two particles), the energies by term, their
+normalised forms, ``reduced_volume``, ``area``, ``volume``, ``max_normal_force_density``."""
+
+_ENERGY_COLUMNS = ["E_bending", "E_area", "E_volume", "E_adhesion", "E_bias", "E_ev", "E_total",
+                   "E_bending_norm", "E_total_norm"]
+_TAIL_COLUMNS = ["reduced_volume", "area", "volume", "max_normal_force_density", "energy_rate"]
+
+
+class SceneError(ValueError):
+    """A mistake in a scene file: the message names the file, the key and the fix."""
+
+
+# --------------------------------------------------------------------------
+# schema
+
+
+@dataclasses.dataclass(frozen=True)
+class ParticleSpec:
+    """One particle of a scene (lengths in R_v; see the module docstring)."""
+
+    radius: float
+    u: float = 2.0
+    rho: float = 0.01
+    mobility: float = 0.01
+    target: float | None = None
+    stage: int = 1
+    site: str | None = None
+    position: tuple | None = None
+    side: str | None = None
+    azimuth: float = 0.0
+    direction: tuple | None = None
+    gap: float = 0.0
+    name: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class StageSpec:
+    """One stage of the protocol: runs until converged or its budget is spent."""
+
+    name: str
+    max_steps: int
+    route: str | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """A parsed, validated scene (`load_scene`)."""
+
+    name: str
+    description: str
+    source: str
+    vesicle: dict
+    membrane: dict
+    dynamics: dict
+    particles: tuple
+    stages: tuple
+    output: dict
+
+    def with_level(self, level: int) -> "Scene":
+        """The same scene at another icosphere level (``--level``)."""
+        if self.vesicle.get("mesh") is not None:
+            raise SceneError(f"{self.source}: [vesicle] uses mesh = {self.vesicle['mesh']!r}, so a level "
+                             f"cannot be imposed. Fix: drop --level or use level = N in the file.")
+        _check_level(level, self.source, "--level")
+        return dataclasses.replace(self, vesicle={**self.vesicle, "level": int(level)})
+
+    def to_dict(self) -> dict:
+        """A JSON-serialisable form (stored in run.h5)."""
+        return {"name": self.name, "description": self.description, "source": self.source,
+                "vesicle": self.vesicle, "membrane": self.membrane, "dynamics": self.dynamics,
+                "particles": [dataclasses.asdict(p) for p in self.particles],
+                "stages": [dataclasses.asdict(s) for s in self.stages], "output": self.output}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Scene":
+        return cls(name=d["name"], description=d["description"], source=d["source"],
+                   vesicle=d["vesicle"], membrane=d["membrane"], dynamics=d["dynamics"],
+                   particles=tuple(ParticleSpec(**{k: (tuple(v) if isinstance(v, list) else v)
+                                                   for k, v in p.items()}) for p in d["particles"]),
+                   stages=tuple(StageSpec(**s) for s in d["stages"]), output=d["output"])
+
+
+_TOP_KEYS = {"name": str, "description": str, "vesicle": dict, "membrane": dict, "dynamics": dict,
+             "particles": list, "stages": list, "output": dict}
+_VESICLE = {"level": 4, "mesh": None, "radius": 1.0, "reduced_volume": 1.0, "start": "oblate",
+            "prepare_route": "fire", "prepare_max_steps": 20000}
+_MEMBRANE = {"kappa_b": 0.01, "kappa_a": 1.0, "kappa_v": 0.0, "H0": 0.0, "kappa_G": 0.0,
+             "A0": None, "V0": None}
+_DYNAMICS = {"frame": "space", "route": "euler", "dt": 0.01, "gamma": 1.0, "force_mode": "analytic",
+             "dtype": "float64", "block_steps": 100, "remesh_every": 5, "k_chi": D.DEFAULT_K_CHI,
+             "k_ev": D.DEFAULT_K_EV, "bias_ramp": 0.1, "f_tol": None, "e_tol": 1e-5}
+_PARTICLE_KEYS = {f.name for f in dataclasses.fields(ParticleSpec)}
+_STAGE_KEYS = {"name", "max_time", "max_steps", "route"}
+_OUTPUT = {"snapshot_every": None, "snapshot_times": [], "png": True}
+
+
+def _unknown(keys, allowed, where, source):
+    for k in keys:
+        if k not in allowed:
+            close = difflib.get_close_matches(k, sorted(allowed), n=1)
+            hint = f"did you mean {close[0]!r}?" if close else f"allowed keys: {', '.join(sorted(allowed))}"
+            raise SceneError(f"{source}: {where} has an unknown key {k!r}. Fix: {hint}")
+
+
+def _number(val, where, key, source, *, positive=False, nonneg=False, lo=None, hi=None, integer=False):
+    if isinstance(val, bool) or not isinstance(val, (int, float)):
+        raise SceneError(f"{source}: {where} {key} = {val!r} is not a number. Fix: write a number, "
+                         f"e.g. {key} = 1.0")
+    if integer and int(val) != val:
+        raise SceneError(f"{source}: {where} {key} = {val!r} must be an integer.")
+    if not math.isfinite(val):
+        raise SceneError(f"{source}: {where} {key} = {val!r} must be finite.")
+    if positive and val <= 0:
+        raise SceneError(f"{source}: {where} {key} = {val!r} must be positive. Fix: use a value > 0.")
+    if nonneg and val < 0:
+        raise SceneError(f"{source}: {where} {key} = {val!r} must be >= 0.")
+    if lo is not None and not (lo < val < hi):
+        raise SceneError(f"{source}: {where} {key} = {val!r} must lie in ({lo}, {hi}).")
+    return int(val) if integer else float(val)
+
+
+def _choice(val, options, where, key, source):
+    if val not in options:
+        raise SceneError(f"{source}: {where} {key} = {val!r} is not one of {', '.join(map(repr, options))}. "
+                         f"Fix: pick one of them.")
+    return val
+
+
+def _check_level(level, source, key="[vesicle] level"):
+    if isinstance(level, bool) or not isinstance(level, int) or not 0 <= level <= 7:
+        raise SceneError(f"{source}: {key} = {level!r} must be an icosphere level 0..7 (the paper: 4 or 5).")
+
+
+def _vec3(val, where, key, source):
+    if (not isinstance(val, (list, tuple)) or len(val) != 3
+            or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in val)):
+        raise SceneError(f"{source}: {where} {key} = {val!r} must be three numbers, e.g. {key} = [0.0, 0.0, 1.3]")
+    v = tuple(float(c) for c in val)
+    if not all(math.isfinite(c) for c in v):
+        raise SceneError(f"{source}: {where} {key} = {val!r} must be finite.")
+    return v
+
+
+def parse_scene(data: dict, source: str = "<scene>") -> Scene:
+    """Validate a scene dict (the parsed TOML) into a `Scene`.
+
+    Raises:
+      SceneError: naming ``source``, the offending key and the fix.
+    """
+    _unknown(data, _TOP_KEYS, "the top level", source)
+    for k, typ in _TOP_KEYS.items():
+        if k in data and not isinstance(data[k], typ):
+            form = {dict: f"a table [{k}]", list: f"an array of tables [[{k}]]", str: "a string"}[typ]
+            raise SceneError(f"{source}: {k!r} must be {form}.")
+    name = data.get("name", pathlib.Path(source).stem)
+    desc = data.get("description", "")
+
+    ves = dict(_VESICLE)
+    raw = data.get("vesicle", {})
+    _unknown(raw, _VESICLE, "[vesicle]", source)
+    ves.update(raw)
+    if "mesh" in raw and "level" in raw:
+        raise SceneError(f"{source}: [vesicle] has both level and mesh. Fix: keep one of them.")
+    if ves["mesh"] is not None:
+        if not isinstance(ves["mesh"], str):
+            raise SceneError(f"{source}: [vesicle] mesh must be a file name (string).")
+        path = pathlib.Path(ves["mesh"])
+        if not path.is_absolute() and source not in ("<scene>",):
+            path = pathlib.Path(source).resolve().parent / path
+        if not path.exists():
+            raise SceneError(f"{source}: [vesicle] mesh = {ves['mesh']!r}: no such file ({path}). "
+                             f"Fix: give a path relative to the scene file.")
+        ves["mesh"] = str(path)
+        ves["level"] = None
+    else:
+        _check_level(ves["level"], source)
+    ves["radius"] = _number(ves["radius"], "[vesicle]", "radius", source, positive=True)
+    v = _number(ves["reduced_volume"], "[vesicle]", "reduced_volume", source, positive=True)
+    if v > 1.0:
+        raise SceneError(f"{source}: [vesicle] reduced_volume = {v} must lie in (0, 1] (1: the sphere).")
+    ves["reduced_volume"] = v
+    _choice(ves["start"], ("oblate", "prolate", "cup", "sphere"), "[vesicle]", "start", source)
+    _choice(ves["prepare_route"], D.ROUTES, "[vesicle]", "prepare_route", source)
+    ves["prepare_max_steps"] = _number(ves["prepare_max_steps"], "[vesicle]", "prepare_max_steps", source,
+                                       positive=True, integer=True)
+
+    mem = dict(_MEMBRANE)
+    raw = data.get("membrane", {})
+    _unknown(raw, _MEMBRANE, "[membrane]", source)
+    mem.update(raw)
+    for k in ("kappa_b", "kappa_a"):
+        mem[k] = _number(mem[k], "[membrane]", k, source, positive=True)
+    mem["kappa_v"] = _number(mem["kappa_v"], "[membrane]", "kappa_v", source, nonneg=True)
+    for k in ("H0", "kappa_G"):
+        mem[k] = _number(mem[k], "[membrane]", k, source)
+    for k in ("A0", "V0"):
+        if mem[k] is not None:
+            mem[k] = _number(mem[k], "[membrane]", k, source, positive=True)
+    if v < 1.0 and mem["kappa_v"] == 0.0:
+        raise SceneError(f"{source}: [vesicle] reduced_volume = {v} needs a volume term, but [membrane] "
+                         f"kappa_v = 0. Fix: set kappa_v (the paper: 2.0).")
+
+    dyn = dict(_DYNAMICS)
+    raw = data.get("dynamics", {})
+    _unknown(raw, _DYNAMICS, "[dynamics]", source)
+    dyn.update(raw)
+    _choice(dyn["frame"], ("space", "body"), "[dynamics]", "frame", source)
+    _choice(dyn["route"], D.ROUTES, "[dynamics]", "route", source)
+    from .forces import FORCE_MODES
+
+    _choice(dyn["force_mode"], FORCE_MODES, "[dynamics]", "force_mode", source)
+    _choice(dyn["dtype"], ("float64", "float32"), "[dynamics]", "dtype", source)
+    for k in ("dt", "gamma", "bias_ramp"):
+        dyn[k] = _number(dyn[k], "[dynamics]", k, source, positive=True)
+    for k in ("k_chi", "k_ev"):
+        dyn[k] = _number(dyn[k], "[dynamics]", k, source, nonneg=True)
+    dyn["block_steps"] = _number(dyn["block_steps"], "[dynamics]", "block_steps", source, positive=True,
+                                 integer=True)
+    dyn["remesh_every"] = _number(dyn["remesh_every"], "[dynamics]", "remesh_every", source, nonneg=True,
+                                  integer=True)
+    dyn["e_tol"] = _number(dyn["e_tol"], "[dynamics]", "e_tol", source, positive=True)
+    if dyn["f_tol"] is not None:
+        dyn["f_tol"] = _number(dyn["f_tol"], "[dynamics]", "f_tol", source, positive=True)
+
+    raw_stages = data.get("stages", [{"name": "run", "max_time": 100.0}])
+    if not raw_stages:
+        raise SceneError(f"{source}: [[stages]] is empty. Fix: add at least one [[stages]] with max_time.")
+    stages = []
+    for i, st in enumerate(raw_stages, 1):
+        where = f"[[stages]] #{i}"
+        if not isinstance(st, dict):
+            raise SceneError(f"{source}: {where} must be a table.")
+        _unknown(st, _STAGE_KEYS, where, source)
+        if ("max_time" in st) == ("max_steps" in st):
+            raise SceneError(f"{source}: {where} needs exactly one of max_time (time units) or max_steps. "
+                             f"Fix: e.g. max_time = 100.0")
+        if "max_time" in st:
+            mt = _number(st["max_time"], where, "max_time", source, positive=True)
+            steps = int(math.ceil(mt / dyn["dt"] - 1e-9))
+        else:
+            steps = _number(st["max_steps"], where, "max_steps", source, positive=True, integer=True)
+        route = st.get("route")
+        if route is not None:
+            _choice(route, D.ROUTES, where, "route", source)
+        stages.append(StageSpec(name=str(st.get("name", f"stage {i}")), max_steps=steps, route=route))
+
+    particles = []
+    for i, pt in enumerate(data.get("particles", [])):
+        where = f"[[particles]] #{i + 1}"
+        if not isinstance(pt, dict):
+            raise SceneError(f"{source}: {where} must be a table.")
+        _unknown(pt, _PARTICLE_KEYS, where, source)
+        if "radius" not in pt:
+            raise SceneError(f"{source}: {where} has no radius. Fix: add radius = 0.3 (in units of R_v).")
+        kw: dict[str, Any] = {"radius": _number(pt["radius"], where, "radius", source, positive=True)}
+        for k in ("u", "mobility", "gap"):
+            if k in pt:
+                kw[k] = _number(pt[k], where, k, source, nonneg=True)
+        if "rho" in pt:
+            kw["rho"] = _number(pt["rho"], where, "rho", source, positive=True)
+        if "target" in pt:
+            kw["target"] = _number(pt["target"], where, "target", source, lo=0.0, hi=1.0)
+        kw["stage"] = _number(pt.get("stage", 1), where, "stage", source, positive=True, integer=True)
+        if kw["stage"] > len(stages):
+            raise SceneError(f"{source}: {where} stage = {kw['stage']} but there are {len(stages)} stages. "
+                             f"Fix: add a [[stages]] table or lower stage.")
+        if ("site" in pt) == ("position" in pt):
+            raise SceneError(f"{source}: {where} needs exactly one of site (one of {', '.join(SITES)}) or "
+                             f"position = [x, y, z].")
+        if "site" in pt:
+            kw["site"] = _choice(pt["site"], SITES, where, "site", source)
+        else:
+            kw["position"] = _vec3(pt["position"], where, "position", source)
+        if "side" in pt:
+            kw["side"] = _choice(pt["side"], ("outside", "inside"), where, "side", source)
+            if kw.get("site") in ("outside", "inside") and kw["side"] != kw["site"]:
+                raise SceneError(f"{source}: {where} site = {kw['site']!r} contradicts side = {kw['side']!r}. "
+                                 f"Fix: drop side.")
+        if "azimuth" in pt:
+            kw["azimuth"] = _number(pt["azimuth"], where, "azimuth", source)
+        if "direction" in pt:
+            d = _vec3(pt["direction"], where, "direction", source)
+            if np.linalg.norm(d) == 0:
+                raise SceneError(f"{source}: {where} direction = [0, 0, 0] has no direction.")
+            kw["direction"] = d
+        if kw.get("site") in ("outside", "inside") and "direction" not in kw:
+            raise SceneError(f"{source}: {where} site = {kw['site']!r} needs direction = [x, y, z] "
+                             f"(the ray from the vesicle's centre to the contact point).")
+        kw["name"] = str(pt.get("name", f"particle {i + 1}"))
+        particles.append(ParticleSpec(**kw))
+    if dyn["frame"] == "body" and any(p.mobility > 0 and "mobility" in pt
+                                      for p, pt in zip(particles, data.get("particles", []))):
+        raise SceneError(f"{source}: [dynamics] frame = 'body' holds every particle fixed, but a particle "
+                         f"sets a mobility. Fix: use frame = 'space' or drop mobility.")
+    for k, st in enumerate(stages, 1):
+        active = [p for p in particles if p.stage <= k]
+        has = [p.target is not None for p in active]
+        if any(has) and not all(has):
+            raise SceneError(f"{source}: in stage {k} some particles have a bias target and some not. "
+                             f"Fix: give every particle of the scene a target, or none.")
+
+    out = dict(_OUTPUT)
+    raw = data.get("output", {})
+    _unknown(raw, _OUTPUT, "[output]", source)
+    out.update(raw)
+    if out["snapshot_every"] is not None:
+        out["snapshot_every"] = _number(out["snapshot_every"], "[output]", "snapshot_every", source,
+                                        positive=True)
+    if not isinstance(out["snapshot_times"], list):
+        raise SceneError(f"{source}: [output] snapshot_times must be a list of times, e.g. [0.0, 50.0].")
+    out["snapshot_times"] = [_number(t, "[output]", "snapshot_times", source, nonneg=True)
+                             for t in out["snapshot_times"]]
+    if not isinstance(out["png"], bool):
+        raise SceneError(f"{source}: [output] png must be true or false.")
+    return Scene(name=str(name), description=str(desc), source=str(source), vesicle=ves, membrane=mem,
+                 dynamics=dyn, particles=tuple(particles), stages=tuple(stages), output=out)
+
+
+def shipped_scenes() -> dict:
+    """``{name: description}`` of the scene files shipped with the package."""
+    out = {}
+    for p in sorted(SCENE_DIR.glob("*.toml")):
+        with open(p, "rb") as fh:
+            out[p.stem] = tomllib.load(fh).get("description", "")
+    return out
+
+
+def scene_path(name_or_path) -> pathlib.Path:
+    """A scene file: an existing path, or the name of a shipped scene."""
+    p = pathlib.Path(name_or_path)
+    if p.exists():
+        return p
+    shipped = SCENE_DIR / f"{name_or_path}.toml"
+    if shipped.exists():
+        return shipped
+    names = list(shipped_scenes())
+    close = difflib.get_close_matches(str(name_or_path), names, n=1)
+    hint = f" Did you mean {close[0]!r}?" if close else ""
+    raise SceneError(f"{name_or_path!r} is neither a scene file nor a shipped scene.{hint} "
+                     f"Shipped scenes: {', '.join(names)} (`jaxvesicle scenes` lists them).")
+
+
+def load_scene(name_or_path) -> Scene:
+    """Read and validate a scene file (or a shipped scene by name)."""
+    path = scene_path(name_or_path)
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except tomllib.TOMLDecodeError as err:
+        raise SceneError(f"{path}: not valid TOML: {err}. Fix the syntax at that line.") from None
+    return parse_scene(data, str(path))
+
+
+# --------------------------------------------------------------------------
+# sites
+
+
+def _ray_hits(x, faces, origin, direction):
+    """Distances ``t > 0`` along the ray of every face it crosses, and the face ids."""
+    a, b, c = x[faces[:, 0]], x[faces[:, 1]], x[faces[:, 2]]
+    e1, e2 = b - a, c - a
+    pv = np.cross(direction, e2)
+    det = np.einsum("ij,ij->i", e1, pv)
+    ok = np.abs(det) > 1e-14
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    tv = origin - a
+    u = np.einsum("ij,ij->i", tv, pv) * inv
+    qv = np.cross(tv, e1)
+    v = np.einsum("j,ij->i", direction, qv) * inv
+    t = np.einsum("ij,ij->i", e2, qv) * inv
+    hit = ok & (u >= -1e-12) & (v >= -1e-12) & (u + v <= 1 + 1e-12) & (t > 0)
+    return t[hit], np.nonzero(hit)[0], np.stack([1.0 - u - v, u, v], axis=1)[hit]
+
+
+def _vertex_normals(x, faces):
+    """Area-weighted unit vertex normals ``(V, 3)`` (host numpy)."""
+    fn = np.cross(x[faces[:, 1]] - x[faces[:, 0]], x[faces[:, 2]] - x[faces[:, 0]])
+    n = np.zeros_like(x)
+    for k in range(3):
+        np.add.at(n, faces[:, k], fn)
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def _min_gap(x, center, radius):
+    return float(np.min(np.linalg.norm(x - center, axis=1)) - radius)
+
+
+def site_center(x, faces, spec: ParticleSpec, *, others=(), source="<scene>", where="") -> np.ndarray:
+    """The centre ``(3,)`` of a particle placed at its site on the membrane ``x (V, 3)``.
+
+    The contact point is the outermost crossing of the membrane by the ray
+    from the centroid along the site's direction; the centre is moved along
+    the outward normal there (vertex normals interpolated over the crossed
+    face; inward for the inside) until the nearest
+    membrane vertex is at ``gap`` from the particle surface.
+
+    Raises:
+      SceneError: the ray does not cross the membrane, or no such placement exists.
+    """
+    x = np.asarray(x, np.float64)
+    faces = np.asarray(faces)
+    site = spec.site
+    side = "inside" if site == "inside" else (spec.side or "outside")
+    if site == "top":
+        d = np.array([0.0, 0.0, 1.0])
+    elif site == "bottom":
+        d = np.array([0.0, 0.0, -1.0])
+    elif site == "waist":
+        a = math.radians(spec.azimuth)
+        d = np.array([math.cos(a), math.sin(a), 0.0])
+    else:
+        d = np.asarray(spec.direction, np.float64)
+    d = d / np.linalg.norm(d)
+    origin = x.mean(axis=0)
+    t, ids, bary = _ray_hits(x, faces, origin, d)
+    if t.size == 0:
+        raise SceneError(f"{source}: {where} site = {site!r}: the ray from the vesicle centre along "
+                         f"{d.round(3).tolist()} does not cross the membrane. Fix: use position = [x, y, z].")
+    k = int(np.argmax(t))
+    p = origin + t[k] * d
+    # the smooth normal at the contact point: vertex normals interpolated over the hit face
+    n = bary[k] @ _vertex_normals(x, faces)[faces[ids[k]]]
+    n = n / np.linalg.norm(n)
+    s = 1.0 if side == "outside" else -1.0
+    R, gap = spec.radius, spec.gap
+
+    def g(off):
+        return _min_gap(x, p + s * off * n, R) - gap
+
+    lo, hi = 0.0, R + gap
+    if g(hi) < 0:  # the membrane curves towards the particle: move it off until it clears
+        lo = hi
+        while g(hi) < 0:
+            hi *= 1.5
+            if hi > 10.0 * (R + 1.0):
+                raise SceneError(f"{source}: {where} site = {site!r}: no placement touching the membrane "
+                                 f"from the {side} was found. Fix: use position = [x, y, z].")
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if g(mid) < 0 else (lo, mid)
+    return p + s * hi * n
+
+
+def _check_particle(x, faces, center, spec: ParticleSpec, source, where):
+    """Overlap/enclosure checks of one placed particle against the membrane."""
+    x = np.asarray(x, np.float64)
+    dist = np.linalg.norm(x - center, axis=1) - spec.radius
+    tol = 0.5 * spec.rho
+    if np.all(dist < 0):
+        raise SceneError(f"{source}: {where} encloses the whole membrane (radius {spec.radius}). "
+                         f"Fix: a smaller radius or another position.")
+    if dist.min() < -tol:
+        raise SceneError(f"{source}: {where} at {np.round(center, 4).tolist()} overlaps the membrane: a vertex "
+                         f"lies {-dist.min():.3g} inside the particle (more than rho/2 = {tol:g}). "
+                         f"Fix: move it out (a site places it touching) or use a smaller radius.")
+    if dist.min() > 5.0 * spec.rho:
+        import warnings
+
+        warnings.warn(f"{source}: {where} is {dist.min():.3g} from the membrane (> 5 rho = {5 * spec.rho:g}): "
+                      f"the Morse attraction is ~0 there, so it will never wrap. Place it touching "
+                      f"(a site does) if that is not intended.", stacklevel=3)
+
+
+# --------------------------------------------------------------------------
+# the model of one stage
+
+
+def stage_terms(scene: Scene, stage: int) -> D.Terms:
+    """The static `dynamics.Terms` a stage compiles: only the terms it uses.
+
+    No volume term when kappa_v = 0, no adhesion without particles, no
+    excluded volume with fewer than two particles, no bias without targets.
+    """
+    active = [p for p in scene.particles if p.stage <= stage]
+    P = len(active)
+    return D.Terms(bending=True, area=True, volume=scene.membrane["kappa_v"] > 0, n_particles=P,
+                   bias=P > 0 and all(p.target is not None for p in active),
+                   excluded_volume=P >= 2 and scene.dynamics["k_ev"] > 0,
+                   frame=scene.dynamics["frame"], force_mode=scene.dynamics["force_mode"])
+
+
+def _stage_params(scene: Scene, stage: int, A0: float, V0: float, dtype) -> D.Params:
+    active = [p for p in scene.particles if p.stage <= stage]
+    m, dyn = scene.membrane, scene.dynamics
+    kw = {}
+    if active:
+        kw = dict(radius=[p.radius for p in active], u=[p.u for p in active], rho=[p.rho for p in active],
+                  mobility=[p.mobility for p in active],
+                  chi_target=[p.target if p.target is not None else 0.5 for p in active])
+    return D.make_params(kappa_b=m["kappa_b"], H0=m["H0"], kappa_G=m["kappa_G"], kappa_a=m["kappa_a"],
+                         A0=A0, kappa_v=m["kappa_v"], V0=V0, gamma=dyn["gamma"], dt=dyn["dt"],
+                         k_chi=dyn["k_chi"], k_ev=dyn["k_ev"], dtype=dtype, **kw)
+
+
+def _prepare_vesicle(scene: Scene, dtype, progress=None):
+    """The membrane before any particle: ``(x, faces, A0, V0, info)``."""
+    from . import driver
+    from .mesh import icosphere, load
+
+    ves, mem = scene.vesicle, scene.membrane
+    if ves["mesh"] is not None:
+        m = load(ves["mesh"])
+        x0, f0 = np.asarray(m.vertices, np.float64), np.asarray(m.faces)
+    else:
+        m = icosphere(ves["level"], ves["radius"])
+        x0, f0 = np.asarray(m.vertices, np.float64), np.asarray(m.faces)
+    from .mesh import _signed_volume
+
+    area = float(np.sum(0.5 * np.linalg.norm(np.cross(x0[f0[:, 1]] - x0[f0[:, 0]],
+                                                      x0[f0[:, 2]] - x0[f0[:, 0]]), axis=1)))
+    A0 = mem["A0"] if mem["A0"] is not None else (4.0 * np.pi * ves["radius"] ** 2 if ves["mesh"] is None
+                                                  else area)
+    v = ves["reduced_volume"]
+    info = {"prepared": False}
+    if v < 1.0:
+        start = ves["start"] if ves["mesh"] is None else m
+        res = driver.reduced_volume_vesicle(
+            v, level=ves["level"] if ves["level"] is not None else 3, start=start, kappa_b=mem["kappa_b"],
+            kappa_a=mem["kappa_a"], kappa_v=mem["kappa_v"], A0=A0, route=ves["prepare_route"],
+            force_mode=scene.dynamics["force_mode"], dt=scene.dynamics["dt"],
+            max_steps=ves["prepare_max_steps"], dtype=dtype, callback=progress)
+        x0, f0 = np.asarray(res.state.x, np.float64), np.asarray(res.faces)
+        info = {"prepared": True, "converged": res.converged, "steps": res.last["step"],
+                "reduced_volume": res.last["reduced_volume"], "E_bending_norm":
+                res.last["E_bending"] / float(E.energy_norm(mem["kappa_b"]))}
+        V0 = mem["V0"] if mem["V0"] is not None else driver.volume_for_reduced_volume(v, A0)
+    else:
+        V0 = mem["V0"] if mem["V0"] is not None else float(_signed_volume(x0, f0))
+    return x0, f0, float(A0), float(V0), info
+
+
+# --------------------------------------------------------------------------
+# running a scene
+
+
+def _timeseries_columns(P):
+    cols = TIMESERIES_BASE_COLUMNS + [f"chi_{i}" for i in range(P)]
+    if P == 2:
+        cols.append("distance")
+    return cols + _ENERGY_COLUMNS + _TAIL_COLUMNS
+
+
+def _ts_row(row, stage, active_idx, P_total, norm):
+    out = {"time": row["time"], "step": row["step"], "stage": stage, "block": row["block"]}
+    for i in range(P_total):
+        out[f"chi_{i}"] = math.nan  # not yet in the scene (an empty cell in the CSV)
+    for j, i in enumerate(active_idx):
+        out[f"chi_{i}"] = row[f"chi_{j}"]
+    if P_total == 2:
+        out["distance"] = row.get("distance", math.nan)
+    for k in _ENERGY_COLUMNS[:7]:
+        out[k] = row[k]
+    out["E_bending_norm"] = row["E_bending"] / norm
+    out["E_total_norm"] = row["E_total"] / norm
+    for k in _TAIL_COLUMNS:
+        out[k] = row[k]
+    return out
+
+
+def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int | None = None,
+              progress: Callable[[dict], None] | None = None) -> dict:
+    """Run a scene into the folder ``out``; returns the summary (also ``summary.json``).
+
+    Writes ``timeseries.csv`` (one row per block: see `TIMESERIES_BASE_COLUMNS`),
+    ``snapshots/snap_NNNN.vtu`` (and ``.png`` when ``[output] png``) at the
+    start of each stage, at the snapshot times and at the end,
+    ``vesicle.vtu`` (the membrane before any particle), ``final.vtu``,
+    ``run.h5`` (parameters, history, trajectory frames and a checkpoint after
+    every block) and ``summary.json``.
+
+    Args:
+      scene: a `Scene`, a scene file or a shipped scene's name.
+      resume: continue from ``out/run.h5`` (the scene stored there is used);
+        gives the same result as an uninterrupted run.
+      level: override the icosphere level of the scene.
+      progress: called with each history row (plus ``stage`` and ``stage_name``).
+
+    Summary keys: ``chi`` (one per particle, file order), ``distance`` (two
+    particles, else null), ``E_bending_norm``, ``E_total_norm``,
+    ``reduced_volume``, ``converged`` (every stage converged), ``stages``
+    (per stage: name, status, steps, time), energies, ``centers``, ``level``.
+    """
+    import jax.numpy as jnp
+
+    from . import driver, io
+    from .mesh import Mesh, save
+
+    os.makedirs(out, exist_ok=True)
+    h5 = os.path.join(out, "run.h5")
+    snapdir = os.path.join(out, "snapshots")
+    os.makedirs(snapdir, exist_ok=True)
+    ck: dict = {}
+    if resume:
+        if not os.path.exists(h5):
+            raise SceneError(f"--resume: {h5} does not exist; start the run without --resume.")
+        meta, ck, ts_rows, _ = io.read_run(h5)
+        if meta.get("job") != "scene":
+            raise SceneError(f"--resume: {h5} is not a scene run (job = {meta.get('job')!r}).")
+        scene = Scene.from_dict(meta["scene"])
+    else:
+        if not isinstance(scene, Scene):
+            scene = load_scene(scene)
+        if level is not None:
+            scene = scene.with_level(level)
+        ts_rows = []
+    dtype = {"float64": jnp.float64, "float32": jnp.float32}[scene.dynamics["dtype"]]
+    dyn = scene.dynamics
+    P_total = len(scene.particles)
+    norm = float(E.energy_norm(scene.membrane["kappa_b"]))
+    meta = {"job": "scene", "scene": scene.to_dict(), "dtype": scene.dynamics["dtype"]}
+
+    # trajectory frames (host copies; stored in run.h5)
+    frames: dict = {"x": [], "faces": [], "centers": [], "time": [], "step": [], "stage": []}
+    if resume:
+        x0, f0 = ck["vesicle_x"], ck["vesicle_faces"]
+        A0, V0 = float(ck["A0"]), float(ck["V0"])
+        prep = json.loads(str(ck["prep_info"]))
+        centers_all = np.asarray(ck["centers_all"], np.float64).copy()
+        placed = np.asarray(ck["placed"], bool).copy()
+        stage_status = [str(s) for s in json.loads(str(ck["stage_status"]))]
+        for k in frames:
+            if f"traj_{k}" in ck:
+                frames[k] = list(np.asarray(ck[f"traj_{k}"]))
+        start_stage = int(ck["stage"])
+        relax_ck = {k[6:]: ck[k] for k in ck if k.startswith("relax_")}
+        if "relax_history" in ck:
+            relax_ck["history"] = json.loads(str(ck["relax_history"]))
+            for key in ("block", "good_streak", "n_flipped"):
+                relax_ck[key] = int(relax_ck[key])
+        stage_done = bool(ck["stage_done"])
+    else:
+        x0, f0, A0, V0, prep = _prepare_vesicle(scene, dtype)
+        save(Mesh(x0, f0), os.path.join(out, "vesicle.vtu"))
+        centers_all = np.full((P_total, 3), np.nan)
+        placed = np.zeros(P_total, bool)
+        stage_status = []
+        start_stage, relax_ck, stage_done = 1, None, False
+
+    x, faces = (np.asarray(ck["x"], np.float64), np.asarray(ck["faces"])) if resume else (x0, f0)
+    step0 = int(ck["step"]) if resume else 0
+    time0 = float(ck["time"]) if resume else 0.0
+    snap_times = sorted(scene.output["snapshot_times"])
+    every = scene.output["snapshot_every"]
+    next_snap = {"t": float(ck["next_snap"])} if resume else {"t": 0.0}
+
+    def want_snapshot(t_now, t_prev):
+        hit = any(t_prev < t <= t_now for t in snap_times)
+        if every is not None and t_now >= next_snap["t"] + every - 1e-9:
+            next_snap["t"] = every * math.floor((t_now + 1e-9) / every)
+            hit = True
+        return hit
+
+    def add_frame(xf, ff, cf, t, s, k):
+        frames["x"].append(np.asarray(xf, np.float64))
+        frames["faces"].append(np.asarray(ff, np.int32))
+        frames["centers"].append(np.asarray(cf, np.float64))
+        frames["time"].append(float(t))
+        frames["step"].append(int(s))
+        frames["stage"].append(int(k))
+
+    def save_h5(extra):
+        arrays = {"vesicle_x": x0, "vesicle_faces": f0, "A0": np.asarray(A0), "V0": np.asarray(V0),
+                  "prep_info": np.asarray(json.dumps(prep)), "centers_all": centers_all, "placed": placed,
+                  "stage_status": np.asarray(json.dumps(stage_status)), "next_snap": np.asarray(next_snap["t"])}
+        for k, v in frames.items():
+            if v:
+                arrays[f"traj_{k}"] = np.stack([np.asarray(a) for a in v])
+        arrays.update(extra)
+        io.write_run(h5, meta, arrays, ts_rows)
+
+    t_wall = _time.perf_counter()
+    for k in range(start_stage, len(scene.stages) + 1):
+        spec_stage = scene.stages[k - 1]
+        active_idx = [i for i, p in enumerate(scene.particles) if p.stage <= k]
+        if stage_done and k == start_stage:
+            continue
+        new = [i for i in active_idx if not placed[i]]
+        for i in new:
+            p = scene.particles[i]
+            where = f"[[particles]] #{i + 1} ({p.name})"
+            c = (np.asarray(p.position, np.float64) if p.position is not None
+                 else site_center(x, faces, p, source=scene.source, where=where))
+            _check_particle(x, faces, c, p, scene.source, where)
+            for j in active_idx:
+                if placed[j]:
+                    dd = np.linalg.norm(c - centers_all[j])
+                    if dd < 0.999 * (p.radius + scene.particles[j].radius):
+                        raise SceneError(f"{scene.source}: {where} overlaps particle #{j + 1} (centre distance "
+                                         f"{dd:.3g} < sum of radii). Fix: place them apart.")
+            centers_all[i] = c
+            placed[i] = True
+        terms = stage_terms(scene, k)
+        params = _stage_params(scene, k, A0, V0, dtype)
+        cen = centers_all[active_idx] if active_idx else np.zeros((0, 3))
+        state = D.State(x=jnp.asarray(x, dtype), centers=jnp.asarray(cen, dtype),
+                        step=jnp.asarray(step0, jnp.int64), time=jnp.asarray(time0, dtype))
+        route = spec_stage.route or dyn["route"]
+        if relax_ck is None:
+            add_frame(x, faces, centers_all, time0, step0, k)
+        budget = step0 + spec_stage.max_steps if relax_ck is None else int(ck["stage_budget"])
+        last_t = {"t": time0}
+
+        def callback(row, k=k, active_idx=active_idx, spec_stage=spec_stage):
+            ts_rows.append(_ts_row(row, k, active_idx, P_total, norm))
+            if progress is not None:
+                progress({**row, "stage": k, "stage_name": spec_stage.name,
+                          "E_bending_norm": row["E_bending"] / norm})
+
+        def checkpoint(d, k=k, active_idx=active_idx, budget=budget):
+            t_now = float(d["state_time"])
+            cen_now = centers_all.copy()
+            cen_now[active_idx] = np.asarray(d["state_centers"])
+            if want_snapshot(t_now, last_t["t"]):
+                add_frame(d["state_x"], d["faces"], cen_now, t_now, int(d["state_step"]), k)
+            last_t["t"] = t_now
+            extra = {f"relax_{kk}": np.asarray(v) for kk, v in d.items() if kk != "history"}
+            extra["relax_history"] = np.asarray(json.dumps(d["history"]))
+            extra.update(stage=np.asarray(k), stage_done=np.asarray(False), stage_budget=np.asarray(budget),
+                         x=np.asarray(d["state_x"]), faces=np.asarray(d["faces"]),
+                         step=np.asarray(d["state_step"]), time=np.asarray(d["state_time"]))
+            save_h5(extra)
+
+        try:
+            res = driver.relax(state, faces, params, terms, block_steps=dyn["block_steps"],
+                               max_steps=budget, remesh_every=dyn["remesh_every"],
+                               f_tol=dyn["f_tol"] if dyn["f_tol"] is not None else driver.DEFAULT_F_TOL,
+                               e_tol=dyn["e_tol"], route=route,
+                               bias_ramp=dyn["bias_ramp"] if terms.bias else None,
+                               callback=callback, checkpoint=checkpoint, resume=relax_ck)
+            status = res.reason
+            st, faces_new = res.state, res.faces
+        except driver.DivergenceError as err:
+            status = f"diverged: {err}"
+            st, faces_new = err.state, err.faces
+        relax_ck = None
+        x, faces = np.asarray(st.x, np.float64), np.asarray(faces_new)
+        centers_all[active_idx] = np.asarray(st.centers)
+        step0, time0 = int(st.step), float(st.time)
+        stage_status.append(status)
+        add_frame(x, faces, centers_all, time0, step0, k)
+        save_h5({"stage": np.asarray(k), "stage_done": np.asarray(True), "stage_budget": np.asarray(step0),
+                 "x": x, "faces": faces, "step": np.asarray(step0), "time": np.asarray(time0)})
+        if status.startswith("diverged"):
+            break
+
+    # outputs
+    blank = lambda v: "" if isinstance(v, float) and math.isnan(v) else v  # noqa: E731
+    io.write_csv(os.path.join(out, "timeseries.csv"), [{kk: blank(v) for kk, v in r.items()} for r in ts_rows],
+                 _timeseries_columns(P_total))
+    save(Mesh(x, faces), os.path.join(out, "final.vtu"))
+    n_frames = len(frames["time"])
+    for j in range(n_frames):
+        save(Mesh(frames["x"][j], frames["faces"][j]), os.path.join(snapdir, f"snap_{j:04d}.vtu"))
+    if scene.output["png"]:
+        _render_pngs(scene, frames, snapdir)
+    last = ts_rows[-1] if ts_rows else None
+    chi = [None] * P_total
+    if last is not None:
+        for i in range(P_total):
+            c = float(last.get(f"chi_{i}", math.nan))
+            chi[i] = None if math.isnan(c) else c
+    distance = (float(np.linalg.norm(centers_all[0] - centers_all[1]))
+                if P_total == 2 and placed.all() else None)
+    summary = {
+        "scene": scene.name, "chi": chi, "distance": distance,
+        "E_bending_norm": last["E_bending_norm"] if last else None,
+        "E_total_norm": last["E_total_norm"] if last else None,
+        "reduced_volume": last["reduced_volume"] if last else None,
+        "converged": len(stage_status) == len(scene.stages) and all(s == "converged" for s in stage_status),
+        "stages": [{"name": s.name, "status": stage_status[i] if i < len(stage_status) else "not run"}
+                   for i, s in enumerate(scene.stages)],
+        "steps": step0, "time": time0, "centers": centers_all.tolist(),
+        "energies": {kk: last[kk] for kk in _ENERGY_COLUMNS} if last else None,
+        "level": scene.vesicle["level"], "dtype": scene.dynamics["dtype"], "route": scene.dynamics["route"],
+        "prepared_vesicle": prep, "snapshots": n_frames,
+        "wall_time_s": _time.perf_counter() - t_wall,
+    }
+    tmp = os.path.join(out, "summary.json.partial")
+    with open(tmp, "w") as fh:
+        json.dump(summary, fh, indent=2)
+    os.replace(tmp, os.path.join(out, "summary.json"))
+    return summary
+
+
+def _render_pngs(scene, frames, snapdir):
+    """PNG renderings of the trajectory frames (mean curvature, particles drawn)."""
+    from . import plots
+
+    if not hasattr(plots, "plot_mesh"):
+        raise RuntimeError("jaxvesicle.plots.plot_mesh is missing: cannot render PNG snapshots "
+                           "(set [output] png = false)")
+    radii = np.array([p.radius for p in scene.particles])
+    for j, t in enumerate(frames["time"]):
+        c = np.asarray(frames["centers"][j])
+        ok = np.all(np.isfinite(c), axis=1) if c.size else np.zeros(0, bool)
+        plots.plot_mesh(frames["x"][j], frames["faces"][j], centers=c[ok], radii=radii[ok],
+                        path=os.path.join(snapdir, f"snap_{j:04d}.png"),
+                        title=f"{scene.name}: t = {t:.4g}, stage {frames['stage'][j]}")
