@@ -185,12 +185,14 @@ def _cmd_run(args) -> int:
         out = args.out
         if out is None:
             raise ValueError("--resume needs --out DIR (the folder of the interrupted run)")
-        if args.level is not None:
-            raise ValueError("--resume continues the stored scene: drop --level")
+        if args.level is not None or args.max_time is not None:
+            raise ValueError("--resume continues the stored scene: drop --level and --max-time")
     else:
         scene = scenes.load_scene(args.scene)
         if args.level is not None:
             scene = scene.with_level(args.level)
+        if args.max_time is not None:
+            scene = scene.with_max_time(args.max_time)
         out = args.out or os.path.join("runs", scene.name)
     bar = None
     if not args.quiet:
@@ -261,6 +263,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl = sub.add_parser("landscape", help="umbrella windows over chi: the energy landscape (Fig. 3)")
     pl.add_argument("--radius", type=float, help=f"particle radius R_p (default {LD['radius']})")
     pl.add_argument("--side", choices=["outside", "inside"], help="particle outside (C_r > 0) or inside")
+    pl.add_argument("--particles", type=int, choices=[1, 2],
+                    help="1 (default) or 2: two free particles with the same target (Figs. 4-5; adds "
+                         "the column distance)")
     pl.add_argument("--level", type=int, help=f"icosphere level (default {LD['level']})")
     pl.add_argument("--targets", help="chi* list '0.1,0.5' or range 'start:stop:step' "
                                       f"(default {LD['targets']})")
@@ -283,6 +288,8 @@ def build_parser() -> argparse.ArgumentParser:
     prun.add_argument("scene", help="a scene file (TOML) or the name of a shipped scene")
     prun.add_argument("--out", help="output folder (default runs/<scene name>)")
     prun.add_argument("--level", type=int, help="override the icosphere level of the scene")
+    prun.add_argument("--max-time", type=float,
+                      help="override every stage's time budget (time units; dt = 0.01 per step)")
     prun.add_argument("--resume", action="store_true", help="continue the run in --out from run.h5")
     prun.add_argument("--quiet", action="store_true", help="no progress bar")
     prun.set_defaults(func=_cmd_run)

@@ -16,16 +16,22 @@ import numpy as np
 from . import io, umbrella
 from .mesh import Mesh, save
 
-__all__ = ["LANDSCAPE_COLUMNS", "DEFAULTS", "parse_targets", "run_landscape"]
+__all__ = ["LANDSCAPE_COLUMNS", "TWO_PARTICLE_COLUMNS", "DEFAULTS", "parse_targets", "run_landscape"]
 
 LANDSCAPE_COLUMNS = ["chi_target", "chi", "E_total", "E_bending", "E_area", "E_volume", "E_adhesion",
                      "E_bias", "E_total_norm", "E_bending_norm", "steps", "converged", "status"]
 """Columns of landscape.csv (E_total excludes the bias; *_norm divide by 8 pi kappa_b)."""
 
-DEFAULTS = dict(radius=0.3, side="outside", level=4, targets="0.1:0.9:0.1", dtype="float64",
+DEFAULTS = dict(radius=0.3, side="outside", level=4, targets="0.1:0.9:0.1", particles=1, dtype="float64",
                 force_mode="analytic", route="fire", max_steps=10000, block_steps=100,
                 remesh_every=5, k_chi=umbrella.D.DEFAULT_K_CHI, u=2.0, rho=0.01, e_tol=1e-4)
-"""The embedded default job: R_p = 0.3 outside, level 4, chi* = 0.1 .. 0.9."""
+"""The embedded default job: R_p = 0.3 outside, level 4, chi* = 0.1 .. 0.9, one particle.
+``particles=2``: two particles 90 degrees apart, both biased to chi*, free to
+move (space frame, excluded volume; Figs. 4-5); the CSV then adds
+``chi_0, chi_1`` and ``distance`` (``chi`` is their mean)."""
+
+TWO_PARTICLE_COLUMNS = ["chi_0", "chi_1", "distance"]
+"""Extra columns of landscape.csv with ``particles=2``."""
 
 
 def parse_targets(text) -> list:
@@ -51,6 +57,13 @@ def parse_targets(text) -> list:
     if bad:
         raise ValueError(f"target wrapping fractions chi* must lie in (0, 1), got {bad}")
     return vals
+
+
+def _params_dict(params) -> dict:
+    """The `dynamics.Params` of the first window as JSON-ready lists/floats."""
+    import dataclasses
+
+    return {f.name: np.asarray(getattr(params, f.name))[0].tolist() for f in dataclasses.fields(params)}
 
 
 def run_landscape(out: str, *, resume: bool = False, devices=None, progress=None, **options) -> list:
@@ -81,10 +94,15 @@ def run_landscape(out: str, *, resume: bool = False, devices=None, progress=None
     dtype = {"float64": jnp.float64, "float32": jnp.float32}.get(opts["dtype"])
     if dtype is None:
         raise ValueError(f"dtype must be float64 or float32, got {opts['dtype']!r}")
-    batch = umbrella.single_particle_windows(
-        targets, radius=opts["radius"], side=opts["side"], level=opts["level"], u=opts["u"],
-        rho=opts["rho"], k_chi=opts["k_chi"], force_mode=opts["force_mode"], dtype=dtype)
-    meta = {"job": "landscape", "options": opts, "targets": targets}
+    n_part = int(opts.get("particles", 1))
+    if n_part not in (1, 2):
+        raise ValueError(f"particles must be 1 or 2, got {opts.get('particles')!r}")
+    make = umbrella.single_particle_windows if n_part == 1 else umbrella.two_particle_windows
+    batch = make(targets, radius=opts["radius"], side=opts["side"], level=opts["level"], u=opts["u"],
+                 rho=opts["rho"], k_chi=opts["k_chi"], force_mode=opts["force_mode"], dtype=dtype)
+    columns = LANDSCAPE_COLUMNS + (TWO_PARTICLE_COLUMNS if n_part == 2 else [])
+    meta = {"job": "landscape", "options": opts, "targets": targets, "dtype": opts["dtype"],
+            "params": _params_dict(batch.params)}  # every effective model parameter (window 0)
     t0 = time.perf_counter()
 
     def checkpoint(arrays):
@@ -102,9 +120,10 @@ def run_landscape(out: str, *, resume: bool = False, devices=None, progress=None
         resume=state)
     for i, r in enumerate(rows):
         save(Mesh(np.asarray(r["x"], np.float64), r["faces"]), os.path.join(out, f"window_{i:02d}.vtu"))
-    io.write_csv(os.path.join(out, "landscape.csv"), rows, LANDSCAPE_COLUMNS)
+    io.write_csv(os.path.join(out, "landscape.csv"), rows, columns)
     from .plots import plot_landscape
 
     plot_landscape(rows, os.path.join(out, "landscape.png"),
-                   title=f"R_p = {opts['radius']} {opts['side']}, level {opts['level']}")
-    return [{k: r[k] for k in LANDSCAPE_COLUMNS} for r in rows]
+                   title=f"{'two particles, ' if n_part == 2 else ''}R_p = {opts['radius']} {opts['side']}, "
+                         f"level {opts['level']}")
+    return [{k: r[k] for k in columns} for r in rows]

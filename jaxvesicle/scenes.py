@@ -148,6 +148,14 @@ class Scene:
         _check_level(level, self.source, "--level")
         return dataclasses.replace(self, vesicle={**self.vesicle, "level": int(level)})
 
+    def with_max_time(self, max_time: float) -> "Scene":
+        """The same scene with every stage's budget set to ``max_time`` (time units)."""
+        if isinstance(max_time, bool) or not isinstance(max_time, (int, float)) or not max_time > 0:
+            raise SceneError(f"--max-time must be a positive number of time units, got {max_time!r}")
+        steps = int(math.ceil(max_time / self.dynamics["dt"] - 1e-9))
+        return dataclasses.replace(self, stages=tuple(dataclasses.replace(s, max_steps=steps)
+                                                      for s in self.stages))
+
     def to_dict(self) -> dict:
         """A JSON-serialisable form (stored in run.h5)."""
         return {"name": self.name, "description": self.description, "source": self.source,
@@ -511,38 +519,34 @@ def site_center(x, faces, spec: ParticleSpec, *, others=(), source="<scene>", wh
     def g(off):
         return _min_gap(x, p + s * off * n, R) - gap
 
+    # g(0) = -R - gap < 0 (the centre on the membrane); find the offset where the
+    # nearest vertex first reaches the gap: bracket, then bisect
     lo, hi = 0.0, R + gap
-    if g(hi) < 0:  # the membrane curves towards the particle: move it off until it clears
-        lo = hi
-        while g(hi) < 0:
-            hi *= 1.5
-            if hi > 10.0 * (R + 1.0):
-                raise SceneError(f"{source}: {where} site = {site!r}: no placement touching the membrane "
-                                 f"from the {side} was found. Fix: use position = [x, y, z].")
-        for _ in range(60):
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if g(mid) < 0 else (lo, mid)
+    while g(hi) < 0:  # the membrane curves towards the particle: it must sit farther off
+        lo, hi = hi, hi * 1.5
+        if hi > 10.0 * (R + 1.0):
+            raise SceneError(f"{source}: {where} site = {site!r}: no placement touching the membrane "
+                             f"from the {side} was found. Fix: use position = [x, y, z].")
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if g(mid) < 0 else (lo, mid)
     return p + s * hi * n
 
 
 def _check_particle(x, faces, center, spec: ParticleSpec, source, where):
-    """Overlap/enclosure checks of one placed particle against the membrane."""
-    x = np.asarray(x, np.float64)
-    dist = np.linalg.norm(x - center, axis=1) - spec.radius
-    tol = 0.5 * spec.rho
-    if np.all(dist < 0):
-        raise SceneError(f"{source}: {where} encloses the whole membrane (radius {spec.radius}). "
-                         f"Fix: a smaller radius or another position.")
-    if dist.min() < -tol:
-        raise SceneError(f"{source}: {where} at {np.round(center, 4).tolist()} overlaps the membrane: a vertex "
-                         f"lies {-dist.min():.3g} inside the particle (more than rho/2 = {tol:g}). "
-                         f"Fix: move it out (a site places it touching) or use a smaller radius.")
-    if dist.min() > 5.0 * spec.rho:
-        import warnings
+    """`checks.check_particles` of one placed particle, its errors naming the scene file."""
+    import warnings
 
-        warnings.warn(f"{source}: {where} is {dist.min():.3g} from the membrane (> 5 rho = {5 * spec.rho:g}): "
-                      f"the Morse attraction is ~0 there, so it will never wrap. Place it touching "
-                      f"(a site does) if that is not intended.", stacklevel=3)
+    from .checks import ParticleWarning, check_particles
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ParticleWarning)
+        try:
+            check_particles(x, faces, np.asarray(center)[None], [spec.radius], spec.rho, where="")
+        except ValueError as err:
+            raise SceneError(f"{source}: {where}: {err}. Fix the particle's site/position or radius.") from None
+    for w in caught:
+        warnings.warn(f"{source}: {where}: {w.message}", ParticleWarning, stacklevel=3)
 
 
 # --------------------------------------------------------------------------

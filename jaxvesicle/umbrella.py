@@ -32,7 +32,7 @@ from . import remesh as R
 from .checks import check_particles
 from .mesh import icosphere
 
-__all__ = ["WindowBatch", "single_particle_windows", "run_windows", "DEFAULT_RAMP"]
+__all__ = ["WindowBatch", "single_particle_windows", "two_particle_windows", "run_windows", "DEFAULT_RAMP"]
 
 DEFAULT_RAMP = 0.1
 """Largest change of a window's effective target per block (see module docstring)."""
@@ -94,6 +94,63 @@ def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2
     terms = D.Terms(bending=True, area=True, n_particles=1, bias=True, frame="body",
                     force_mode=force_mode)
     return WindowBatch(state=state, faces=faces, params=params, terms=terms, targets=targets[:, None])
+
+
+def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separation_deg=90.0, u=2.0,
+                         rho=0.01, k_chi=D.DEFAULT_K_CHI, k_ev=D.DEFAULT_K_EV, mobility=0.01,
+                         force_mode="analytic", dtype=jnp.float64, **param_kw) -> WindowBatch:
+    """Two particles touching a unit spherical vesicle, both biased to the same chi* (Figs. 4-5).
+
+    Args:
+      targets: chi* values, each in (0, 1); both particles of a window share it.
+      radius: both particles' radius R_p. side: ``"outside"`` or ``"inside"``.
+      separation_deg: angle between the two contact points, seen from the
+        vesicle centre, in the xz plane symmetric about +z (default 90:
+        "initially distant").
+      mobility: particle mobility 1/gamma_p (Table 1: 1/100). Space frame
+        (the particles move, paper §2.5) with excluded volume ``k_ev``.
+      Other keywords go to `dynamics.make_params`.
+
+    The centres are placed by `scenes.site_center` so that each particle's
+    nearest vertex sits at the Morse minimum.
+    """
+    from .scenes import ParticleSpec, site_center
+
+    targets = np.atleast_1d(np.asarray(targets, dtype=np.float64))
+    if targets.ndim != 1 or targets.size == 0:
+        raise ValueError(f"targets must be a non-empty list of chi* values, got {targets!r}")
+    if side not in ("outside", "inside"):
+        raise ValueError(f"side must be 'outside' or 'inside', got {side!r}")
+    if not (0 < radius < 1):
+        raise ValueError(f"particle radius must lie in (0, 1) (the vesicle radius is 1), got {radius!r}")
+    if not 0.0 < separation_deg <= 180.0:
+        raise ValueError(f"separation_deg must lie in (0, 180], got {separation_deg!r}")
+    W = targets.size
+    mesh = icosphere(level)
+    h = np.radians(separation_deg) / 2.0
+    centers = np.stack([site_center(mesh.vertices, mesh.faces,
+                                    ParticleSpec(radius=radius, site=side, direction=(sx * np.sin(h), 0.0,
+                                                                                      np.cos(h))))
+                        for sx in (1.0, -1.0)])
+    if np.linalg.norm(centers[0] - centers[1]) < 2 * radius:
+        raise ValueError(f"separation_deg = {separation_deg} puts the two particles of radius {radius} into "
+                         f"each other: use a larger angle")
+    check_particles(mesh.vertices, mesh.faces, centers, [radius, radius], rho,
+                    where=f" (two-particle windows, {side})")  # before anything compiles
+    p1 = D.make_params(radius=[radius, radius], u=u, rho=rho, k_chi=k_chi, k_ev=k_ev, mobility=mobility,
+                       dtype=dtype, **param_kw)
+    for t in targets:
+        D.make_params(radius=[radius], chi_target=t)  # validates each target
+    params = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (W,) + a.shape), p1)
+    tg = np.repeat(targets[:, None], 2, axis=1)
+    params = dataclasses.replace(params, chi_target=jnp.asarray(tg, dtype))
+    x = np.broadcast_to(mesh.vertices, (W,) + mesh.vertices.shape)
+    state = D.State(x=jnp.asarray(x, dtype), centers=jnp.asarray(np.broadcast_to(centers, (W, 2, 3)), dtype),
+                    step=jnp.zeros((W,), jnp.int64), time=jnp.zeros((W,), dtype))
+    faces = np.broadcast_to(mesh.faces, (W,) + mesh.faces.shape).copy()
+    terms = D.Terms(bending=True, area=True, n_particles=2, bias=True, excluded_volume=k_ev > 0,
+                    frame="space", force_mode=force_mode)
+    return WindowBatch(state=state, faces=faces, params=params, terms=terms, targets=tg)
 
 
 @lru_cache(maxsize=None)
@@ -179,9 +236,11 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
       a list of W dicts, one per window: ``chi_target, chi, E_total,
       E_bending, E_area, E_volume, E_adhesion, E_bias, E_total_norm,
       E_bending_norm, steps, converged, status`` (status: ``"converged"``,
-      ``"step budget"`` or ``"diverged: ..."``), plus ``x`` and ``faces`` of
-      the final mesh. ``E_total`` excludes the bias; ``*_norm`` divide by
-      8 pi kappa_b.
+      ``"step budget"`` or ``"diverged: ..."``), plus ``x``, ``faces`` and
+      ``centers`` of the final state. ``E_total`` excludes the bias; ``*_norm``
+      divide by 8 pi kappa_b. With several particles ``chi`` is their mean and
+      ``chi_0, chi_1, ...`` each one's; with two, ``distance`` is the distance
+      between their centres.
     """
     W = batch.targets.shape[0]
     state, faces, params, terms = batch.state, np.asarray(batch.faces), batch.params, batch.terms
@@ -201,9 +260,10 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     streak = np.zeros(W, int)
     e_prev = np.full(W, np.nan)
     t_prev = np.zeros(W)
-    chi = np.zeros(W)
+    P = batch.targets.shape[1]
+    chi = np.zeros((W, P))
     rates = np.full(W, np.inf)
-    eff = np.clip(batch.targets[:, 0], 0.0, ramp)  # chi starts near 0
+    eff = np.clip(batch.targets, 0.0, ramp)  # (W, P); chi starts near 0
     stats = None
     n_blocks = 0
     if resume is not None:
@@ -219,7 +279,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
         chi, rates, eff = resume["chi"].copy(), resume["rates"].copy(), resume["eff"].copy()
         n_blocks = int(resume["n_blocks"])
     while any(s == "running" for s in status):
-        p_eff = dataclasses.replace(params, chi_target=jnp.asarray(eff[:, None], params.chi_target.dtype))
+        p_eff = dataclasses.replace(params, chi_target=jnp.asarray(eff, params.chi_target.dtype))
         new_carry, st = block(carry, place(jnp.asarray(faces)), place(p_eff))
         new_state = new_carry.state if route == "fire" else new_carry
         n_blocks += 1
@@ -227,7 +287,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
         inv = np.asarray(st.n_inverted)
         en = np.asarray(st.energies)
         tnow = np.asarray(new_state.time)
-        chi_new = np.asarray(st.chi)[:, 0]
+        chi_new = np.asarray(st.chi)  # (W, P)
         keep_old = np.zeros(W, bool)
         for w in range(W):
             if status[w] != "running":
@@ -241,10 +301,10 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                 continue
             etot = en[w, 6] + en[w, 4]
             rate = abs(etot - e_prev[w]) / max(abs(etot), 1e-300) / max(tnow[w] - t_prev[w], 1e-300)
-            dchi = abs(chi_new[w] - chi[w])
+            dchi = float(np.max(np.abs(chi_new[w] - chi[w])))
             e_prev[w], t_prev[w], chi[w] = etot, tnow[w], chi_new[w]
             rates[w] = rate
-            at_target = eff[w] == batch.targets[w, 0]
+            at_target = bool(np.all(eff[w] == batch.targets[w]))
             ok = (at_target and rate < e_tol and dchi < chi_tol
                   and float(np.asarray(st.max_normal_force_density)[w]) < f_tol)
             streak[w] = streak[w] + 1 if ok else 0
@@ -252,7 +312,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                 status[w] = "converged"
             elif int(np.asarray(new_state.step)[w]) >= max_steps:
                 status[w] = "step budget"
-            eff[w] = float(np.clip(batch.targets[w, 0], chi[w] - ramp, chi[w] + ramp))
+            eff[w] = np.clip(batch.targets[w], chi[w] - ramp, chi[w] + ramp)
         if keep_old.any():
             m = jnp.asarray(keep_old)
             new_carry = jax.tree_util.tree_map(
@@ -262,7 +322,8 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                 if stats is not None else st
         carry, stats = new_carry, st
         if callback is not None:
-            callback({"block": n_blocks, "status": list(status), "chi": chi.copy(),
+            callback({"block": n_blocks, "status": list(status), "chi": chi.mean(axis=1),
+                      "chi_particles": chi.copy(),
                       "targets_eff": eff.copy(), "energy_rate": rates.copy(),
                       "max_normal_force_density": np.asarray(st.max_normal_force_density).copy(),
                       "energies": np.asarray(st.energies).copy(),
@@ -305,5 +366,13 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
             "E_total_norm": e["E_total"] / norm, "E_bending_norm": e["E_bending"] / norm,
             "steps": int(np.asarray(final.step)[w]), "converged": status[w] == "converged",
             "status": status[w], "x": np.asarray(final.x)[w], "faces": faces[w],
+            "centers": np.asarray(final.centers)[w],
         })
+        if P > 1:
+            chis = np.asarray(stats.chi)[w]
+            out[-1]["chi"] = float(np.mean(chis))
+            out[-1].update({f"chi_{i}": float(c) for i, c in enumerate(chis)})
+            if P == 2:
+                c = np.asarray(final.centers)[w]
+                out[-1]["distance"] = float(np.linalg.norm(c[0] - c[1]))
     return out

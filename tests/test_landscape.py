@@ -87,3 +87,33 @@ def test_level4_outside_windows_physics():
     assert mid["E_bending_norm"] > low["E_bending_norm"] + 0.3
     # the adhesion energy is -U chi 4 pi R^2 = -u kb chi 4 pi with u = 2
     np.testing.assert_allclose(mid["E_adhesion"], -2.0 * 0.01 * mid["chi"] * 4 * np.pi, rtol=1e-10)
+
+
+def test_two_particle_landscape_adds_distance_and_keeps_particles_apart(tmp_path):
+    rc = main(["landscape", "--particles", "2", "--level", "2", "--targets", "0.3,0.6", "--max-steps", "600",
+               "--out", str(tmp_path), "--quiet"])
+    assert rc == 0
+    rows = list(csv.DictReader(open(tmp_path / "landscape.csv")))
+    assert [c for c in ("chi_0", "chi_1", "distance") if c not in rows[0]] == []
+    for r in rows:
+        d = float(r["distance"])
+        assert 2 * 0.3 <= d < 2 * 1.3 + 0.01  # never overlapping, both touching the vesicle
+        # the same target and a symmetric start: both particles wrap alike
+        np.testing.assert_allclose(float(r["chi_0"]), float(r["chi_1"]), atol=1e-6)
+        np.testing.assert_allclose(float(r["chi"]), 0.5 * (float(r["chi_0"]) + float(r["chi_1"])))
+    assert float(rows[1]["chi"]) > float(rows[0]["chi"])  # the higher target wraps more
+
+
+def test_two_particle_windows_start_touching_the_membrane():
+    from jaxvesicle import umbrella
+
+    b = umbrella.two_particle_windows([0.5], radius=0.3, side="inside", level=3)
+    c = np.asarray(b.state.centers)[0]
+    x = np.asarray(b.state.x)[0]
+    for k in range(2):
+        assert abs(np.min(np.linalg.norm(x - c[k], axis=1)) - 0.3) < 1e-9
+    np.testing.assert_allclose(np.degrees(np.arccos(c[0] @ c[1] / np.linalg.norm(c[0]) / np.linalg.norm(c[1]))),
+                               90.0, atol=1.0)
+    assert b.terms.frame == "space" and b.terms.excluded_volume and b.terms.n_particles == 2
+    with pytest.raises(ValueError, match="into each other"):
+        umbrella.two_particle_windows([0.5], radius=0.3, separation_deg=10.0, level=2)
