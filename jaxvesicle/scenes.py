@@ -739,9 +739,9 @@ def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int 
         return hit
 
     def add_frame(xf, ff, cf, t, s, k):
-        frames["x"].append(np.asarray(xf, np.float64))
-        frames["faces"].append(np.asarray(ff, np.int32))
-        frames["centers"].append(np.asarray(cf, np.float64))
+        frames["x"].append(np.array(xf, np.float64))  # copies: the live arrays change later
+        frames["faces"].append(np.array(ff, np.int32))
+        frames["centers"].append(np.array(cf, np.float64))
         frames["time"].append(float(t))
         frames["step"].append(int(s))
         frames["stage"].append(int(k))

@@ -174,6 +174,9 @@ def test_a_two_stage_scene_writes_every_output(tmp_path):
 
     with h5py.File(out / "run.h5") as h:
         assert h["state/traj_x"].shape[0] == js["snapshots"]
+        c = h["state/traj_centers"][:]
+        assert np.isnan(c[0, 1]).all() and np.isfinite(c[-1]).all()  # particle 2 appears in stage 2
+        assert not np.allclose(c[0, 0], c[-1, 0])  # frames hold their own time's centres (it moved)
         assert h["history/time"].shape[0] == len(rows)
         assert "jax_version" in h.attrs
 
