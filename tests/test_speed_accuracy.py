@@ -1,0 +1,93 @@
+"""Sweeps over parameter values and umbrella targets compile nothing after the first run.
+
+Issue 4, target 4: the whole host loop (`driver.relax`, `umbrella.run_windows`),
+not only the jitted block, must reuse its compilations when only traced values
+change. Compilations are counted from JAX's own log (``jax_log_compiles``).
+The timing side lives in ``benchmarks/speed_accuracy.py``.
+"""
+
+import contextlib
+import logging
+
+import jax
+
+from jaxvesicle import driver, dynamics as D, umbrella as U
+import jaxvesicle as jv
+
+
+@contextlib.contextmanager
+def count_compiles():
+    names = []
+
+    class H(logging.Handler):
+        def emit(self, record):
+            msg = record.getMessage()
+            if msg.startswith("Compiling "):
+                names.append(msg.split(" ")[1])
+
+    h = H(level=logging.DEBUG)
+    lg = logging.getLogger("jax")
+    prev = jax.config.jax_log_compiles
+    jax.config.update("jax_log_compiles", True)
+    lg.addHandler(h)
+    try:
+        yield names
+    finally:
+        lg.removeHandler(h)
+        jax.config.update("jax_log_compiles", prev)
+
+
+def _relax(kappa_b, dt, kappa_a):
+    m = jv.spheroid_with_reduced_volume(1, 0.9, "oblate")
+    p = D.make_params(kappa_b=kappa_b, dt=dt, kappa_a=kappa_a, kappa_v=kappa_a, V0=3.0)
+    t = D.Terms(bending=True, area=True, volume=True)
+    driver.relax(D.init_state(m.vertices), m.faces, p, t, block_steps=10, max_steps=40, remesh_every=2)
+
+
+def test_counter_counts_a_fresh_compilation():
+    # guards the sweep tests against a counter that never counts
+    with count_compiles() as names:
+        jax.jit(lambda x: x * 3.0 + 1.0)(2.0)
+    assert names
+
+
+def test_relax_parameter_sweep_does_not_recompile():
+    _relax(0.01, 0.01, 10.0)
+    with count_compiles() as names:
+        for kb, dt, ka in ((0.02, 0.005, 50.0), (0.005, 0.002, 5.0)):
+            _relax(kb, dt, ka)
+    assert names == [], f"a parameter sweep recompiled: {names}"
+
+
+def test_window_target_sweep_does_not_recompile():
+    def once(targets, k_chi):
+        b = U.single_particle_windows(targets, level=1, k_chi=k_chi)
+        U.run_windows(b, route="fire", block_steps=10, max_steps=40, remesh_every=2)
+
+    once([0.3, 0.6], 10.0)
+    with count_compiles() as names:
+        for targets, k in (([0.2, 0.5], 5.0), ([0.4, 0.8], 20.0)):
+            once(targets, k)
+    assert names == [], f"a target sweep recompiled: {names}"
+
+
+def test_fast_corner_angle_equals_atan2():
+    # geometry._corner_angle replaces jnp.arctan2 (the libm call was the costliest op)
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxvesicle import geometry
+
+    r = np.random.default_rng(0)
+    y = np.abs(r.standard_normal(20000)) * 10.0 ** r.uniform(-8, 2, 20000)
+    x = r.standard_normal(20000) * 10.0 ** r.uniform(-8, 2, 20000)
+    y = np.concatenate([y, [0.0, 0.0, 1.0, 0.0, 1e-300, 1.0, 1.0]])
+    x = np.concatenate([x, [0.0, 1.0, 0.0, -1.0, -1.0, 1.0, -1.0]])
+    got = np.asarray(geometry._corner_angle(jnp.asarray(y), jnp.asarray(x)))
+    np.testing.assert_allclose(got, np.arctan2(y, x), rtol=1e-15, atol=5e-16)
+    g = jax.grad(geometry._corner_angle, argnums=(0, 1))
+    for yy, xx in ((0.3, 0.7), (0.3, -0.7), (2.0, 0.1), (0.01, -3.0)):
+        np.testing.assert_allclose(g(yy, xx), jax.grad(jnp.arctan2, argnums=(0, 1))(yy, xx), rtol=1e-13)
+    f32 = geometry._corner_angle(jnp.asarray(y[:-7], jnp.float32), jnp.asarray(x[:-7], jnp.float32))
+    assert f32.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(f32, np.float64), np.arctan2(y[:-7], x[:-7]), atol=1e-6)
