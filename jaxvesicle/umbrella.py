@@ -34,8 +34,16 @@ from .mesh import icosphere
 
 __all__ = ["WindowBatch", "single_particle_windows", "two_particle_windows", "run_windows", "DEFAULT_RAMP"]
 
-DEFAULT_RAMP = 0.1
-"""Largest change of a window's effective target per block (see module docstring)."""
+DEFAULT_REMESH_MIN_ANGLE = 5.0
+"""Remesh a window between its scheduled remeshes as soon as a corner angle falls
+below this (degrees); see `run_windows`."""
+
+DEFAULT_RAMP = {"fire": 0.1, "euler": 0.02}
+"""Largest change of a window's effective target per block, per route (module
+docstring). Euler needs the smaller one: the ramp multiplies the Morse
+stiffness by up to ``1 + k_chi ramp / (4 pi u kappa_b)`` (5 for 0.1 with the
+defaults), and two-particle Euler windows at level 4 diverged within 200 steps
+with 0.1; they run stably with 0.02."""
 
 
 @dataclasses.dataclass
@@ -162,6 +170,18 @@ def _batched_block(route: str, n_steps: int, terms: D.Terms):
     return jax.jit(jax.vmap(fn))
 
 
+def _min_angle_deg(x, faces):
+    """Smallest corner angle of a mesh in degrees (host numpy)."""
+    p = x[faces]
+    e = [p[:, (k + 1) % 3] - p[:, k] for k in range(3)]
+    m = 180.0
+    for k in range(3):
+        u, v = e[k], -e[(k + 2) % 3]
+        c = np.einsum("ij,ij->i", u, v) / (np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1))
+        m = min(m, float(np.degrees(np.arccos(np.clip(c.max(), -1.0, 1.0)))))
+    return m
+
+
 def _push_out(x, centers, radii):
     """Project vertices that lie inside a particle radially onto its surface."""
     x = x.copy()
@@ -203,7 +223,8 @@ def _take(tree, i):
 
 
 def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=20_000,
-                remesh_every=5, averaging="tangential", flips=True, ramp=DEFAULT_RAMP,
+                remesh_every=5, remesh_min_angle=DEFAULT_REMESH_MIN_ANGLE, averaging="tangential",
+                flips=True, ramp=None,
                 f_tol=math.inf, e_tol=1e-4, chi_tol=2e-3, patience=2,
                 devices=None, callback=None, checkpoint=None, resume=None):
     """Run every window to convergence (or the step budget) in one batch.
@@ -217,6 +238,10 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     ``jax.devices()`` (all processes' devices).
 
     ``averaging``/``flips`` configure the host remesh (`remesh.regularize`).
+    A window is remeshed every ``remesh_every`` blocks and, in between, after
+    any block that left a triangle corner below ``remesh_min_angle`` degrees
+    (0: only on schedule): slivers form at a moving contact line within a
+    few hundred steps and stall it.
 
     Convergence of a window: its effective target has reached chi*, and the
     relative change of its biased energy per unit time stays below
@@ -242,6 +267,11 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
       ``chi_0, chi_1, ...`` each one's; with two, ``distance`` is the distance
       between their centres.
     """
+    if route not in D.ROUTES:
+        raise ValueError(f"route must be one of {D.ROUTES}, got {route!r}")
+    ramp = DEFAULT_RAMP[route] if ramp is None else float(ramp)
+    if not ramp > 0:
+        raise ValueError(f"ramp must be positive, got {ramp!r}")
     W = batch.targets.shape[0]
     state, faces, params, terms = batch.state, np.asarray(batch.faces), batch.params, batch.terms
     kb = float(np.asarray(params.kappa_b)[0])
@@ -328,12 +358,16 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                       "max_normal_force_density": np.asarray(st.max_normal_force_density).copy(),
                       "energies": np.asarray(st.energies).copy(),
                       "step": np.asarray(new_state.step).copy()})
-        if remesh_every and n_blocks % remesh_every == 0 and any(s == "running" for s in status):
-            cur = carry.state if route == "fire" else carry
-            xs = np.asarray(cur.x)
+        scheduled = bool(remesh_every) and n_blocks % remesh_every == 0
+        cur = carry.state if route == "fire" else carry
+        xs = np.asarray(cur.x)
+        need = np.array([status[w] == "running" and (
+            scheduled or (remesh_min_angle > 0 and _min_angle_deg(xs[w], faces[w]) < remesh_min_angle))
+            for w in range(W)])
+        if need.any():
             new_x, new_f = xs.copy(), faces.copy()
             for w in range(W):
-                if status[w] == "running":
+                if need[w]:
                     new_x[w], new_f[w], _ = R.regularize(xs[w], faces[w], flips=flips,
                                                          averaging=averaging)
                     # averaging at the kinked contact line pushes vertices into the
@@ -342,9 +376,11 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                     new_x[w] = _push_out(new_x[w], np.asarray(cur.centers)[w], radii[w])
             faces = new_f
             cur = dataclasses.replace(cur, x=jnp.asarray(new_x, cur.x.dtype))
-            if route == "fire":  # a remesh moves vertices: restart FIRE's inertia
-                carry = dataclasses.replace(carry, state=cur, v=jnp.zeros_like(carry.v),
-                                            alpha=jnp.full_like(carry.alpha, D.FIRE_DEFAULTS["alpha0"]))
+            if route == "fire":  # a remesh moves vertices: restart FIRE's inertia (remeshed windows)
+                mk = jnp.asarray(need)
+                carry = dataclasses.replace(
+                    carry, state=cur, v=jnp.where(mk[:, None, None], 0.0, carry.v),
+                    alpha=jnp.where(mk, D.FIRE_DEFAULTS["alpha0"], carry.alpha))
             else:
                 carry = cur
         if checkpoint is not None:
