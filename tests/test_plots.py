@@ -197,12 +197,13 @@ def test_timeseries_bad_inputs_are_named():
         plot_timeseries([(0.0, 0.1)])
 
 
+@pytest.mark.slow  # ~10 s of compilation; notebook 03 (CI) plots a real one-particle history
 def test_timeseries_of_a_real_relax_history(tmp_path):
     # two particles touching a level-1 sphere: the keys relax really writes
     m = jv.icosphere(1)
     state = D.init_state(m.vertices, np.array([[0.0, 0.0, 1.31], [0.0, 0.0, -1.31]]))
     params = D.make_params(radius=[0.3, 0.3], dt=0.002)
-    terms = D.Terms(bending=False, n_particles=2, frame="space")  # cheap to compile
+    terms = D.Terms(bending=False, area=False, n_particles=2, frame="space")  # cheap to compile
     res = driver.relax(state, m.faces, params, terms, block_steps=5, max_steps=15, remesh_every=0)
     fig = plot_timeseries(res.history, path=tmp_path / "relax.png", contact=0.6)
     assert len(fig.axes) == 2 and _is_png(tmp_path / "relax.png")
