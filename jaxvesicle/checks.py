@@ -31,8 +31,9 @@ import warnings
 
 import numpy as np
 
-__all__ = ["ParticleWarning", "check_particles", "OVERLAP_TOL_RHO", "FAR_RHO",
-           "STRADDLE_FRACTION", "point_surface_distance", "winding_number"]
+__all__ = ["ParticleWarning", "MeshWarning", "check_particles", "check_mesh_defects", "mesh_defects",
+           "OVERLAP_TOL_RHO", "FAR_RHO", "STRADDLE_FRACTION", "SLIVER_DEG", "point_surface_distance",
+           "winding_number"]
 
 OVERLAP_TOL_RHO = 2.0
 """Default overlap tolerance in units of rho: membrane vertices may start up
@@ -50,9 +51,17 @@ STRADDLE_FRACTION = 0.5
 surface straddles the membrane (it is neither inside nor outside)."""
 
 
+SLIVER_DEG = 1.0
+"""A triangle whose smallest corner angle is below this many degrees is a sliver."""
+
+
 class ParticleWarning(UserWarning):
     """A particle placement that runs but cannot give the intended physics
     (e.g. a particle so far from the membrane that it will never wrap)."""
+
+
+class MeshWarning(UserWarning):
+    """A mesh that is valid but so badly shaped that the first step may diverge."""
 
 
 def winding_number(vertices, faces, point) -> float:
@@ -135,11 +144,11 @@ def _as_particles(centers, radii, rho):
     bad = ~(np.isfinite(r) & (r > 0))
     if bad.any():
         i = int(np.argmax(bad))
-        raise ValueError(f"particle {i}: radius must be positive and finite, got {r[i]!r}")
+        raise ValueError(f"particle {i}: radius must be positive and finite, got {float(r[i])}")
     bad = ~(np.isfinite(rh) & (rh > 0))
     if bad.any():
         i = int(np.argmax(bad))
-        raise ValueError(f"particle {i}: Morse range rho must be positive and finite, got {rh[i]!r}")
+        raise ValueError(f"particle {i}: Morse range rho must be positive and finite, got {float(rh[i])}")
     return c, r, rh
 
 
@@ -222,3 +231,87 @@ def check_particles(vertices, faces, centers, radii, rho=0.01, *, where: str = "
                 ParticleWarning, stacklevel=2)
         out.append({"index": i, "side": side, "gap": gap, "surface_distance": sd})
     return out
+
+
+# --------------------------------------------------------------------------
+# badly shaped meshes
+
+
+def _unit(a):
+    n = np.linalg.norm(a, axis=-1, keepdims=True)
+    return a / np.where(n > 0, n, 1.0)
+
+
+def mesh_defects(vertices, faces) -> dict:
+    """Slivers and folded triangles of a (validated) closed mesh; host numpy.
+
+    A *folded* triangle is one whose normal opposes the summed vertex
+    normals of its corners, the same test `dynamics.block_stats` counts as
+    ``n_inverted`` (vertex normals angle-weighted, as in `geometry`): a vertex
+    pushed across its neighbours' edge folds part of its fan. A *sliver* has
+    a corner angle below `SLIVER_DEG`.
+
+    Args:
+      vertices: ``(V, 3)``; faces: ``(F, 3)`` int.
+
+    Returns:
+      ``{"folded": (k,) face indices, "slivers": (m,) face indices,
+      "min_angle_deg": float}``.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    p = v[f]                                           # (F, 3, 3)
+    e = np.roll(p, -1, axis=1) - p                     # edge from corner k to k+1
+    cr = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    n_t = _unit(cr)
+    a = _unit(e)
+    b = _unit(-np.roll(e, 1, axis=1))                  # edge from corner k to k-1
+    ang = np.arccos(np.clip(np.einsum("fkj,fkj->fk", a, b), -1.0, 1.0))   # (F, 3)
+    n_v = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n_v, f[:, k], ang[:, k:k + 1] * n_t)
+    n_v = _unit(n_v)
+    ref = n_v[f].sum(axis=1)
+    folded = np.flatnonzero(np.einsum("fj,fj->f", n_t, ref) <= 0.0)
+    min_ang = np.degrees(ang.min(axis=1))
+    return {"folded": folded, "slivers": np.flatnonzero(min_ang < SLIVER_DEG),
+            "min_angle_deg": float(min_ang.min())}
+
+
+def check_mesh_defects(vertices, faces, *, where: str = "") -> dict:
+    """Refuse folded triangles and warn about slivers before a run compiles.
+
+    `mesh.validate_mesh` checks topology and orientation; this checks shape.
+    Folded triangles would stop the first block ("triangles inverted"); a
+    sliver's huge cotangents give a huge bending force that a first Euler
+    step can blow up. `remesh.regularize` repairs both: its edge flips remove
+    slivers, its vertex averaging unfolds a vertex pushed across its
+    neighbours (flips alone cannot).
+
+    Returns:
+      the `mesh_defects` report.
+
+    Raises:
+      ValueError: folded triangles, naming the first face and its corners.
+
+    Warns:
+      MeshWarning: slivers (smallest corner angle below `SLIVER_DEG`).
+    """
+    rep = mesh_defects(vertices, faces)
+    f = np.asarray(faces)
+    if rep["folded"].size:
+        j = int(rep["folded"][0])
+        raise ValueError(
+            f"mesh{where}: {rep['folded'].size} triangles are folded over (first: face {j}, vertices "
+            f"{f[j].tolist()}): a vertex was pushed across its neighbours; repair the mesh with "
+            f"remesh.regularize(vertices, faces) (its vertex averaging unfolds it; edge flips alone "
+            f"cannot) or fix the input positions")
+    if rep["slivers"].size:
+        j = int(rep["slivers"][0])
+        warnings.warn(
+            f"mesh{where}: {rep['slivers'].size} sliver triangles (smallest angle "
+            f"{rep['min_angle_deg']:.3g} deg < {SLIVER_DEG:g} deg; first: face {j}, vertices "
+            f"{f[j].tolist()}): their bending forces are huge and the first Euler step may diverge; "
+            f"run remesh.regularize(vertices, faces) first (edge flips remove slivers)",
+            MeshWarning, stacklevel=2)
+    return rep

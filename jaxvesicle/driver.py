@@ -35,7 +35,7 @@ import numpy as np
 from . import dynamics as D
 from . import energies as E
 from . import remesh as R
-from .checks import check_particles
+from .checks import check_mesh_defects, check_particles
 from .mesh import validate_mesh
 
 __all__ = ["DivergenceError", "RelaxResult", "relax", "DEFAULT_F_TOL", "DEFAULT_E_TOL",
@@ -183,6 +183,7 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
     if bias_ramp is not None and not bias_ramp > 0:
         raise ValueError(f"bias_ramp must be positive (or None), got {bias_ramp!r}")
     validate_mesh(np.asarray(state.x), np.asarray(faces))  # before anything compiles
+    check_mesh_defects(np.asarray(state.x), np.asarray(faces), where=" (relax start)")
     if terms.adhesion:
         check_particles(np.asarray(state.x), np.asarray(faces), np.asarray(state.centers),
                         np.asarray(params.radius), np.asarray(params.rho), where=" (relax start)")

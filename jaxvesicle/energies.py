@@ -48,7 +48,10 @@ def energy_norm(kappa_b):
 
 
 def _morse_parts(d, rho):
-    s = jnp.maximum(d / rho, MORSE_LINEAR_BELOW)
+    # where, not maximum: at the switch point itself maximum's gradient is 1/2
+    # and autodiff would see half the slope (measured; tests/test_extremes.py)
+    x = d / rho
+    s = jnp.where(x < MORSE_LINEAR_BELOW, MORSE_LINEAR_BELOW, x)
     e1 = jnp.exp(-s)
     return s, e1
 

@@ -3,7 +3,8 @@
 Host side only (numpy + h5py). A run file holds
 
 * attributes: ``meta`` (JSON: the run's parameters and options), the
-  package version, the JAX version, the dtype and the device;
+  package version, the JAX version, ``dtype`` (the run's float dtype), the
+  device, the Python version and whether x64 is enabled;
 * ``history/<column>``: one row per completed block;
 * ``state/<name>``: the arrays needed to resume (positions, faces, FIRE
   velocities, per-window status, ...).
@@ -31,7 +32,20 @@ def _environment():
     dev = jax.devices()[0]
     return {"jaxvesicle_version": __version__, "jax_version": jax.__version__,
             "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
-            "n_devices": len(jax.devices()), "python": platform.python_version()}
+            "n_devices": len(jax.devices()), "python": platform.python_version(),
+            "jax_enable_x64": bool(jax.config.jax_enable_x64)}
+
+
+def _dtype_of(meta, arrays) -> str:
+    """The run's float dtype: ``meta["dtype"]``, ``meta["options"]["dtype"]``, else the first float array's."""
+    d = meta.get("dtype") or (meta.get("options") or {}).get("dtype")
+    if d:
+        return str(d)
+    for a in arrays.values():
+        a = np.asarray(a)
+        if a.dtype.kind == "f":
+            return str(a.dtype)
+    return "unknown"
 
 
 def write_run(path, meta: dict, arrays: dict, history: list) -> None:
@@ -50,6 +64,7 @@ def write_run(path, meta: dict, arrays: dict, history: list) -> None:
         h.attrs["meta"] = json.dumps(meta)
         for k, v in _environment().items():
             h.attrs[k] = v
+        h.attrs["dtype"] = _dtype_of(meta, arrays)
         st = h.create_group("state")
         for k, a in arrays.items():
             a = np.asarray(a)
