@@ -108,7 +108,8 @@ def main(argv=None):
         summary = S.run_scene(sc, out)
         wall = time.perf_counter() - t0
         ts = _read_ts(os.path.join(out, "timeseries.csv"))
-        _plot(name, ts, os.path.join(args.out, f"{name}.png"))
+        if ts:
+            _plot(name, ts, os.path.join(args.out, f"{name}.png"))
         status = ", ".join(s["status"].split(":")[0] for s in summary["stages"])
         results[name] = {"summary": summary, "wall_s": wall}
         for q, paper, fn in EXPECT.get(name, []):

@@ -825,8 +825,15 @@ def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int 
             status = res.reason
             st, faces_new = res.state, res.faces
         except driver.DivergenceError as err:
-            status = f"diverged: {err}"
             st, faces_new = err.state, err.faces
+            status = f"diverged: {err}"
+            touching = _touching_pair(np.asarray(st.centers), [scene.particles[i] for i in active_idx])
+            if touching is not None:
+                (a, b), dist, lim = touching
+                status = (f"stopped: particles {active_idx[a] + 1} and {active_idx[b] + 1} in contact through "
+                          f"the membrane (distance {dist:.4f} < {lim:.4f}): the membrane between them is "
+                          f"squeezed to nothing, where the paper expects fusion; the model cannot go on "
+                          f"({err})")
         relax_ck = None
         x, faces = np.asarray(st.x, np.float64), np.asarray(faces_new)
         centers_all[active_idx] = np.asarray(st.centers)
@@ -835,7 +842,7 @@ def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int 
         add_frame(x, faces, centers_all, time0, step0, k)
         save_h5({"stage": np.asarray(k), "stage_done": np.asarray(True), "stage_budget": np.asarray(step0),
                  "x": x, "faces": faces, "step": np.asarray(step0), "time": np.asarray(time0)})
-        if status.startswith("diverged"):
+        if status.startswith(("diverged", "stopped")):
             break
 
     # outputs
@@ -875,6 +882,19 @@ def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int 
         json.dump(summary, fh, indent=2)
     os.replace(tmp, os.path.join(out, "summary.json"))
     return summary
+
+
+def _touching_pair(centers, specs):
+    """``((i, j), distance, limit)`` of the closest pair of particles closer than the sum
+    of their radii plus 4 rho (the membrane sandwiched between them), or None."""
+    best = None
+    for i in range(len(specs)):
+        for j in range(i + 1, len(specs)):
+            dist = float(np.linalg.norm(centers[i] - centers[j]))
+            lim = specs[i].radius + specs[j].radius + 2.0 * (specs[i].rho + specs[j].rho)
+            if dist < lim and (best is None or dist < best[1]):
+                best = ((i, j), dist, lim)
+    return best
 
 
 def _render_pngs(scene, frames, snapdir):

@@ -214,3 +214,12 @@ def test_run_command_on_a_file_and_resume_errors(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
     assert main(["run", str(p), "--level", "9", "--quiet"]) == 2
     assert "icosphere level" in capsys.readouterr().err
+
+
+def test_particles_touching_through_the_membrane_are_named():
+    specs = [S.ParticleSpec(radius=0.3, site="top"), S.ParticleSpec(radius=0.3, site="bottom")]
+    far = np.array([[0, 0, 0.0], [0, 0, 0.8]])
+    near = np.array([[0, 0, 0.0], [0, 0, 0.62]])
+    assert S._touching_pair(far, specs) is None
+    (pair, dist, lim) = S._touching_pair(near, specs)
+    assert pair == (0, 1) and dist == pytest.approx(0.62) and lim == pytest.approx(0.64)
