@@ -32,6 +32,7 @@ import warnings
 import numpy as np
 
 __all__ = ["ParticleWarning", "MeshWarning", "check_particles", "check_mesh_defects", "mesh_defects",
+           "check_run_options",
            "OVERLAP_TOL_RHO", "FAR_RHO", "STRADDLE_FRACTION", "SLIVER_DEG", "point_surface_distance",
            "winding_number"]
 
@@ -315,3 +316,42 @@ def check_mesh_defects(vertices, faces, *, where: str = "") -> dict:
             f"run remesh.regularize(vertices, faces) first (edge flips remove slivers)",
             MeshWarning, stacklevel=2)
     return rep
+
+
+# --------------------------------------------------------------------------
+# run options
+
+_POSITIVE_INT = ("block_steps", "max_steps", "patience")
+_NON_NEGATIVE_INT = ("remesh_every",)
+_NON_NEGATIVE = ("e_tol", "f_tol", "chi_tol", "remesh_min_angle")
+_EXAMPLE = {"block_steps": 100, "max_steps": 10000, "patience": 2, "remesh_every": 5}
+
+
+def check_run_options(*, where: str = "", **options) -> None:
+    """Validate the loop options of a run before it compiles (host side).
+
+    Known names: ``block_steps``, ``max_steps``, ``patience`` (positive
+    integers), ``remesh_every`` (integer >= 0; 0: never), ``e_tol``, ``f_tol``,
+    ``chi_tol``, ``remesh_min_angle`` (>= 0, ``inf`` allowed). Other names
+    and None values are ignored.
+
+    Raises:
+      ValueError: naming the option, the value and what it must be (e.g. a
+        block of 0 steps would never advance the run).
+    """
+    for name, v in options.items():
+        if v is None:
+            continue
+        if name in _POSITIVE_INT + _NON_NEGATIVE_INT:
+            low = 1 if name in _POSITIVE_INT else 0
+            ok = isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= low
+            if not ok:
+                what = "a positive integer" if low else "an integer >= 0 (0: never)"
+                raise ValueError(f"{name}{where} must be {what}, got {v!r}; e.g. {name}={_EXAMPLE[name]}")
+        elif name in _NON_NEGATIVE:
+            try:
+                fv = float(v)
+            except (TypeError, ValueError):
+                raise ValueError(f"{name}{where} must be a number >= 0, got {v!r}") from None
+            if not (fv >= 0):  # also refuses NaN
+                raise ValueError(f"{name}{where} must be >= 0 (a tolerance), got {v!r}")

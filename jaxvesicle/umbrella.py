@@ -29,7 +29,7 @@ import numpy as np
 from . import dynamics as D
 from . import energies as E
 from . import remesh as R
-from .checks import check_particles
+from .checks import check_particles, check_run_options
 from .mesh import icosphere
 
 __all__ = ["WindowBatch", "single_particle_windows", "two_particle_windows", "run_windows", "DEFAULT_RAMP"]
@@ -272,6 +272,9 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     ramp = DEFAULT_RAMP[route] if ramp is None else float(ramp)
     if not ramp > 0:
         raise ValueError(f"ramp must be positive, got {ramp!r}")
+    check_run_options(block_steps=block_steps, max_steps=max_steps, remesh_every=remesh_every,
+                      remesh_min_angle=remesh_min_angle, f_tol=f_tol, e_tol=e_tol, chi_tol=chi_tol,
+                      patience=patience)  # before anything compiles
     W = batch.targets.shape[0]
     state, faces, params, terms = batch.state, np.asarray(batch.faces), batch.params, batch.terms
     kb = float(np.asarray(params.kappa_b)[0])

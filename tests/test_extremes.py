@@ -177,6 +177,11 @@ def test_windows_check_particles_before_compiling(no_compile):
     (["landscape", "--radius", "1.5"], r"radius must lie in \(0, 1\) \(the vesicle radius is 1\), got 1\.5"),
     (["landscape", "--targets", "0,0.5"], r"chi\* must lie in \(0, 1\), got \[0\.0\]"),
     (["landscape", "--targets", "0.5", "--k-chi", "-1"], r"k_chi must be non-negative and finite, got -1\.0"),
+    (["landscape", "--level", "2", "--block-steps", "0"],
+     r"block_steps must be a positive integer, got 0; e\.g\. block_steps=100"),
+    (["landscape", "--level", "2", "--max-steps", "0"], r"max_steps must be a positive integer, got 0"),
+    (["landscape", "--level", "2", "--e-tol", "-1"], r"e_tol must be >= 0 \(a tolerance\), got -1\.0"),
+    (["landscape", "--level", "-1"], r"icosphere level must be an integer in \[0, 8\], got -1"),
     (["relax", "--reduced-volume", "0.9", "--dt", "-0.01"], r"dt must be positive and finite, got -0\.01"),
     (["relax", "--reduced-volume", "0.9", "--kappa-b", "0"], r"kappa_b must be positive and finite, got 0\.0"),
     (["relax", "--reduced-volume", "1.2"], r"--reduced-volume must lie in \(0, 1\], got 1\.2"),
@@ -186,6 +191,21 @@ def test_cli_rejects_bad_input_before_compiling(argv, msg, tmp_path, capsys, no_
     err = capsys.readouterr().err
     assert err.startswith("jaxvesicle: error: ")
     assert any(__import__("re").search(msg, line) for line in err.splitlines()), err
+
+
+@pytest.mark.parametrize("kw,msg", [
+    (dict(block_steps=0), r"block_steps must be a positive integer, got 0"),
+    (dict(max_steps=2.5), r"max_steps must be a positive integer, got 2\.5"),
+    (dict(patience=True), r"patience must be a positive integer, got True"),
+    (dict(remesh_every=-1), r"remesh_every must be an integer >= 0 \(0: never\), got -1"),
+    (dict(chi_tol=float("nan")), r"chi_tol must be >= 0 \(a tolerance\), got nan"),
+    (dict(f_tol="x"), r"f_tol must be a number >= 0, got 'x'"),
+])
+def test_run_options_are_checked_before_compiling(kw, msg, no_compile):
+    b = U.single_particle_windows([0.3], level=2)
+    with pytest.raises(ValueError, match=msg):
+        U.run_windows(b, **kw)
+    checks.check_run_options(block_steps=1, max_steps=1, remesh_every=0, f_tol=math.inf, e_tol=0.0)
 
 
 # --------------------------------------------------------------------------
