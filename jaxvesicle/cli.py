@@ -48,8 +48,8 @@ def _progress(quiet: bool, total: int, desc: str):
 
     def cb(row):
         bar.update(row["step"] - bar.n)
-        post = {"E_b/8pi kb": f"{row['E_bending_norm']:.4f}", "v": f"{row['reduced_volume']:.4f}",
-                "|f.n|/A": f"{row['max_normal_force_density']:.2e}"}
+        post = {"block": row["block"], "t": f"{row['time']:.4g}", "E_b/8pi kb": f"{row['E_bending_norm']:.4f}",
+                "v": f"{row['reduced_volume']:.4f}", "|f.n|/A": f"{row['max_normal_force_density']:.2e}"}
         chis = [k for k in row if k.startswith("chi_")]
         for k in chis:
             post[k] = f"{row[k]:.3f}"
@@ -144,7 +144,7 @@ def _cmd_landscape(args) -> int:
 
         bar.update(1)
         running = sum(s == "running" for s in info["status"])
-        bar.set_postfix({"step": int(np.max(info["step"])), "running": running,
+        bar.set_postfix({"block": info["block"], "step": int(np.max(info["step"])), "running": running,
                          "max|f.n|/A": f"{float(np.max(info['max_normal_force_density'])):.2g}",
                          "chi": " ".join(f"{c:.2f}" for c in info["chi"])}, refresh=False)
 
@@ -204,7 +204,7 @@ def _cmd_run(args) -> int:
         if bar is None:
             return
         bar.update(row["step"] - bar.n)
-        post = {"stage": row["stage"], "t": f"{row['time']:.4g}",
+        post = {"stage": row["stage"], "block": row["block"], "t": f"{row['time']:.4g}",
                 "max|f.n|/A": f"{row['max_normal_force_density']:.2g}",
                 "E_b/8pi kb": f"{row['E_bending_norm']:.3f}"}
         for k in row:
