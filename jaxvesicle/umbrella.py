@@ -34,9 +34,13 @@ from .mesh import icosphere
 
 __all__ = ["WindowBatch", "single_particle_windows", "two_particle_windows", "run_windows", "DEFAULT_RAMP"]
 
-DEFAULT_REMESH_MIN_ANGLE = 5.0
-"""Remesh a window between its scheduled remeshes as soon as a corner angle falls
-below this (degrees); see `run_windows`."""
+DEFAULT_REMESH_MIN_ANGLE = 0.0
+"""Off by default: remesh a window between its scheduled remeshes as soon as a
+corner angle falls below this many degrees (see `run_windows`). Measured at
+level 4 (FIRE): 5 degrees helped the inside particle at chi* = 0.5 (chi 0.39
+against 0.25 in 8,000 steps) but made the default outside landscape worse
+(four windows of chi* >= 0.6 stopped on inverted triangles instead of two, and
+the barrier blurred), so it is an option, not the default."""
 
 DEFAULT_RAMP = {"fire": 0.1, "euler": 0.02}
 """Largest change of a window's effective target per block, per route (module
@@ -238,10 +242,11 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     ``jax.devices()`` (all processes' devices).
 
     ``averaging``/``flips`` configure the host remesh (`remesh.regularize`).
-    A window is remeshed every ``remesh_every`` blocks and, in between, after
-    any block that left a triangle corner below ``remesh_min_angle`` degrees
-    (0: only on schedule): slivers form at a moving contact line within a
-    few hundred steps and stall it.
+    A window is remeshed every ``remesh_every`` blocks and, with
+    ``remesh_min_angle > 0``, also after any block that left a triangle
+    corner below that many degrees (slivers form at a moving contact line
+    within a few hundred steps and can stall it; see
+    `DEFAULT_REMESH_MIN_ANGLE` for what it does to the landscapes).
 
     Convergence of a window: its effective target has reached chi*, and the
     relative change of its biased energy per unit time stays below
