@@ -56,39 +56,6 @@ def safe_norm(x, axis=-1, keepdims=False):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
-_TAN_PI_8 = 0.41421356237309503  # tan(pi / 8)
-_ATAN_COEFFS = tuple((-1.0) ** k / (2 * k + 1) for k in range(21))
-
-
-def _atan_small(t):
-    """``atan(t)`` for ``|t| <= tan(pi/8)`` by its Taylor series to t^41 (error < 1e-17)."""
-    s = t * t
-    p = _ATAN_COEFFS[-1]
-    for c in _ATAN_COEFFS[-2::-1]:
-        p = p * s + c
-    return t * p
-
-
-def _corner_angle(y, x):
-    """``atan2(y, x)`` for ``y >= 0``: an angle in [0, pi] from ``|u x v|`` and ``u . v``.
-
-    Half-angle form ``theta = 2 atan(y / (r + x))`` (``pi - 2 atan(y / (r - x))``
-    for x < 0, r = hypot(x, y)): both arguments lie in [0, 1] without
-    cancellation, then one reduction to [0, tan(pi/8)] and a polynomial. It is
-    accurate to ~4e-16 and differentiable, and XLA vectorises it: measured
-    about 5x faster than ``jnp.arctan2`` in float64 on CPU, where the libm
-    call was the single most expensive operation of `compute_geometry`.
-    """
-    r = jnp.sqrt(x * x + y * y)
-    pos = x >= 0.0
-    den = jnp.where(pos, r + x, r - x)
-    t = y / jnp.where(den > 0.0, den, 1.0)      # tan of the half angle, in [0, 1]
-    big = t > _TAN_PI_8
-    a = _atan_small(jnp.where(big, (t - 1.0) / (t + 1.0), t))
-    half = 2.0 * jnp.where(big, 0.25 * jnp.pi + a, a)
-    return jnp.where(pos, half, jnp.pi - half)
-
-
 def _corners(vertices, faces):
     """Corner positions ``(F, 3, 3)``: [face, corner, xyz]."""
     return vertices[faces]
@@ -116,7 +83,7 @@ def _face_parts(vertices, faces):
     v = jnp.roll(p, -2, axis=1) - p
     dots = jnp.sum(u * v, axis=-1)             # (F, 3)
     cot = dots / dbl[:, None]                  # |u x v| = 2 A_t at every corner
-    ang = _corner_angle(dbl[:, None], dots)    # corner angle in (0, pi)
+    ang = jnp.arctan2(dbl[:, None], dots)      # corner angle in (0, pi)
     return p, e, n_raw, dbl, cot, ang
 
 

@@ -70,24 +70,3 @@ def test_window_target_sweep_does_not_recompile():
             once(targets, k)
     assert names == [], f"a target sweep recompiled: {names}"
 
-
-def test_fast_corner_angle_equals_atan2():
-    # geometry._corner_angle replaces jnp.arctan2 (the libm call was the costliest op)
-    import jax.numpy as jnp
-    import numpy as np
-
-    from jaxvesicle import geometry
-
-    r = np.random.default_rng(0)
-    y = np.abs(r.standard_normal(20000)) * 10.0 ** r.uniform(-8, 2, 20000)
-    x = r.standard_normal(20000) * 10.0 ** r.uniform(-8, 2, 20000)
-    y = np.concatenate([y, [0.0, 0.0, 1.0, 0.0, 1e-300, 1.0, 1.0]])
-    x = np.concatenate([x, [0.0, 1.0, 0.0, -1.0, -1.0, 1.0, -1.0]])
-    got = np.asarray(geometry._corner_angle(jnp.asarray(y), jnp.asarray(x)))
-    np.testing.assert_allclose(got, np.arctan2(y, x), rtol=1e-15, atol=5e-16)
-    g = jax.grad(geometry._corner_angle, argnums=(0, 1))
-    for yy, xx in ((0.3, 0.7), (0.3, -0.7), (2.0, 0.1), (0.01, -3.0)):
-        np.testing.assert_allclose(g(yy, xx), jax.grad(jnp.arctan2, argnums=(0, 1))(yy, xx), rtol=1e-13)
-    f32 = geometry._corner_angle(jnp.asarray(y[:-7], jnp.float32), jnp.asarray(x[:-7], jnp.float32))
-    assert f32.dtype == jnp.float32
-    np.testing.assert_allclose(np.asarray(f32, np.float64), np.arctan2(y[:-7], x[:-7]), atol=1e-6)
