@@ -2,7 +2,7 @@
 
 Run:  python benchmarks/extremes.py dt      [--levels 3 4 5 6] [--steps 2000]
       python benchmarks/extremes.py chi     [--levels 4] [--max-steps 10000]
-      python benchmarks/extremes.py dtype   [--level 4] [--max-steps 3000]
+      python benchmarks/extremes.py dtype   [--level 4] [--max-steps 10000] [--targets 0.05 0.5 0.9]
       python benchmarks/extremes.py all     (the three, with their defaults)
 
 ``dt``: the largest stable forward-Euler dt per mesh level, for two scenes
@@ -26,8 +26,9 @@ and the first unstable value; the table gives that bracket.
 outside and inside (8 windows in one batch per level, FIRE); prints the
 reached chi, the energies and each window's status.
 
-``dtype``: the same level-4 window scene (chi* = 0.3 and 0.7, R_p = 0.3
-outside) in float32 and float64; prints the differences in E_b and chi.
+``dtype``: the same level-4 window scene (chi* = 0.05, 0.5 and 0.9, R_p = 0.3
+outside) in float32 and float64; prints the differences in E_b and chi, and
+the same final float64 mesh evaluated in both precisions.
 """
 
 from __future__ import annotations
@@ -140,11 +141,13 @@ def run_dt(a):
     # starting brackets: with the per-vertex drag (x += dt f_i / gamma, f_i ~ kappa_b A_i / h^4) the
     # membrane limit scales like h^2 / kappa_b ~ 4^-level (measured at level 3: 0.127)
     for scene in a.scenes:
+        prev = None
         for level in a.levels:
             if scene == "particle" and level > a.particle_max_level:
                 continue
             t0 = time.perf_counter()
-            g = 0.127 * 4.0 ** (3 - level)
+            # measured: 0.127 at level 3, then / 3.7 and / 2.8 per level
+            g = (a.guess if a.guess and prev is None else prev / 3.0 if prev else 0.127 * 4.0 ** (3 - level))
             fn = membrane_stability if scene == "membrane" else particle_stability
             lo, hi = (g / 2, g * 2) if scene == "membrane" else (1e-3, 0.3)
             dts, ok, why, br = scan(fn, level, lo, hi, steps=a.steps)
@@ -157,6 +160,7 @@ def run_dt(a):
                       f"{dts.max():.3g}] | | | {wall:.0f} |", flush=True)
                 continue
             reason = why[int(np.flatnonzero(dts == br[1])[0])]
+            prev = br[0] if br[0] else None
             print(f"| {scene} | {level} | {m.n_vertices} | {e:.4f} | {br[0]:.3g} | {br[1]:.3g} | {reason} | "
                   f"{wall:.0f} |", flush=True)
 
@@ -234,8 +238,10 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=2000, help="steps per dt trial")
     ap.add_argument("--scenes", nargs="+", default=["membrane", "particle"], choices=["membrane", "particle"])
     ap.add_argument("--particle-max-level", type=int, default=4)
+    ap.add_argument("--guess", type=float, default=None,
+                    help="centre of the first membrane dt scan (default 0.127 * 4^(3 - level))")
     ap.add_argument("--max-steps", type=int, default=None)
-    ap.add_argument("--targets", type=float, nargs="+", default=[0.3, 0.7])
+    ap.add_argument("--targets", type=float, nargs="+", default=[0.05, 0.5, 0.9])
     a = ap.parse_args(argv)
     print(f"jax {jax.__version__}, backend {jax.default_backend()}, cores {os.cpu_count()}, "
           f"command: python benchmarks/extremes.py {' '.join(sys.argv[1:] if argv is None else argv)}\n")
@@ -244,7 +250,7 @@ def main(argv=None):
     if a.what in ("chi", "all"):
         run_chi(argparse.Namespace(**{**vars(a), "levels": a.levels or [4], "max_steps": a.max_steps or 10000}))
     if a.what in ("dtype", "all"):
-        run_dtype(argparse.Namespace(**{**vars(a), "max_steps": a.max_steps or 3000}))
+        run_dtype(argparse.Namespace(**{**vars(a), "max_steps": a.max_steps or 10000}))
 
 
 if __name__ == "__main__":
