@@ -106,8 +106,9 @@ def run_landscape(out: str, *, resume: bool = False, devices=None, progress=None
     t0 = time.perf_counter()
 
     def checkpoint(arrays):
-        # stats_0 is BlockStats.energies (W, 7); column 6 is E_total (bias excluded)
-        history.append({"block": int(arrays["n_blocks"]), "chi": arrays["chi"].astype(float),
+        # stats_0 is BlockStats.energies (W, 7); column 6 is E_total (bias excluded);
+        # chi is (W, P): the history keeps the mean over the particles (W,)
+        history.append({"block": int(arrays["n_blocks"]), "chi": arrays["chi"].astype(float).mean(axis=1),
                         "E_total": np.asarray(arrays["stats_0"])[:, 6].astype(float),
                         "energy_rate": arrays["rates"].astype(float),
                         "wall_s": time.perf_counter() - t0})
