@@ -16,8 +16,9 @@ with Table 1 moduli (kappa_b = 0.01, kappa_a = 1, gamma = 1):
   from one block to the next (forward Euler on a gradient flow decreases
   the energy exactly when dt is below 2 / (largest stiffness eigenvalue)).
 * **particle**: one umbrella window (R_p = 0.3 outside, chi* = 0.3, Euler,
-  remeshing every 5 blocks, as the landscape job runs it); stable when the
-  window does not diverge (`umbrella.run_windows` status) in ``--steps``.
+  remeshing as the landscape job runs it); stable when the window neither
+  diverges (`umbrella.run_windows` status) nor loses contact (chi < 0.02) in
+  ``--steps``.
 
 A geometric grid of dts is scanned, then refined between the last stable
 and the first unstable value; the table gives that bracket.
@@ -107,8 +108,11 @@ def particle_stability(level, dts, *, steps=2000, radius=0.3, target=0.3):
     b = U.single_particle_windows([target] * W, radius=radius, level=level)
     b = dataclasses.replace(b, params=dataclasses.replace(b.params, dt=jnp.asarray(dts, jnp.float64)))
     out = U.run_windows(b, route="euler", block_steps=100, max_steps=steps, e_tol=0.0)
-    ok = np.array([not r["status"].startswith("diverged") for r in out])
-    return ok, [r["status"] for r in out]
+    # an unstable dt can also kick the membrane out of the Morse well without a NaN
+    # (seen at level 2, dt = 0.012: chi fell to 5e-14): that is unstable too
+    ok = np.array([not r["status"].startswith("diverged") and r["chi"] > 0.02 for r in out])
+    return ok, [r["status"] if r["status"].startswith("diverged") or r["chi"] > 0.02
+                else f"lost contact (chi {r['chi']:.2g})" for r in out]
 
 
 def scan(fn, level, lo, hi, n=5, refine=4, **kw):

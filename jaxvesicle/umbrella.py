@@ -226,6 +226,32 @@ def _take(tree, i):
     return jax.tree_util.tree_map(lambda a: a[i], tree)
 
 
+def _frozen_window_numbers(stats, final, faces, params, eff, terms, status):
+    """Energies ``(W, 7)`` and chi ``(W, P)`` describing each window's returned mesh.
+
+    A diverged window is frozen at the state its failing block started from;
+    when a remesh came between its last good block and the failing one, its
+    last stats describe the mesh before that remesh (measured at level 4,
+    R_p = 0.2 outside, chi* = 0.95: reported chi 0.945, returned mesh 0.727),
+    and a window that diverges in its first block has no good stats at all
+    (it reported chi = NaN). Such windows are evaluated again on the returned mesh (with the effective
+    target of the failing block), so that every reported number belongs to the
+    reported mesh.
+    """
+    en = np.array(stats.energies)
+    chi = np.array(stats.chi)
+    idx = [w for w, s in enumerate(status) if s.startswith("diverged")]
+    if idx:
+        fn = jax.jit(D.energy_terms, static_argnames=("t",))
+        for w in idx:
+            s_w = _take(final, w)
+            p_w = dataclasses.replace(_take(params, w),
+                                      chi_target=jnp.asarray(eff[w], params.chi_target.dtype).reshape(-1))
+            e_w, c_w = fn(s_w.x, s_w.centers, jnp.asarray(faces[w]), p_w, t=terms)
+            en[w], chi[w] = np.asarray(e_w), np.asarray(c_w)
+    return en, chi
+
+
 def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=20_000,
                 remesh_every=5, remesh_min_angle=DEFAULT_REMESH_MIN_ANGLE, averaging="tangential",
                 flips=True, ramp=None,
@@ -400,11 +426,11 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
             checkpoint(arrays)
     final = carry.state if route == "fire" else carry
     out = []
-    en = np.asarray(stats.energies)
+    en, chi_all = _frozen_window_numbers(stats, final, faces, params, eff, terms, status)
     for w in range(W):
         e = dict(zip(D.ENERGY_NAMES, map(float, en[w])))
         out.append({
-            "chi_target": float(batch.targets[w, 0]), "chi": float(np.asarray(stats.chi)[w, 0]),
+            "chi_target": float(batch.targets[w, 0]), "chi": float(chi_all[w, 0]),
             "E_total": e["E_total"], "E_bending": e["E_bending"], "E_area": e["E_area"],
             "E_volume": e["E_volume"], "E_adhesion": e["E_adhesion"], "E_bias": e["E_bias"],
             "E_total_norm": e["E_total"] / norm, "E_bending_norm": e["E_bending"] / norm,
@@ -413,7 +439,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
             "centers": np.asarray(final.centers)[w],
         })
         if P > 1:
-            chis = np.asarray(stats.chi)[w]
+            chis = chi_all[w]
             out[-1]["chi"] = float(np.mean(chis))
             out[-1].update({f"chi_{i}": float(c) for i, c in enumerate(chis)})
             if P == 2:

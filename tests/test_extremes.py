@@ -360,8 +360,8 @@ def _assert_sensible(rows, labels):
         if r["converged"]:
             # the bias k/2 (chi - chi*)^2 holds chi within ~0.05 of chi* (dynamics.DEFAULT_K_CHI)
             assert abs(r["chi"] - target) < 0.05, tag
-        else:
-            assert r["steps"] >= 1
+        else:  # a window that diverges in its first block is frozen at step 0
+            assert r["steps"] >= (0 if r["status"].startswith("diverged") else 1), tag
 
 
 def test_extreme_targets_level3_and_float32_against_float64():
@@ -397,6 +397,18 @@ def test_float32_evaluation_of_one_mesh_matches_float64():
     eb32, chi32 = out[jnp.float32]
     assert abs(eb32 - eb64) < 1e-5 * eb64
     assert abs(chi32 - chi64) < 1e-5
+
+
+def test_a_diverged_window_reports_the_numbers_of_its_returned_mesh():
+    """A window that diverges in its first block used to report chi = NaN, and one
+    that diverges right after a remesh reported the numbers of the mesh before
+    the remesh (level 4, R_p = 0.2 outside, chi* = 0.95: 0.945 reported, 0.727
+    on the returned mesh). Every reported number now belongs to the returned mesh."""
+    b = U.single_particle_windows([0.3, 0.3], radius=0.3, level=2)
+    b = dataclasses.replace(b, params=dataclasses.replace(b.params, dt=jnp.asarray([0.003, 0.03])))
+    rows = U.run_windows(b, route="euler", block_steps=20, max_steps=100, remesh_every=1)
+    assert rows[1]["status"].startswith("diverged: NaN/inf at step")
+    _assert_sensible(rows, [(0.3, "outside", 0.3)] * 2)
 
 
 @pytest.mark.slow
