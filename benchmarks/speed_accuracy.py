@@ -721,9 +721,10 @@ def part_equilibrium(rep, grid, reference, max_steps, euler_dts):
         rows.append(r)
     # route comparison: each fast route against Euler at the same setting
     for r in rows:
-        if r["route"] == "euler" or r["status"].startswith("diverged"):
+        if r["route"] == "euler" or r["status"] != "converged":
             continue
-        eul = [e for e in rows if e["route"] == "euler" and not e["status"].startswith("diverged")
+        # only a converged Euler run defines "the same equilibrium" (a step-budget run has not arrived)
+        eul = [e for e in rows if e["route"] == "euler" and e["status"] == "converged"
                and all(e[k] == r[k] for k in ("scene", "level", "dtype", "force_mode"))]
         if not eul:
             continue
@@ -751,8 +752,8 @@ def part_equilibrium(rep, grid, reference, max_steps, euler_dts):
     for scene in ("window", "biconcave"):
         cand = [r for r in rows if r["scene"] == scene and r.get("matches_euler") is not None]
         if not cand and any(r["scene"] == scene for r in rows):
-            rep.say(f"target 3 ({scene}): no comparison: Euler diverged at every dt tried "
-                    f"({euler_dts}) or no fast route ran")
+            rep.say(f"target 3 ({scene}): no comparison: Euler did not converge at any dt tried "
+                    f"({euler_dts}), or no fast route converged")
         if cand:
             best = max(cand, key=lambda r: r["speedup_vs_euler"])
             ok = best["matches_euler"] and best["speedup_vs_euler"] >= 10
