@@ -48,14 +48,22 @@ def _progress(quiet: bool, total: int, desc: str):
 
     def cb(row):
         bar.update(row["step"] - bar.n)
-        post = {"block": row["block"], "t": f"{row['time']:.4g}", "E_b/8pi kb": f"{row['E_bending_norm']:.4f}",
-                "v": f"{row['reduced_volume']:.4f}", "|f.n|/A": f"{row['max_normal_force_density']:.2e}"}
-        chis = [k for k in row if k.startswith("chi_")]
-        for k in chis:
-            post[k] = f"{row[k]:.3f}"
-        bar.set_postfix(post, refresh=False)
+        bar.set_postfix(_postfix(row), refresh=False)
 
     return bar, cb
+
+
+def _postfix(row: dict) -> dict:
+    """Progress-bar fields of a history row: stage, block, time, E_b, v, max normal force, chi, distance."""
+    post = {"stage": row["stage"]} if "stage" in row else {}
+    post.update({"block": row["block"], "t": f"{row['time']:.4g}", "E_b/8pi kb": f"{row['E_bending_norm']:.4f}",
+                 "v": f"{row['reduced_volume']:.4f}", "|f.n|/A": f"{row['max_normal_force_density']:.2e}"})
+    for k in row:
+        if k.startswith("chi_") and k != "chi_target_eff":
+            post[k] = f"{row[k]:.3f}"
+    if "distance" in row:
+        post["d"] = f"{row['distance']:.3f}"
+    return post
 
 
 def _cmd_relax(args) -> int:
@@ -194,25 +202,7 @@ def _cmd_run(args) -> int:
         if args.max_time is not None:
             scene = scene.with_max_time(args.max_time)
         out = args.out or os.path.join("runs", scene.name)
-    bar = None
-    if not args.quiet:
-        from tqdm import tqdm
-
-        bar = tqdm(desc="run", unit="step", dynamic_ncols=True, file=sys.stderr)
-
-    def progress(row):
-        if bar is None:
-            return
-        bar.update(row["step"] - bar.n)
-        post = {"stage": row["stage"], "block": row["block"], "t": f"{row['time']:.4g}",
-                "max|f.n|/A": f"{row['max_normal_force_density']:.2g}",
-                "E_b/8pi kb": f"{row['E_bending_norm']:.3f}"}
-        for k in row:
-            if k.startswith("chi_") and k != "chi_target_eff":
-                post[k] = f"{row[k]:.3f}"
-        if "distance" in row:
-            post["d"] = f"{row['distance']:.3f}"
-        bar.set_postfix(post, refresh=False)
+    bar, progress = _progress(args.quiet, None, "run")
 
     try:
         summary = scenes.run_scene(scene if scene is not None else args.scene, out, resume=args.resume,

@@ -39,7 +39,7 @@ from .checks import check_mesh_defects, check_particles
 from .mesh import validate_mesh
 
 __all__ = ["DivergenceError", "RelaxResult", "relax", "DEFAULT_F_TOL", "DEFAULT_E_TOL",
-           "reduced_volume_vesicle", "volume_for_reduced_volume", "push_out_of_particles",
+           "reduced_volume_vesicle", "volume_for_reduced_volume", "push_out_of_particles", "ramped_targets",
            "relax_checkpoint_keys"]
 
 DEFAULT_F_TOL = 0.05
@@ -201,8 +201,7 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
     n_flipped = 0
     target = np.asarray(params.chi_target, np.float64)
     ramped = bool(terms.bias and bias_ramp is not None)
-    eff = (np.clip(target, np.asarray(e0_stats.chi) - bias_ramp, np.asarray(e0_stats.chi) + bias_ramp)
-           if ramped else target.copy())
+    eff = ramped_targets(target, e0_stats.chi, bias_ramp) if ramped else target.copy()
     if resume is not None:
         state, fire, faces = _restore(resume, state, fire)
         block, e_prev, good_streak = int(resume["block"]), float(resume["e_prev"]), int(resume["good_streak"])
@@ -255,8 +254,7 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
         good_streak = good_streak + 1 if ok else 0
         block += 1
         if ramped:
-            chi_now = np.asarray(stats.chi, np.float64)
-            eff = np.clip(target, chi_now - bias_ramp, chi_now + bias_ramp)
+            eff = ramped_targets(target, stats.chi, bias_ramp)
         if good_streak >= patience and int(state.step) >= min_steps:
             converged, reason = True, "converged"
             break
@@ -276,6 +274,18 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
                              n_flipped=n_flipped, e0=e0, scale=scale, eff=eff, history=history))
     return RelaxResult(state=state, faces=np.asarray(faces), history=history, converged=converged,
                        reason=reason, wall_time_s=_time.perf_counter() - t_start, compile_s=compile_s)
+
+
+def ramped_targets(target, chi, ramp):
+    """Effective umbrella targets: ``clip(chi*, chi - ramp, chi + ramp)`` (host numpy).
+
+    Far from its target the harmonic bias makes the Morse well too stiff for
+    the time step, so the target the dynamics sees moves towards chi* by at
+    most ``ramp`` per block. Shared by `relax` (``bias_ramp``) and the
+    umbrella windows.
+    """
+    chi = np.asarray(chi, np.float64)
+    return np.clip(np.asarray(target, np.float64), chi - ramp, chi + ramp)
 
 
 def push_out_of_particles(x, centers, radii):

@@ -70,6 +70,7 @@ import numpy as np
 
 from . import dynamics as D
 from . import energies as E
+from .geometry import total_area, vertex_normals
 
 __all__ = ["SceneError", "Scene", "ParticleSpec", "StageSpec", "load_scene", "parse_scene",
            "shipped_scenes", "scene_path", "site_center", "stage_terms", "run_scene",
@@ -471,15 +472,6 @@ def _ray_hits(x, faces, origin, direction):
     return t[hit], np.nonzero(hit)[0], np.stack([1.0 - u - v, u, v], axis=1)[hit]
 
 
-def _vertex_normals(x, faces):
-    """Area-weighted unit vertex normals ``(V, 3)`` (host numpy)."""
-    fn = np.cross(x[faces[:, 1]] - x[faces[:, 0]], x[faces[:, 2]] - x[faces[:, 0]])
-    n = np.zeros_like(x)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
-    return n / np.linalg.norm(n, axis=1, keepdims=True)
-
-
 def _min_gap(x, center, radius):
     return float(np.min(np.linalg.norm(x - center, axis=1)) - radius)
 
@@ -518,7 +510,7 @@ def site_center(x, faces, spec: ParticleSpec, *, others=(), source="<scene>", wh
     k = int(np.argmax(t))
     p = origin + t[k] * d
     # the smooth normal at the contact point: vertex normals interpolated over the hit face
-    n = bary[k] @ _vertex_normals(x, faces)[faces[ids[k]]]
+    n = bary[k] @ np.asarray(vertex_normals(x, faces))[faces[ids[k]]]
     n = n / np.linalg.norm(n)
     s = 1.0 if side == "outside" else -1.0
     R, gap = spec.radius, spec.gap
@@ -601,8 +593,7 @@ def _prepare_vesicle(scene: Scene, dtype, progress=None):
         x0, f0 = np.asarray(m.vertices, np.float64), np.asarray(m.faces)
     from .mesh import _signed_volume
 
-    area = float(np.sum(0.5 * np.linalg.norm(np.cross(x0[f0[:, 1]] - x0[f0[:, 0]],
-                                                      x0[f0[:, 2]] - x0[f0[:, 0]]), axis=1)))
+    area = float(total_area(x0, f0))
     A0 = mem["A0"] if mem["A0"] is not None else (4.0 * np.pi * ves["radius"] ** 2 if ves["mesh"] is None
                                                   else area)
     v = ves["reduced_volume"]

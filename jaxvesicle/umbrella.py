@@ -30,6 +30,7 @@ from . import dynamics as D
 from . import energies as E
 from . import remesh as R
 from .checks import check_particles, check_run_options
+from .driver import push_out_of_particles, ramped_targets
 from .mesh import icosphere
 
 __all__ = ["WindowBatch", "single_particle_windows", "two_particle_windows", "run_windows", "DEFAULT_RAMP"]
@@ -69,6 +70,34 @@ class WindowBatch:
     targets: np.ndarray
 
 
+def _check_window_args(targets, side, radius) -> np.ndarray:
+    """Validate the common window arguments; returns the targets as ``(W,)`` floats."""
+    targets = np.atleast_1d(np.asarray(targets, dtype=np.float64))
+    if targets.ndim != 1 or targets.size == 0:
+        raise ValueError(f"targets must be a non-empty list of chi* values, got {targets!r}")
+    if side not in ("outside", "inside"):
+        raise ValueError(f"side must be 'outside' or 'inside', got {side!r}")
+    if not (0 < radius < 1):
+        raise ValueError(f"particle radius must lie in (0, 1) (the vesicle radius is 1), got {radius!r}")
+    return targets
+
+
+def _window_batch(mesh, centers, p1: D.Params, terms: D.Terms, targets, dtype) -> WindowBatch:
+    """W copies of one start (mesh, ``centers (P, 3)``, params ``p1``), window w biased to
+    ``targets[w]`` for every particle."""
+    W, P = targets.size, centers.shape[0]
+    for t in targets:
+        D.make_params(radius=[1.0], chi_target=t)  # validates each target
+    params = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (W,) + a.shape), p1)
+    tg = np.repeat(targets[:, None], P, axis=1)
+    params = dataclasses.replace(params, chi_target=jnp.asarray(tg, dtype))
+    x = np.broadcast_to(mesh.vertices, (W,) + mesh.vertices.shape)
+    state = D.State(x=jnp.asarray(x, dtype), centers=jnp.asarray(np.broadcast_to(centers, (W, P, 3)), dtype),
+                    step=jnp.zeros((W,), jnp.int64), time=jnp.zeros((W,), dtype))
+    faces = np.broadcast_to(mesh.faces, (W,) + mesh.faces.shape).copy()
+    return WindowBatch(state=state, faces=faces, params=params, terms=terms, targets=tg)
+
+
 def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2.0, rho=0.01,
                             k_chi=D.DEFAULT_K_CHI, force_mode="analytic", dtype=jnp.float64,
                             **param_kw) -> WindowBatch:
@@ -82,30 +111,15 @@ def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2
       level: icosphere level; other keywords go to `dynamics.make_params`
         (Table 1 defaults, kappa_v = 0).
     """
-    targets = np.atleast_1d(np.asarray(targets, dtype=np.float64))
-    if targets.ndim != 1 or targets.size == 0:
-        raise ValueError(f"targets must be a non-empty list of chi* values, got {targets!r}")
-    if side not in ("outside", "inside"):
-        raise ValueError(f"side must be 'outside' or 'inside', got {side!r}")
-    if not (0 < radius < 1):
-        raise ValueError(f"particle radius must lie in (0, 1) (the vesicle radius is 1), got {radius!r}")
-    W = targets.size
+    targets = _check_window_args(targets, side, radius)
     mesh = icosphere(level)
     c = np.array([0.0, 0.0, 1.0 + radius if side == "outside" else 1.0 - radius])
     check_particles(mesh.vertices, mesh.faces, c[None], [radius], rho,
                     where=f" (umbrella windows, {side})")  # before anything compiles
     p1 = D.make_params(radius=[radius], u=u, rho=rho, k_chi=k_chi, dtype=dtype, **param_kw)
-    for t in targets:
-        D.make_params(radius=[radius], chi_target=t)  # validates each target
-    params = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (W,) + a.shape), p1)
-    params = dataclasses.replace(params, chi_target=jnp.asarray(targets[:, None], dtype))
-    x = np.broadcast_to(mesh.vertices, (W,) + mesh.vertices.shape)
-    state = D.State(x=jnp.asarray(x, dtype), centers=jnp.asarray(np.broadcast_to(c, (W, 1, 3)), dtype),
-                    step=jnp.zeros((W,), jnp.int64), time=jnp.zeros((W,), dtype))
-    faces = np.broadcast_to(mesh.faces, (W,) + mesh.faces.shape).copy()
     terms = D.Terms(bending=True, area=True, n_particles=1, bias=True, frame="body",
                     force_mode=force_mode)
-    return WindowBatch(state=state, faces=faces, params=params, terms=terms, targets=targets[:, None])
+    return _window_batch(mesh, c[None], p1, terms, targets, dtype)
 
 
 def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separation_deg=90.0, u=2.0,
@@ -128,16 +142,9 @@ def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separa
     """
     from .scenes import ParticleSpec, site_center
 
-    targets = np.atleast_1d(np.asarray(targets, dtype=np.float64))
-    if targets.ndim != 1 or targets.size == 0:
-        raise ValueError(f"targets must be a non-empty list of chi* values, got {targets!r}")
-    if side not in ("outside", "inside"):
-        raise ValueError(f"side must be 'outside' or 'inside', got {side!r}")
-    if not (0 < radius < 1):
-        raise ValueError(f"particle radius must lie in (0, 1) (the vesicle radius is 1), got {radius!r}")
+    targets = _check_window_args(targets, side, radius)
     if not 0.0 < separation_deg <= 180.0:
         raise ValueError(f"separation_deg must lie in (0, 180], got {separation_deg!r}")
-    W = targets.size
     mesh = icosphere(level)
     h = np.radians(separation_deg) / 2.0
     centers = np.stack([site_center(mesh.vertices, mesh.faces,
@@ -151,18 +158,9 @@ def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separa
                     where=f" (two-particle windows, {side})")  # before anything compiles
     p1 = D.make_params(radius=[radius, radius], u=u, rho=rho, k_chi=k_chi, k_ev=k_ev, mobility=mobility,
                        dtype=dtype, **param_kw)
-    for t in targets:
-        D.make_params(radius=[radius], chi_target=t)  # validates each target
-    params = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (W,) + a.shape), p1)
-    tg = np.repeat(targets[:, None], 2, axis=1)
-    params = dataclasses.replace(params, chi_target=jnp.asarray(tg, dtype))
-    x = np.broadcast_to(mesh.vertices, (W,) + mesh.vertices.shape)
-    state = D.State(x=jnp.asarray(x, dtype), centers=jnp.asarray(np.broadcast_to(centers, (W, 2, 3)), dtype),
-                    step=jnp.zeros((W,), jnp.int64), time=jnp.zeros((W,), dtype))
-    faces = np.broadcast_to(mesh.faces, (W,) + mesh.faces.shape).copy()
     terms = D.Terms(bending=True, area=True, n_particles=2, bias=True, excluded_volume=k_ev > 0,
                     frame="space", force_mode=force_mode)
-    return WindowBatch(state=state, faces=faces, params=params, terms=terms, targets=tg)
+    return _window_batch(mesh, centers, p1, terms, targets, dtype)
 
 
 @lru_cache(maxsize=None)
@@ -175,27 +173,8 @@ def _batched_block(route: str, n_steps: int, terms: D.Terms):
 
 
 def _min_angle_deg(x, faces):
-    """Smallest corner angle of a mesh in degrees (host numpy)."""
-    p = x[faces]
-    e = [p[:, (k + 1) % 3] - p[:, k] for k in range(3)]
-    m = 180.0
-    for k in range(3):
-        u, v = e[k], -e[(k + 2) % 3]
-        c = np.einsum("ij,ij->i", u, v) / (np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1))
-        m = min(m, float(np.degrees(np.arccos(np.clip(c.max(), -1.0, 1.0)))))
-    return m
-
-
-def _push_out(x, centers, radii):
-    """Project vertices that lie inside a particle radially onto its surface."""
-    x = x.copy()
-    for c, r in zip(centers, radii):
-        v = x - c
-        n = np.linalg.norm(v, axis=1)
-        inside = n < r
-        x[inside] = c + v[inside] * (r / n[inside])[:, None]
-    return x
-
+    """Smallest corner angle of a mesh in degrees (the remesher's corner angles)."""
+    return float(np.degrees(np.min(R._corner_angles(np.asarray(x, np.float64), np.asarray(faces)))))
 
 def _window_placer(devices, W):
     """A function placing a pytree with a leading window axis on the devices."""
@@ -226,6 +205,10 @@ def _take(tree, i):
     return jax.tree_util.tree_map(lambda a: a[i], tree)
 
 
+_energy_terms_jit = jax.jit(D.energy_terms, static_argnames=("t",))
+"""One compiled energy evaluation shared by every run (not one jit per call)."""
+
+
 def _frozen_window_numbers(stats, final, faces, params, eff, terms, status):
     """Energies ``(W, 7)`` and chi ``(W, P)`` describing each window's returned mesh.
 
@@ -242,7 +225,7 @@ def _frozen_window_numbers(stats, final, faces, params, eff, terms, status):
     chi = np.array(stats.chi)
     idx = [w for w, s in enumerate(status) if s.startswith("diverged")]
     if idx:
-        fn = jax.jit(D.energy_terms, static_argnames=("t",))
+        fn = _energy_terms_jit
         for w in idx:
             s_w = _take(final, w)
             p_w = dataclasses.replace(_take(params, w),
@@ -327,7 +310,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     P = batch.targets.shape[1]
     chi = np.zeros((W, P))
     rates = np.full(W, np.inf)
-    eff = np.clip(batch.targets, 0.0, ramp)  # (W, P); chi starts near 0
+    eff = ramped_targets(batch.targets, 0.0, ramp)  # (W, P); chi starts near 0
     stats = None
     n_blocks = 0
     if resume is not None:
@@ -376,7 +359,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                 status[w] = "converged"
             elif int(np.asarray(new_state.step)[w]) >= max_steps:
                 status[w] = "step budget"
-            eff[w] = np.clip(batch.targets[w], chi[w] - ramp, chi[w] + ramp)
+            eff[w] = ramped_targets(batch.targets[w], chi[w], ramp)
         if keep_old.any():
             m = jnp.asarray(keep_old)
             new_carry = jax.tree_util.tree_map(
@@ -394,10 +377,11 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                       "step": np.asarray(new_state.step).copy()})
         scheduled = bool(remesh_every) and n_blocks % remesh_every == 0
         cur = carry.state if route == "fire" else carry
-        xs = np.asarray(cur.x)
-        need = np.array([status[w] == "running" and (
-            scheduled or (remesh_min_angle > 0 and _min_angle_deg(xs[w], faces[w]) < remesh_min_angle))
-            for w in range(W)])
+        need = np.zeros(W, bool)
+        if scheduled or remesh_min_angle > 0:  # positions come to the host only when a remesh may happen
+            xs = np.asarray(cur.x)
+            need = np.array([status[w] == "running" and (
+                scheduled or _min_angle_deg(xs[w], faces[w]) < remesh_min_angle) for w in range(W)])
         if need.any():
             new_x, new_f = xs.copy(), faces.copy()
             for w in range(W):
@@ -407,7 +391,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                     # averaging at the kinked contact line pushes vertices into the
                     # particle (measured: NaN at step ~2100 at level 4): put any
                     # vertex that ended inside back on the particle surface
-                    new_x[w] = _push_out(new_x[w], np.asarray(cur.centers)[w], radii[w])
+                    new_x[w] = push_out_of_particles(new_x[w], np.asarray(cur.centers)[w], radii[w])
             faces = new_f
             cur = dataclasses.replace(cur, x=jnp.asarray(new_x, cur.x.dtype))
             if route == "fire":  # a remesh moves vertices: restart FIRE's inertia (remeshed windows)

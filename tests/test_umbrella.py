@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from jaxvesicle import umbrella as U
+from jaxvesicle.driver import push_out_of_particles
 
 
 def test_windows_are_a_batch_with_own_faces_and_targets():
@@ -44,7 +45,7 @@ def test_bad_window_input(kw, msg):
 
 def test_push_out_puts_inside_vertices_on_the_particle():
     x = np.array([[0.0, 0.0, 1.05], [0.0, 0.0, 1.7], [0.1, 0.0, 1.1]])  # in, out, in
-    y = U._push_out(x, np.array([[0.0, 0.0, 1.3]]), np.array([0.3]))
+    y = push_out_of_particles(x, np.array([[0.0, 0.0, 1.3]]), np.array([0.3]))
     d = np.linalg.norm(y - np.array([0.0, 0.0, 1.3]), axis=1)
     np.testing.assert_allclose(d[[0, 2]], 0.3)
     np.testing.assert_array_equal(y[1], x[1])
