@@ -141,7 +141,16 @@ WINDOW_RADIUS = 0.3
 MATCH_E_REL = 1e-3               # a fast route matches Euler: E_total within 0.1 %
 MATCH_CHI = 5e-3                 # and chi within 0.005
 SCENES = ("sphere", "window", "biconcave")
-ROUTES = ("euler", "fire")
+ROUTES = ("euler", "fire", "precond")
+WINDOW_ROUTES = ("euler", "fire")   # precond windows lose contact (README: Routes); not timed for windows
+PRECOND_DT = {2: 0.05, 3: 0.05, 4: 0.05, 5: 0.02, 6: 0.005}
+"""dt of the precond route per level (measured stable on the v = 0.65 vesicle at levels 3-5: 0.07
+diverges at level 3 and 0.1 at level 4; levels 2 and 6 are not measured)."""
+
+
+def route_dt(route, level):
+    """The dt a fast route runs at: Table 1's 0.01 for FIRE, `PRECOND_DT` for precond."""
+    return PRECOND_DT[level] if route == "precond" else PAPER_DT
 NORM = float(E.energy_norm(0.01))   # 8 pi kappa_b with Table 1
 
 
@@ -347,6 +356,8 @@ def _block_fn(scene, level, dtype, mode, route, n_steps):
     if route == "fire":
         carry = D.init_fire(s, p)
         run = lambda: _ready(D.run_block_fire(carry, f, p, n_steps=n_steps, terms=t)[1].energies)  # noqa: E731
+    elif route == "precond":
+        run = lambda: _ready(D.run_block_precond(s, f, p, n_steps=n_steps, terms=t)[1].energies)  # noqa: E731
     else:
         run = lambda: _ready(D.run_block(s, f, p, n_steps=n_steps, terms=t)[1].energies)  # noqa: E731
     t0, c0 = time.perf_counter(), time.process_time()
@@ -506,7 +517,7 @@ def batch_measure(level, W, steps, repeats, devices=None):
     out = []
     b = _remeshed_batch(level, W)
     distinct = int(sum(not np.array_equal(b.faces[0], b.faces[w]) for w in range(1, W)))
-    for route in ROUTES:
+    for route in WINDOW_ROUTES:
         s1, f1, p1 = _take(b.state, 0), jnp.asarray(b.faces[0]), _take(b.params, 0)
         if route == "fire":
             c1 = D.init_fire(s1, p1)
@@ -703,7 +714,7 @@ def part_equilibrium(rep, grid, reference, max_steps, euler_dts):
     exact = {"sphere": 1.0, "biconcave": continuum_biconcave()}
     rs = {k: v for k, v in (reference["scenes"] if reference else {}).items() if v.get("converged")}
     for scene, level, dtype, mode, route in grid:
-        dts = euler_dts if route == "euler" else [PAPER_DT]
+        dts = euler_dts if route == "euler" else [route_dt(route, level)]
         for k, dt in enumerate(dts):
             r = run_equilibrium(scene, level, dtype, mode, route, max_steps=int(max_steps * PAPER_DT / dt), dt=dt)
             r.update(scene=scene, level=level, dtype=dtype, force_mode=mode, route=route, dt=dt)
@@ -781,7 +792,8 @@ def default_grid(quick, levels, dtypes, modes, routes):
             if not quick or (dt, md) == ("float64", "analytic") or (lv == 4 and rt == "fire")]
     top = 4 if quick else 5
     for scene in ("window", "biconcave"):
-        grid += [(scene, lv, "float64", "analytic", rt) for lv in levels if lv <= top for rt in routes]
+        grid += [(scene, lv, "float64", "analytic", rt) for lv in levels if lv <= top for rt in routes
+                 if scene != "window" or rt in WINDOW_ROUTES]
         grid += [(scene, 4, dt, md, "fire") for dt in dtypes for md in modes
                  if (dt, md) != ("float64", "analytic") and "fire" in routes]
     return grid

@@ -66,6 +66,12 @@ def _postfix(row: dict) -> dict:
     return post
 
 
+RELAX_DEFAULT_DT = {"euler": 0.01, "fire": 0.01, "precond": 0.05}
+"""``jaxvesicle relax --dt`` when it is not given: Table 1's 0.01, and for the
+smoothed flow 0.05 (measured stable on the v = 0.65 vesicle at levels 3 and 4,
+where Euler's limit is 0.024 and 0.0048; README: Speed and accuracy)."""
+
+
 def _cmd_relax(args) -> int:
     import os
     import time
@@ -86,6 +92,8 @@ def _cmd_relax(args) -> int:
             raise ValueError(f"--from {start!r}: not 'sphere', 'prolate', 'oblate' or an existing mesh file")
         start = load(start)
     kappa_v = args.kappa_v if args.kappa_v is not None else (2.0 if v < 1.0 else 0.0)
+    if args.dt is None:
+        args.dt = RELAX_DEFAULT_DT[args.route]
     os.makedirs(args.out, exist_ok=True)
     bar, cb = _progress(args.quiet, args.max_steps, "relax")
     kb = args.kappa_b
@@ -235,15 +243,17 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--from", dest="start", default="oblate",
                     help="start shape: sphere, prolate, oblate (default) or a mesh file")
     pr.add_argument("--out", default="runs/relax", help="output folder (default runs/relax)")
-    pr.add_argument("--route", choices=["fire", "euler"], default="fire",
-                    help="fire (fast equilibrium, default) or euler (the paper's dynamics)")
+    pr.add_argument("--route", choices=["fire", "precond", "euler"], default="fire",
+                    help="fire (fast equilibrium, default), precond (smoothed gradient flow: the same "
+                         "equilibrium at a larger dt) or euler (the paper's dynamics)")
     pr.add_argument("--force-mode", choices=["analytic", "autodiff"], default="analytic")
     pr.add_argument("--dtype", choices=["float64", "float32"], default="float64")
     pr.add_argument("--kappa-b", type=float, default=0.01)
     pr.add_argument("--kappa-a", type=float, default=1.0, help="area modulus (Table 1: 1.0)")
     pr.add_argument("--kappa-v", type=float, default=None,
                     help="volume modulus (default 2.0 when v < 1, as in the paper)")
-    pr.add_argument("--dt", type=float, default=0.01, help="time step (Table 1: 0.01)")
+    pr.add_argument("--dt", type=float, default=None,
+                    help="time step (default: 0.01 for euler and fire, Table 1; 0.05 for precond)")
     pr.add_argument("--max-steps", type=int, default=20000)
     pr.add_argument("--quiet", action="store_true", help="no progress bar")
     pr.set_defaults(func=_cmd_relax)

@@ -145,9 +145,13 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
       min_steps: do not stop before this many steps.
       blowup: a total energy above ``E0 + blowup * max(|E0|, 8 pi kappa_b)``
         is a divergence.
-      route: ``"euler"`` (the paper's forward Euler, physical time) or
+      route: ``"euler"`` (the paper's forward Euler, physical time),
         ``"fire"`` (FIRE minimiser: the same forces and equilibria, many
-        fewer steps, fictitious time; see `dynamics.run_block_fire`).
+        fewer steps, fictitious time; see `dynamics.run_block_fire`) or
+        ``"precond"`` (smoothed gradient flow ``x += dt M f``: the same
+        equilibria, stable at a larger ``params.dt``, fictitious time; see
+        `dynamics.run_block_precond`). The energy rate of the convergence
+        test is per unit of each route's own time.
       bias_ramp: with a bias (``terms.bias``), move each particle's
         *effective* target towards ``params.chi_target`` by at most this much
         per block (``clip(chi*, chi - ramp, chi + ramp)``), as the umbrella
@@ -189,6 +193,8 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
         raise ValueError(f"max_steps must be positive, got {max_steps!r}")
     if route not in D.ROUTES:
         raise ValueError(f"route must be one of {D.ROUTES}, got {route!r}")
+    if route == "precond":
+        D._check_precond_terms(terms)   # before anything compiles
     if bias_ramp is not None and not bias_ramp > 0:
         raise ValueError(f"bias_ramp must be positive (or None), got {bias_ramp!r}")
     validate_mesh(np.asarray(state.x), np.asarray(faces))  # before anything compiles
@@ -222,7 +228,9 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
         t0 = _time.perf_counter()
         p_blk = (dataclasses.replace(params, chi_target=jnp.asarray(eff, params.chi_target.dtype))
                  if ramped else params)
-        if fire is None:
+        if route == "precond":
+            new_state, stats = D.run_block_precond(state, faces, p_blk, n_steps=block_steps, terms=terms)
+        elif fire is None:
             new_state, stats = D.run_block(state, faces, p_blk, n_steps=block_steps, terms=terms)
         else:
             new_fire, stats = D.run_block_fire(fire, faces, p_blk, n_steps=block_steps, terms=terms)
@@ -390,8 +398,9 @@ def reduced_volume_vesicle(v: float, *, level: int = 3, start="oblate", kappa_b:
         differs from the target (measured at level 3, v = 0.65 from an
         oblate start: v = 0.703, area -2.7%, volume +3.8%); stiff penalties
         (100, 100) reach v within 0.1%.
-      route: ``"fire"`` (default: an equilibrium fast) or ``"euler"`` (the
-        paper's dynamics); other keywords go to `relax`.
+      route: ``"fire"`` (default: an equilibrium fast), ``"precond"`` (the
+        same equilibrium, stable at a larger dt: 0.05 at levels 3-4) or
+        ``"euler"`` (the paper's dynamics); other keywords go to `relax`.
 
     Returns:
       the `RelaxResult` of the relaxation (``.state.x``, ``.faces``).

@@ -42,12 +42,13 @@ from .geometry import Geometry, compute_geometry
 __all__ = ["Terms", "Params", "State", "BlockStats", "make_params", "init_state",
            "energy_terms", "total_energy", "compute_forces", "euler_step", "run_block",
            "block_stats", "count_inverted", "FireState", "init_fire", "fire_step", "run_block_fire", "ENERGY_NAMES",
-           "ROUTES"]
+           "ROUTES", "PARTICLE_ROUTES", "PRECOND_DEFAULTS", "graph_smoother", "precond_step", "run_block_precond"]
 
-ROUTES = ("euler", "fire")
+ROUTES = ("euler", "fire", "precond")
 """Routes in time: ``"euler"`` is the paper's forward Euler (eq. 18, physical
-time); ``"fire"`` is the FIRE minimiser (same forces, same equilibria,
-fictitious time)."""
+time); ``"fire"`` is the FIRE minimiser and ``"precond"`` the smoothed
+(preconditioned) gradient flow of `run_block_precond` (same forces, same
+equilibria, fictitious time)."""
 
 DEFAULT_K_CHI = 10.0
 """Default umbrella stiffness k_chi (energy). 8 pi kappa_b = 0.25 with Table 1,
@@ -402,17 +403,28 @@ def run_block(state: State, faces, params: Params, *, n_steps: int, terms: Terms
       stops at the last finite step of the block and
       ``stats.first_bad_step`` names the failing global step.
     """
-    def body(carry, _):
-        s, bad = carry
-        s_new = euler_step(s, faces, params, terms)
-        ok = jnp.all(jnp.isfinite(s_new.x)) & jnp.all(jnp.isfinite(s_new.centers)) & (bad < 0)
-        s_out = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), s_new, s)
-        bad = jnp.where((bad < 0) & ~ok, s.step + 1, bad)
-        return (s_out, bad), None
-
-    bad0 = jnp.asarray(-1, state.step.dtype)
-    (state, bad), _ = jax.lax.scan(body, (state, bad0), None, length=n_steps)
+    state, bad = _frozen_scan(lambda s: euler_step(s, faces, params, terms), state, lambda s: s, n_steps)
     return state, block_stats(state, faces, params, terms, bad)
+
+
+def _frozen_scan(step, carry, state_of, n_steps):
+    """``n_steps`` of ``carry = step(carry)`` in a ``lax.scan`` that freezes at the first non-finite state.
+
+    ``state_of(carry)`` is its `State`. Returns ``(carry, first_bad_step)``
+    with ``first_bad_step = -1`` when every step stayed finite.
+    """
+    def body(c, _):
+        cur, bad = c
+        new = step(cur)
+        s_new, s_old = state_of(new), state_of(cur)
+        ok = jnp.all(jnp.isfinite(s_new.x)) & jnp.all(jnp.isfinite(s_new.centers)) & (bad < 0)
+        out = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, cur)
+        bad = jnp.where((bad < 0) & ~ok, s_old.step + 1, bad)
+        return (out, bad), None
+
+    bad0 = jnp.asarray(-1, state_of(carry).step.dtype)
+    (carry, bad), _ = jax.lax.scan(body, (carry, bad0), None, length=n_steps)
+    return carry, bad
 
 
 # --------------------------------------------------------------------------
@@ -492,15 +504,110 @@ def run_block_fire(fs: FireState, faces, params: Params, *, n_steps: int, terms:
     its ``time`` is fictitious. Non-finite positions freeze the state as in
     `run_block`.
     """
-    def body(carry, _):
-        f, bad = carry
-        f_new = fire_step(f, faces, params, terms)
-        ok = (jnp.all(jnp.isfinite(f_new.state.x)) & jnp.all(jnp.isfinite(f_new.state.centers))
-              & (bad < 0))
-        f_out = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), f_new, f)
-        bad = jnp.where((bad < 0) & ~ok, f.state.step + 1, bad)
-        return (f_out, bad), None
-
-    bad0 = jnp.asarray(-1, fs.state.step.dtype)
-    (fs, bad), _ = jax.lax.scan(body, (fs, bad0), None, length=n_steps)
+    fs, bad = _frozen_scan(lambda f: fire_step(f, faces, params, terms), fs, lambda f: f.state, n_steps)
     return fs, block_stats(fs.state, faces, params, terms, bad)
+
+
+# --------------------------------------------------------------------------
+# smoothed (preconditioned) gradient flow: a fast route to the same equilibria
+
+
+PRECOND_DEFAULTS = dict(sweeps=4, omega=0.4)
+"""Smoother of the ``"precond"`` route: ``M = (I - omega S)^sweeps``.
+
+Measured on the biconcave vesicle (v = 0.65, kappa_a = kappa_v = 100, level
+4): with these values the flow is stable at dt = 0.05, ten times the largest
+stable Euler dt (0.00475), and reaches Euler's equilibrium (README: Speed and
+accuracy)."""
+
+
+def graph_smoother(faces, n_vertices: int, *, sweeps: int = PRECOND_DEFAULTS["sweeps"],
+                   omega: float = PRECOND_DEFAULTS["omega"], dtype=jnp.float64):
+    """The linear smoother ``M = (I - omega S)^sweeps`` of a mesh, as a function.
+
+    ``S = D^-1/2 (D - A) D^-1/2`` is the normalised graph Laplacian of the
+    edges of ``faces`` (D: vertex degrees, A: adjacency); it depends on the
+    connectivity only, so it is fixed within a step block. Its eigenvalues lie
+    in [0, 2), so for ``0 < omega < 1/2`` M is symmetric positive definite with
+    eigenvalues in ``((1 - 2 omega)^sweeps, 1]``: ``M f = 0`` only where
+    ``f = 0``, and the flow ``x += dt M f`` has exactly the equilibria of the
+    forces f. Smooth (long-wave) fields pass almost unchanged; the mesh-scale
+    modes, whose bending stiffness limits the Euler dt, are damped.
+
+    Args:
+      faces: ``(F, 3)`` int32 (closed mesh: every edge is in two faces).
+      n_vertices: V (static).
+      sweeps, omega: the smoother (static Python numbers).
+
+    Returns:
+      ``apply(z)`` mapping ``(V, k)`` to ``(V, k)``, one graph-Laplacian
+      product (a gather and a ``segment_sum``) per sweep.
+    """
+    if not 0.0 < omega < 0.5:
+        raise ValueError(f"omega must lie in (0, 1/2) for a positive definite smoother, got {omega!r}")
+    if int(sweeps) != sweeps or sweeps < 1:
+        raise ValueError(f"sweeps must be a positive integer, got {sweeps!r}")
+    # each directed edge (a -> b) of a face appears once; its reverse is in the neighbour face
+    src = jnp.concatenate([faces[:, 0], faces[:, 1], faces[:, 2]])
+    dst = jnp.concatenate([faces[:, 1], faces[:, 2], faces[:, 0]])
+    deg = jax.ops.segment_sum(jnp.ones(src.shape, dtype), src, num_segments=n_vertices)
+    isd = (1.0 / jnp.sqrt(deg))[:, None]
+
+    def apply(z):
+        for _ in range(int(sweeps)):
+            y = z * isd
+            ly = deg[:, None] * y - jax.ops.segment_sum(y[dst], src, num_segments=n_vertices)
+            z = z - omega * (ly * isd)
+        return z
+
+    return apply
+
+
+PARTICLE_ROUTES = ("euler", "fire")
+"""The routes that take particles. The smoothed flow does not: measured on the
+R_p = 0.3 outside window at chi* = 0.5 (level 4), it lost contact again and
+again at dt = 0.05, 0.02 and 0.01 (chi fell to 0 and rewrapped) where Euler and
+FIRE keep it; with the contact-line vertices left unsmoothed (still an SPD
+operator) it ran into NaN within 2,000-7,000 steps."""
+
+
+def _check_precond_terms(t: Terms):
+    if t.adhesion:
+        raise ValueError("route 'precond' (the smoothed gradient flow) is for particle-free membranes: "
+                         "with particles it loses the contact (measured; see dynamics.PARTICLE_ROUTES). "
+                         f"Use one of {PARTICLE_ROUTES}.")
+
+
+def precond_step(state: State, faces, p: Params, t: Terms, smooth) -> State:
+    """One step of the smoothed gradient flow ``x += dt M f / gamma``.
+
+    ``smooth`` is `graph_smoother` of ``faces``. Particle-free terms only
+    (`PARTICLE_ROUTES`). Not the paper's dynamics: ``time`` is fictitious.
+    """
+    _check_precond_terms(t)
+    fx, _ = compute_forces(state.x, state.centers, faces, p, t)
+    x = state.x + p.dt * smooth(fx) / p.gamma
+    return State(x=x, centers=state.centers, step=state.step + 1, time=state.time + p.dt)
+
+
+@partial(jax.jit, static_argnames=("n_steps", "terms", "sweeps", "omega"))
+def run_block_precond(state: State, faces, params: Params, *, n_steps: int, terms: Terms,
+                      sweeps: int = PRECOND_DEFAULTS["sweeps"], omega: float = PRECOND_DEFAULTS["omega"]):
+    """``n_steps`` of the smoothed gradient flow in one ``lax.scan``; ``(State, BlockStats)``.
+
+    ``x += dt M f / gamma`` with the SPD smoother ``M`` of `graph_smoother`
+    (built once per block: the faces do not change inside it). Its fixed
+    points are those of Euler (f = 0), but the mesh-scale bending modes are
+    damped, so a much larger dt is stable (README: Speed and accuracy). Use
+    it for equilibria; its path and time are not the paper's dynamics.
+    Non-finite positions freeze the state as in `run_block`.
+
+    Raises:
+      ValueError: ``terms`` has particles (use a route of `PARTICLE_ROUTES`).
+    """
+    _check_precond_terms(terms)
+    smooth = graph_smoother(faces, state.x.shape[0], sweeps=sweeps, omega=omega, dtype=state.x.dtype)
+
+    state, bad = _frozen_scan(lambda s: precond_step(s, faces, params, terms, smooth), state,
+                              lambda s: s, n_steps)
+    return state, block_stats(state, faces, params, terms, bad)

@@ -305,7 +305,7 @@ def parse_scene(data: dict, source: str = "<scene>") -> Scene:
     _unknown(raw, _DYNAMICS, "[dynamics]", source)
     dyn.update(raw)
     _choice(dyn["frame"], ("space", "body"), "[dynamics]", "frame", source)
-    _choice(dyn["route"], D.ROUTES, "[dynamics]", "route", source)
+    _choice(dyn["route"], D.PARTICLE_ROUTES, "[dynamics]", "route", source)
     from .forces import FORCE_MODES
 
     _choice(dyn["force_mode"], FORCE_MODES, "[dynamics]", "force_mode", source)
@@ -341,7 +341,7 @@ def parse_scene(data: dict, source: str = "<scene>") -> Scene:
             steps = _number(st["max_steps"], where, "max_steps", source, positive=True, integer=True)
         route = st.get("route")
         if route is not None:
-            _choice(route, D.ROUTES, where, "route", source)
+            _choice(route, D.PARTICLE_ROUTES, where, "route", source)
         stages.append(StageSpec(name=str(st.get("name", f"stage {i}")), max_steps=steps, route=route))
 
     particles = []

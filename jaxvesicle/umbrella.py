@@ -293,8 +293,10 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
       ``chi_0, chi_1, ...`` each one's; with two, ``distance`` is the distance
       between their centres.
     """
-    if route not in D.ROUTES:
-        raise ValueError(f"route must be one of {D.ROUTES}, got {route!r}")
+    if route not in D.PARTICLE_ROUTES:
+        raise ValueError(f"route must be one of {D.PARTICLE_ROUTES} for umbrella windows, got {route!r}"
+                         + (" (the smoothed flow loses the contact: dynamics.PARTICLE_ROUTES)"
+                            if route == "precond" else ""))
     ramp = DEFAULT_RAMP[route] if ramp is None else float(ramp)
     if not ramp > 0:
         raise ValueError(f"ramp must be positive, got {ramp!r}")

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import jaxvesicle as jv
-from jaxvesicle import driver, dynamics as D, energies, remesh
+from jaxvesicle import driver, dynamics as D, energies, remesh, umbrella as U
 
 
 def _ellipsoid_state(level, aspect=1.3):
@@ -238,3 +238,82 @@ def test_cli_relax_that_diverges_says_so_and_exits_3(tmp_path, capsys):
     assert rc == 3
     err = capsys.readouterr().err
     assert err.startswith("jaxvesicle: diverged in block 0") and "Try a smaller dt (now 50)" in err
+
+
+# --------------------------------------------------------------------------
+# the smoothed (preconditioned) gradient flow, route "precond"
+
+
+def _dense(apply, n):
+    return np.asarray(apply(jnp.eye(n)))
+
+
+@pytest.mark.parametrize("sweeps,omega", [(1, 0.25), (4, 0.4)])
+def test_graph_smoother_is_symmetric_positive_definite(sweeps, omega):
+    m = jv.icosphere(1)
+    nv = m.vertices.shape[0]
+    M = _dense(D.graph_smoother(jnp.asarray(m.faces), nv, sweeps=sweeps, omega=omega), nv)
+    np.testing.assert_allclose(M, M.T, atol=1e-15)
+    lam = np.linalg.eigvalsh(M)
+    assert lam.min() > (1 - 2 * omega) ** sweeps - 1e-12 and lam.max() <= 1 + 1e-12
+    # the constant field (weighted by sqrt(degree)) is the null space of S: passed unchanged
+    deg = np.bincount(m.faces.ravel(), minlength=nv).astype(float)
+    np.testing.assert_allclose(M @ np.sqrt(deg), np.sqrt(deg), rtol=1e-13)
+    # M = (I - omega S)^sweeps with S the normalised graph Laplacian, built here in numpy
+    A = np.zeros((nv, nv))
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        A[m.faces[:, a], m.faces[:, b]] = 1.0
+    assert np.array_equal(A, A.T)
+    S = np.eye(nv) - A / np.sqrt(np.outer(deg, deg))
+    np.testing.assert_allclose(M, np.linalg.matrix_power(np.eye(nv) - omega * S, sweeps), atol=1e-14)
+
+
+def test_graph_smoother_rejects_a_non_definite_omega():
+    f = jnp.asarray(jv.icosphere(0).faces)
+    for bad in (0.0, 0.5, 0.7):
+        with pytest.raises(ValueError, match="omega must lie in"):
+            D.graph_smoother(f, 12, omega=bad)
+    with pytest.raises(ValueError, match="sweeps"):
+        D.graph_smoother(f, 12, sweeps=0)
+
+
+def test_precond_block_is_x_plus_dt_M_f():
+    s, f = _ellipsoid_state(2)
+    t = D.Terms()
+    p = D.make_params(dt=0.02)
+    fj = jnp.asarray(f)
+    fx, _ = D.compute_forces(s.x, s.centers, fj, p, t)
+    M = D.graph_smoother(fj, s.x.shape[0])
+    s1, st = D.run_block_precond(s, f, p, n_steps=1, terms=t)
+    np.testing.assert_allclose(s1.x, s.x + 0.02 * M(fx), rtol=1e-14, atol=1e-16)
+    assert int(s1.step) == 1 and float(s1.time) == pytest.approx(0.02)
+    assert int(st.first_bad_step) == -1
+
+
+def test_precond_reaches_euler_sphere_at_a_dt_where_euler_diverges():
+    s, f = _ellipsoid_state(2, 1.15)
+    t = D.Terms(bending=True, area=True)
+    kw = dict(remesh_every=0, f_tol=1e-4, e_tol=1e-6, max_steps=20000)
+    eul = driver.relax(s, f, D.make_params(dt=0.1), t, route="euler", **kw)
+    assert eul.converged
+    with pytest.raises(driver.DivergenceError):   # dt = 0.8 without the smoother (measured: step 32)
+        driver.relax(s, f, D.make_params(dt=0.8), t, route="euler", **kw)
+    pc = driver.relax(s, f, D.make_params(dt=0.8), t, route="precond", **kw)
+    # measured: 800 steps against 3700; E_total 8.6e-5 above Euler's (the smoother leaves the
+    # mesh-scale tangential modes slower when the convergence test is met)
+    assert pc.converged and pc.last["step"] * 4 < eul.last["step"]
+    np.testing.assert_allclose(pc.last["E_total"], eul.last["E_total"], rtol=2e-4)
+    np.testing.assert_allclose(np.ptp(np.asarray(pc.state.x), axis=0), np.ptp(np.asarray(eul.state.x), axis=0),
+                               rtol=1e-3)
+
+
+def test_precond_refuses_particles_before_compiling():
+    b = U.single_particle_windows([0.5], radius=0.3, side="outside", level=1)
+    s = jax.tree_util.tree_map(lambda a: a[0], b.state)
+    p = jax.tree_util.tree_map(lambda a: a[0], b.params)
+    with pytest.raises(ValueError, match="particle-free membranes"):
+        driver.relax(s, b.faces[0], p, b.terms, route="precond", max_steps=10)
+    with pytest.raises(ValueError, match="particle-free membranes"):
+        D.run_block_precond(s, b.faces[0], p, n_steps=1, terms=b.terms)
+    with pytest.raises(ValueError, match="for umbrella windows.*loses the contact"):
+        U.run_windows(b, route="precond", max_steps=10)
