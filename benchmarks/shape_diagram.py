@@ -3,7 +3,7 @@
 Relaxes particle-free vesicles (H0 = 0, kappa_b = 0.01) at reduced volumes
 v on three branches — prolate (prolate spheroid start), oblate/discocyte
 (oblate spheroid start) and stomatocyte (cup start, `jaxvesicle.mesh.cup`) —
-with FIRE, and compares E_b/(8 pi kappa_b) with the axisymmetric reference
+with FIRE (or ``--route precond``, the smoothed gradient flow, or Euler), and compares E_b/(8 pi kappa_b) with the axisymmetric reference
 minimisers of ``shared/reference/shapes_h0.csv``.
 
 Penalties: eqs. (2)-(3) are penalties, not constraints. Table 1's
@@ -14,6 +14,7 @@ kappa_a = 1, kappa_v = 2 let the bending energy move v by several per cent
 Run:
   python benchmarks/shape_diagram.py --levels 3 4 --out runs/shape_diagram
   python benchmarks/shape_diagram.py --stiffness-study
+  python benchmarks/shape_diagram.py --levels 5 --route precond --branches prolate oblate
 
 Writes ``OUT/shape_diagram.csv``, ``OUT/shape_diagram.png`` and
 ``OUT/shape_diagram.md`` (the table, errors per level, branch crossings).
@@ -76,12 +77,27 @@ def centre_to_rim(x) -> float:
     return float(np.ptp(x[near, 2]) / np.ptp(x[:, 2])) if near.sum() > 1 else float("nan")
 
 
-def run_point(v, branch, level, kappa, max_steps):
+PRECOND_DT = {3: 0.05, 4: 0.05, 5: 0.02}
+"""dt of ``--route precond`` by level when ``--dt`` is not given (measured stable on the
+v = 0.65 vesicle; README: Speed and accuracy)."""
+
+
+def default_dt(route, level):
+    """Table 1's 0.01 for FIRE and Euler; `PRECOND_DT` for the smoothed flow."""
+    if route != "precond":
+        return 0.01
+    if level not in PRECOND_DT:
+        raise SystemExit(f"no measured precond dt for level {level}: pass --dt")
+    return PRECOND_DT[level]
+
+
+def run_point(v, branch, level, kappa, max_steps, route="fire", dt=None):
     t0 = time.perf_counter()
-    row = {"level": level, "branch": branch, "v_target": v}
+    dt = default_dt(route, level) if dt is None else dt
+    row = {"level": level, "branch": branch, "v_target": v, "route": route, "dt": dt}
     try:
         res = driver.reduced_volume_vesicle(v, level=level, start=BRANCH_START[branch], kappa_a=kappa,
-                                            kappa_v=kappa, max_steps=max_steps)
+                                            kappa_v=kappa, max_steps=max_steps, route=route, dt=dt)
         x = np.asarray(res.state.x)
         row.update(v_reached=res.last["reduced_volume"],
                    E_b_norm=res.last["E_bending"] / (8 * np.pi * 0.01),
@@ -99,6 +115,18 @@ def run_point(v, branch, level, kappa, max_steps):
                    min_angle_deg=float("nan"))
     row["wall_s"] = time.perf_counter() - t0
     return row
+
+
+CSV_KEYS = ["level", "branch", "v_target", "v_reached", "E_b_norm", "E_b_ref", "rel_error", "steps",
+            "converged", "status", "asymmetry", "centre_to_rim", "min_angle_deg", "route", "dt", "wall_s"]
+
+
+def write_csv(rows, path):
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=CSV_KEYS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r[k] for k in CSV_KEYS})
 
 
 def crossings(rows, ref, level):
@@ -164,6 +192,10 @@ def main(argv=None):
                     help="reduced volumes (default: every v of the reference for that branch)")
     ap.add_argument("--kappa", type=float, default=100.0, help="kappa_a = kappa_v (default 100)")
     ap.add_argument("--max-steps", type=int, default=40000)
+    ap.add_argument("--route", choices=["fire", "precond", "euler"], default="fire",
+                    help="route to equilibrium (default fire; precond is faster at level 4 and up)")
+    ap.add_argument("--dt", type=float, default=None,
+                    help="time step (default 0.01; precond: 0.05 at levels 3-4, 0.02 at level 5)")
     ap.add_argument("--out", default="runs/shape_diagram")
     ap.add_argument("--stiffness-study", action="store_true", help="only the penalty-stiffness table")
     a = ap.parse_args(argv)
@@ -177,7 +209,7 @@ def main(argv=None):
         for b in a.branches:
             vs = a.vs if a.vs is not None else sorted(set(ref[b]) | set(EXTRA_V[b]), reverse=True)
             for v in vs:
-                r = run_point(v, b, level, a.kappa, a.max_steps)
+                r = run_point(v, b, level, a.kappa, a.max_steps, a.route, a.dt)
                 rv = ref[b].get(v)
                 r["E_b_ref"] = rv if rv is not None else float("nan")
                 r["rel_error"] = (r["E_b_norm"] - rv) / rv if rv is not None else float("nan")
@@ -185,13 +217,8 @@ def main(argv=None):
                 print(f"level {level} {b:11s} v={v:.2f}: v_reached={r['v_reached']:.4f} "
                       f"E_b={r['E_b_norm']:.4f} ref={r['E_b_ref']:.4f} err={r['rel_error']:+.2%} "
                       f"{r['status']} ({r['steps']} steps, {r['wall_s']:.1f} s)", flush=True)
-    keys = ["level", "branch", "v_target", "v_reached", "E_b_norm", "E_b_ref", "rel_error", "steps",
-            "converged", "status", "asymmetry", "centre_to_rim", "min_angle_deg", "wall_s"]
-    with open(os.path.join(a.out, "shape_diagram.csv"), "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=keys)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r[k] for k in keys})
+                write_csv(rows, os.path.join(a.out, "shape_diagram.csv"))  # after every point
+    write_csv(rows, os.path.join(a.out, "shape_diagram.csv"))
     plot(rows, ref, os.path.join(a.out, "shape_diagram.png"))
     lines = ["| level | branch | v target | v reached | E_b/(8 pi kb) | reference | error | status |",
              "|---:|---|---:|---:|---:|---:|---:|---|"]

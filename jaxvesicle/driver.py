@@ -35,7 +35,7 @@ import numpy as np
 from . import dynamics as D
 from . import energies as E
 from . import remesh as R
-from .checks import check_mesh_defects, check_particles
+from .checks import check_mesh_defects, check_particles, check_run_options
 from .mesh import validate_mesh
 
 __all__ = ["DivergenceError", "RelaxResult", "relax", "DEFAULT_F_TOL", "DEFAULT_E_TOL",
@@ -123,6 +123,7 @@ def _quality(state, faces):
 
 def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
           block_steps: int = 100, max_steps: int = 100_000, remesh_every: int = 5,
+          remesh_min_angle: float = 0.0,
           averaging: str | None = "tangential", flips: bool = True,
           f_tol: float = DEFAULT_F_TOL, e_tol: float = DEFAULT_E_TOL, patience: int = 2,
           min_steps: int = 0, blowup: float = 100.0,
@@ -138,6 +139,10 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
       block_steps: steps per jitted block (static; one compilation).
       max_steps: step budget.
       remesh_every: remesh after every this many blocks (0: never).
+      remesh_min_angle: also remesh after any block whose mesh has a corner
+        angle below this many degrees (0, the default: only on schedule).
+        The mesh quality is computed every block anyway, so this costs only
+        the extra remeshes.
       averaging: ``"tangential"`` (default: moves vertices within the tangent
         plane, changing area/volume ~20x less than the paper's), ``"paper"``
         or None; flips: run equiangulation.
@@ -195,6 +200,7 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
         raise ValueError(f"route must be one of {D.ROUTES}, got {route!r}")
     if route == "precond":
         D._check_precond_terms(terms)   # before anything compiles
+    check_run_options(remesh_every=remesh_every, remesh_min_angle=remesh_min_angle)
     if bias_ramp is not None and not bias_ramp > 0:
         raise ValueError(f"bias_ramp must be positive (or None), got {bias_ramp!r}")
     validate_mesh(np.asarray(state.x), np.asarray(faces))  # before anything compiles
@@ -297,7 +303,9 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
         if good_streak >= patience and int(state.step) >= min_steps:
             converged, reason = True, "converged"
             break
-        if remesh_every and block % remesh_every == 0 and int(state.step) < max_steps:
+        scheduled = bool(remesh_every) and block % remesh_every == 0
+        slivers = remesh_min_angle > 0 and q["min_angle_deg"] < remesh_min_angle
+        if (scheduled or slivers) and int(state.step) < max_steps:
             x, f, info = R.regularize(np.asarray(state.x), np.asarray(faces), flips=flips,
                                       averaging=averaging)
             n_flipped += info["n_flipped"]

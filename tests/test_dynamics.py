@@ -157,11 +157,15 @@ def test_sphere_relaxes_back_to_8pi_kappa():
 def test_cli_relax_writes_summary(tmp_path):
     from jaxvesicle.cli import main
 
+    # the default budget (20,000 steps). Euler: FIRE on this 162-vertex mesh makes slivers within a
+    # block (the smallest angle swings between 1 and 29 degrees, measured) and folds at step ~9,700
     rc = main(["relax", "--reduced-volume", "0.9", "--level", "2", "--from", "prolate",
                "--out", str(tmp_path), "--quiet", "--kappa-a", "100", "--kappa-v", "100",
-               "--max-steps", "2000"])  # 20,000 steps end on a fold or not, by round-off (measured)
+               "--route", "euler"])
     assert rc == 0
     s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["converged"] and s["route"] == "euler" and s["dt"] == 0.01   # measured: 3,300 steps
+    assert s["min_angle_deg"] > 20
     for k in ("reduced_volume", "E_bending_norm", "E_total", "area", "volume", "steps", "time",
               "converged", "wall_time_s", "min_angle_deg"):
         assert k in s
@@ -305,6 +309,24 @@ def test_precond_reaches_euler_sphere_at_a_dt_where_euler_diverges():
     np.testing.assert_allclose(pc.last["E_total"], eul.last["E_total"], rtol=2e-4)
     np.testing.assert_allclose(np.ptp(np.asarray(pc.state.x), axis=0), np.ptp(np.asarray(eul.state.x), axis=0),
                                rtol=1e-3)
+
+
+def test_relax_remeshes_on_slivers_when_asked(monkeypatch):
+    m = jv.icosphere(2)
+    s = D.init_state(m.vertices * np.array([1.0, 1.0, 1.4]))
+    t = D.Terms(bending=True, area=True)
+    kw = dict(block_steps=20, max_steps=100, remesh_every=0, e_tol=0.0)
+    calls = []
+    real = remesh.regularize
+    monkeypatch.setattr(driver.R, "regularize", lambda *a, **k: calls.append(1) or real(*a, **k))
+    plain = driver.relax(s, m.faces, D.make_params(), t, **kw)
+    assert len(calls) == 0 and plain.last["min_angle_deg"] > 30
+    driver.relax(s, m.faces, D.make_params(), t, remesh_min_angle=30.0, **kw)
+    assert len(calls) == 0                               # no corner below 30 degrees: no remesh
+    driver.relax(s, m.faces, D.make_params(), t, remesh_min_angle=90.0, **kw)
+    assert len(calls) == 4                               # every block but the last
+    with pytest.raises(ValueError, match="remesh_min_angle"):
+        driver.relax(s, m.faces, D.make_params(), t, remesh_min_angle=-1.0, **kw)
 
 
 def test_precond_refuses_particles_before_compiling():
