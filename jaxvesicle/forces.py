@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from . import energies as _E
-from .geometry import (Geometry, _cot_edge_terms, _face_soa, _scatter_soa, _weighted_area_gradient_soa,
+from .geometry import (Geometry, _cot_edge_terms, dot_last, _face_soa, _scatter_soa, _weighted_area_gradient_soa,
                        compute_geometry, laplace_beltrami, volume_gradient, weighted_area_gradient)
 
 __all__ = [
@@ -66,7 +66,7 @@ def autodiff(energy_fn):
 def unit_vectors(vertices, center):
     """Unit vectors ``r_i = (x_i - c)/|x_i - c|`` ``(V, 3)`` and distances ``(V,)``."""
     r = vertices - jnp.reshape(center, (1, 3))
-    dist = jnp.sqrt(jnp.sum(r * r, axis=-1))
+    dist = jnp.sqrt(dot_last(r, r))
     return r / dist[:, None], dist
 
 

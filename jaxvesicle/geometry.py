@@ -49,9 +49,25 @@ __all__ = [
 ]
 
 
+def dot_last(a, b):
+    """``sum(a * b, axis=-1)``; for a last axis of 3 written out as two additions.
+
+    XLA on CPU hands a reduction over a size-3 minor axis to a library kernel
+    that took 90-200 us for a ``(10242, 3)`` array (icosphere level 5), more than
+    the elementwise work around it; the written-out sum fuses with it.
+    """
+    if a.shape[-1] == 3:
+        return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+    return jnp.sum(a * b, axis=-1)
+
+
 def safe_norm(x, axis=-1, keepdims=False):
     """Euclidean norm whose gradient is finite (zero) at ``x = 0``."""
-    sq = jnp.sum(x * x, axis=axis, keepdims=keepdims)
+    if axis in (-1, x.ndim - 1) and x.shape[-1] == 3:
+        sq = dot_last(x, x)
+        sq = sq[..., None] if keepdims else sq
+    else:
+        sq = jnp.sum(x * x, axis=axis, keepdims=keepdims)
     pos = sq > 0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
@@ -162,6 +178,17 @@ def _face_soa(vertices, faces) -> _Faces:
     return _Faces(P=P, E=E, n=n, dbl=dbl, dots=dots, cot=cot, ang=ang, l2=l2)
 
 
+def _volume_soa(fc: _Faces):
+    """Enclosed volume ``sum_t x_a . n_t / 6`` with the unnormalised normal n_t.
+
+    Equal to ``sum_t x_a . (x_b x x_c) / 6`` (the other terms of
+    ``x_a . (x_b - x_a) x (x_c - x_a)`` vanish), but from the already
+    computed normals: 5 flops a face inside the reduction instead of 14
+    (the fused reduction was 170 us of 2.7 ms at icosphere level 5).
+    """
+    return jnp.sum(_dot3(fc.P[0], fc.n)) / 6.0
+
+
 def _mixed_corner_soa(fc: _Faces):
     """Meyer et al. (2003) mixed area of each face corner, a 3-tuple of ``(F,)``.
 
@@ -184,10 +211,16 @@ def _mixed_corner_soa(fc: _Faces):
 def _scatter_soa(cols, faces, n_vertices):
     """Sum per-corner columns onto vertices: ``cols[j][k]`` is ``(F,)`` (column j, corner k).
 
-    Returns ``(V, len(cols))``; one ``segment_sum`` for all columns.
+    Returns ``(V, len(cols))``: one ``segment_sum`` per column over its three
+    corners laid end to end, a contiguous ``(3F,)`` array. (One scatter of an
+    interleaved ``(F, 3, ncol)`` stack was 1.4x slower for the whole force
+    evaluation at icosphere level 5: XLA's CPU loop that builds the stack
+    recomputes every fused producer for each of the ``3 ncol`` interleaved
+    values of a face, and runs on one thread; measured with the XLA trace.)
     """
-    vals = jnp.stack([jnp.stack(col, axis=-1) for col in cols], axis=-1)   # (F, 3, ncol)
-    return _scatter(vals, faces, n_vertices)
+    idx = jnp.concatenate([faces[:, 0], faces[:, 1], faces[:, 2]])
+    return jnp.stack([jax.ops.segment_sum(jnp.concatenate(col), idx, num_segments=n_vertices)
+                      for col in cols], axis=-1)
 
 
 def _face_parts(vertices, faces):
@@ -304,12 +337,12 @@ def compute_geometry(vertices, faces) -> Geometry:
     n_i = vs[:, 2:5]
     n_i = n_i / safe_norm(n_i, keepdims=True)
     K = vs[:, 5:8] / (2.0 * A_i[:, None])
-    kn = jnp.sum(K * n_i, axis=-1)
+    kn = dot_last(K, n_i)
     H = 0.5 * jnp.sign(kn) * safe_norm(K)
     defect = 2.0 * jnp.pi - angle_sum
     G = defect / A_i
     area_t = 0.5 * fc.dbl
-    volume = jnp.sum(_dot3(P[0], _cross3(P[1], P[2]))) / 6.0
+    volume = _volume_soa(fc)
     stk = lambda t: jnp.stack(t, axis=-1)  # noqa: E731
     return Geometry(face_area=area_t, face_normal=stk(n_t), cot=stk(cot), angle=stk(ang),
                     corner_area=stk(corner_area), vertex_area=A_i, vertex_normal=n_i,
@@ -349,8 +382,7 @@ def total_area(vertices, faces):
 
 def enclosed_volume(vertices, faces):
     """Enclosed volume ``sum_t x_a . (x_b x x_c) / 6`` (positive for outward faces)."""
-    P = _face_soa(vertices, faces).P
-    return jnp.sum(_dot3(P[0], _cross3(P[1], P[2]))) / 6.0
+    return _volume_soa(_face_soa(vertices, faces))
 
 
 def cot_laplacian_apply(field, faces, cot):
