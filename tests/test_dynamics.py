@@ -339,3 +339,15 @@ def test_precond_refuses_particles_before_compiling():
         D.run_block_precond(s, b.faces[0], p, n_steps=1, terms=b.terms)
     with pytest.raises(ValueError, match="for umbrella windows.*loses the contact"):
         U.run_windows(b, route="precond", max_steps=10)
+
+
+def test_cli_relax_precond_uses_its_own_default_dt(tmp_path):
+    from jaxvesicle.cli import main
+
+    # level 3: on level 2 the stiff penalties limit the smoothed flow below dt = 0.05 (README)
+    rc = main(["relax", "--reduced-volume", "0.9", "--level", "3", "--from", "prolate", "--route", "precond",
+               "--out", str(tmp_path), "--quiet", "--max-steps", "6000", "--kappa-a", "100", "--kappa-v", "100"])
+    assert rc == 0
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["route"] == "precond" and s["dt"] == 0.05
+    assert s["converged"] and abs(s["reduced_volume"] - 0.9) < 0.002
