@@ -37,7 +37,7 @@ import jax.numpy as jnp
 
 from . import energies as E
 from . import forces as Fo
-from .geometry import Geometry, compute_geometry
+from .geometry import Geometry, compute_geometry, dot_last
 
 __all__ = ["Terms", "Params", "State", "BlockStats", "make_params", "init_state",
            "energy_terms", "total_energy", "compute_forces", "euler_step", "run_block",
@@ -512,8 +512,9 @@ def run_block_fire(fs: FireState, faces, params: Params, *, n_steps: int, terms:
 # smoothed (preconditioned) gradient flow: a fast route to the same equilibria
 
 
-PRECOND_DEFAULTS = dict(sweeps=4, omega=0.4)
-"""Smoother of the ``"precond"`` route: ``M = (I - omega S)^sweeps``.
+PRECOND_DEFAULTS = dict(sweeps=4, omega=0.4, max_move=0.1)
+"""Smoother of the ``"precond"`` route: ``M = (I - omega S)^sweeps``; no vertex
+moves more than ``max_move`` mean edge lengths in one step (see `precond_step`).
 
 Measured on the biconcave vesicle (v = 0.65, kappa_a = kappa_v = 100, level
 4): with these values the flow is stable at dt = 0.05, ten times the largest
@@ -578,21 +579,31 @@ def _check_precond_terms(t: Terms):
                          f"Use one of {PARTICLE_ROUTES}.")
 
 
-def precond_step(state: State, faces, p: Params, t: Terms, smooth) -> State:
-    """One step of the smoothed gradient flow ``x += dt M f / gamma``.
+def precond_step(state: State, faces, p: Params, t: Terms, smooth, max_len=None) -> State:
+    """One step of the smoothed gradient flow ``x += h M f / gamma``.
 
-    ``smooth`` is `graph_smoother` of ``faces``. Particle-free terms only
-    (`PARTICLE_ROUTES`). Not the paper's dynamics: ``time`` is fictitious.
+    ``smooth`` is `graph_smoother` of ``faces``. The step is ``h = dt``
+    unless a vertex would move farther than ``max_len`` (a length; None: no
+    limit), then ``h = max_len gamma / max_i |(M f)_i|``: a positive scalar,
+    so the fixed points stay f = 0. (Far from equilibrium, e.g. a long
+    prolate start at v = 0.6, the full dt = 0.05 diverged within 20 steps at
+    level 4.) Particle-free terms only (`PARTICLE_ROUTES`). Not the paper's
+    dynamics: ``time`` (the sum of the steps h) is fictitious.
     """
     _check_precond_terms(t)
     fx, _ = compute_forces(state.x, state.centers, faces, p, t)
-    x = state.x + p.dt * smooth(fx) / p.gamma
-    return State(x=x, centers=state.centers, step=state.step + 1, time=state.time + p.dt)
+    z = smooth(fx) / p.gamma
+    h = p.dt
+    if max_len is not None:
+        zmax = jnp.sqrt(jnp.max(dot_last(z, z)))
+        h = jnp.minimum(p.dt, max_len / jnp.maximum(zmax, 1e-300))
+    return State(x=state.x + h * z, centers=state.centers, step=state.step + 1, time=state.time + h)
 
 
-@partial(jax.jit, static_argnames=("n_steps", "terms", "sweeps", "omega"))
+@partial(jax.jit, static_argnames=("n_steps", "terms", "sweeps", "omega", "max_move"))
 def run_block_precond(state: State, faces, params: Params, *, n_steps: int, terms: Terms,
-                      sweeps: int = PRECOND_DEFAULTS["sweeps"], omega: float = PRECOND_DEFAULTS["omega"]):
+                      sweeps: int = PRECOND_DEFAULTS["sweeps"], omega: float = PRECOND_DEFAULTS["omega"],
+                      max_move: float | None = PRECOND_DEFAULTS["max_move"]):
     """``n_steps`` of the smoothed gradient flow in one ``lax.scan``; ``(State, BlockStats)``.
 
     ``x += dt M f / gamma`` with the SPD smoother ``M`` of `graph_smoother`
@@ -600,6 +611,8 @@ def run_block_precond(state: State, faces, params: Params, *, n_steps: int, term
     points are those of Euler (f = 0), but the mesh-scale bending modes are
     damped, so a much larger dt is stable (README: Speed and accuracy). Use
     it for equilibria; its path and time are not the paper's dynamics.
+    ``max_move``: the largest move of a vertex in one step, in mean edge
+    lengths of the block's start (None: no limit; see `precond_step`).
     Non-finite positions freeze the state as in `run_block`.
 
     Raises:
@@ -607,7 +620,11 @@ def run_block_precond(state: State, faces, params: Params, *, n_steps: int, term
     """
     _check_precond_terms(terms)
     smooth = graph_smoother(faces, state.x.shape[0], sweeps=sweeps, omega=omega, dtype=state.x.dtype)
+    max_len = None
+    if max_move is not None:
+        e = state.x[faces[:, 1]] - state.x[faces[:, 0]]
+        max_len = max_move * jnp.sqrt(jnp.mean(dot_last(e, e)))
 
-    state, bad = _frozen_scan(lambda s: precond_step(s, faces, params, terms, smooth), state,
+    state, bad = _frozen_scan(lambda s: precond_step(s, faces, params, terms, smooth, max_len), state,
                               lambda s: s, n_steps)
     return state, block_stats(state, faces, params, terms, bad)

@@ -294,6 +294,24 @@ def test_precond_block_is_x_plus_dt_M_f():
     assert int(st.first_bad_step) == -1
 
 
+def test_precond_step_moves_no_vertex_more_than_max_move_edge_lengths():
+    s, f = _ellipsoid_state(2, 1.6)
+    t = D.Terms(bending=True, area=True)
+    p = D.make_params(dt=100.0)
+    x0 = np.asarray(s.x)
+    e = x0[f[:, 1]] - x0[f[:, 0]]
+    h = np.sqrt(np.mean(np.sum(e * e, axis=1)))
+    s1, _ = D.run_block_precond(s, f, p, n_steps=1, terms=t)
+    move = np.linalg.norm(np.asarray(s1.x) - x0, axis=1)
+    assert move.max() == pytest.approx(0.1 * h, rel=1e-12)          # the limit is active
+    assert 0 < float(s1.time) < 100.0                                # and the step h < dt
+    fx, _ = D.compute_forces(s.x, s.centers, jnp.asarray(f), p, t)
+    z = np.asarray(D.graph_smoother(jnp.asarray(f), x0.shape[0])(fx))
+    np.testing.assert_allclose(np.asarray(s1.x), x0 + float(s1.time) * z, rtol=1e-13, atol=1e-15)
+    free, _ = D.run_block_precond(s, f, p, n_steps=1, terms=t, max_move=None)   # no limit: the full dt
+    np.testing.assert_allclose(np.asarray(free.x), x0 + 100.0 * z, rtol=1e-13, atol=1e-13)
+
+
 def test_precond_reaches_euler_sphere_at_a_dt_where_euler_diverges():
     s, f = _ellipsoid_state(2, 1.15)
     t = D.Terms(bending=True, area=True)
