@@ -121,6 +121,25 @@ CSV_KEYS = ["level", "branch", "v_target", "v_reached", "E_b_norm", "E_b_ref", "
             "converged", "status", "asymmetry", "centre_to_rim", "min_angle_deg", "route", "dt", "wall_s"]
 
 
+def merge_csv(paths):
+    """Rows of earlier ``shape_diagram.csv`` files, numbers parsed; later files win per point."""
+    by_key = {}
+    for path in paths:
+        with open(path, newline="") as fh:
+            for r in csv.DictReader(fh):
+                row = {k: r.get(k, "") for k in CSV_KEYS}
+                row["route"] = row["route"] or "fire"          # files from before --route
+                row["dt"] = float(row["dt"]) if row["dt"] else 0.01
+                row["level"] = int(row["level"])
+                for k in ("v_target", "v_reached", "E_b_norm", "E_b_ref", "rel_error", "asymmetry",
+                          "centre_to_rim", "min_angle_deg", "wall_s"):
+                    row[k] = float(row[k]) if row[k] not in ("", None) else float("nan")
+                row["steps"] = int(float(row["steps"]))
+                row["converged"] = row["converged"] == "True"
+                by_key[(row["level"], row["branch"], round(row["v_target"], 6))] = row
+    return [by_key[k] for k in sorted(by_key, key=lambda k: (k[0], list(BRANCH_START).index(k[1]), -k[2]))]
+
+
 def write_csv(rows, path):
     with open(path, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=CSV_KEYS)
@@ -198,6 +217,9 @@ def main(argv=None):
                     help="time step (default 0.01; precond: 0.05 at levels 3-4, 0.02 at level 5)")
     ap.add_argument("--out", default="runs/shape_diagram")
     ap.add_argument("--stiffness-study", action="store_true", help="only the penalty-stiffness table")
+    ap.add_argument("--from-csv", nargs="+", metavar="CSV",
+                    help="run nothing: merge earlier shape_diagram.csv files (a later file's point replaces "
+                         "an earlier one's at the same level, branch and v) into OUT's table and plot")
     a = ap.parse_args(argv)
     if a.stiffness_study:
         stiffness_study()
@@ -205,7 +227,10 @@ def main(argv=None):
     ref = load_reference()
     os.makedirs(a.out, exist_ok=True)
     rows = []
-    for level in a.levels:
+    if a.from_csv:
+        rows = merge_csv(a.from_csv)
+        a.levels = sorted({r["level"] for r in rows})
+    for level in (a.levels if not a.from_csv else []):
         for b in a.branches:
             vs = a.vs if a.vs is not None else sorted(set(ref[b]) | set(EXTRA_V[b]), reverse=True)
             for v in vs:
@@ -220,20 +245,24 @@ def main(argv=None):
                 write_csv(rows, os.path.join(a.out, "shape_diagram.csv"))  # after every point
     write_csv(rows, os.path.join(a.out, "shape_diagram.csv"))
     plot(rows, ref, os.path.join(a.out, "shape_diagram.png"))
-    lines = ["| level | branch | v target | v reached | E_b/(8 pi kb) | reference | error | status |",
-             "|---:|---|---:|---:|---:|---:|---:|---|"]
+    lines = ["| level | branch | v target | v reached | E_b/(8 pi kb) | reference | error | route | steps | status |",
+             "|---:|---|---:|---:|---:|---:|---:|---|---:|---|"]
     for r in rows:
         lines.append(f"| {r['level']} | {r['branch']} | {r['v_target']:.2f} | {r['v_reached']:.4f} | "
-                     f"{r['E_b_norm']:.4f} | {r['E_b_ref']:.4f} | {r['rel_error']:+.2%} | {r['status']} |")
-    lines += ["", "| level | mean abs. error | max abs. error | prolate/oblate crossing | oblate/stomatocyte crossing |",
-              "|---:|---:|---:|---:|---:|"]
+                     f"{r['E_b_norm']:.4f} | {r['E_b_ref']:.4f} | {r['rel_error']:+.2%} | {r['route']} | "
+                     f"{r['steps']} | {r['status']} |")
+    lines += ["", "| level | prolate: mean / max abs. error | oblate | stomatocyte | prolate/oblate crossing "
+                  "| oblate/stomatocyte crossing |", "|---:|---:|---:|---:|---:|---:|"]
     for level in a.levels:
-        errs = [abs(r["rel_error"]) for r in rows if r["level"] == level and np.isfinite(r["rel_error"])]
+        cells = []
+        for b in BRANCH_START:
+            errs = [abs(r["rel_error"]) for r in rows if r["level"] == level and r["branch"] == b
+                    and np.isfinite(r["rel_error"])]
+            cells.append(f"{np.mean(errs):.2%} / {np.max(errs):.2%} ({len(errs)})" if errs else "n/a")
         cr = crossings(rows, ref, level)
         fmt = lambda c: "none found" if c is None else f"{c:.3f}"  # noqa: E731
-        lines.append(f"| {level} | {np.mean(errs):.2%} | {np.max(errs):.2%} | "
-                     f"{fmt(cr['prolate/oblate'])} | {fmt(cr['oblate/stomatocyte'])} |" if errs else
-                     f"| {level} | n/a | n/a | n/a | n/a |")
+        lines.append(f"| {level} | " + " | ".join(cells) + f" | {fmt(cr['prolate/oblate'])} | "
+                     f"{fmt(cr['oblate/stomatocyte'])} |")
     text = "\n".join(lines)
     with open(os.path.join(a.out, "shape_diagram.md"), "w") as fh:
         fh.write(text + "\n")
