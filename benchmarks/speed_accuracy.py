@@ -12,7 +12,7 @@ Parts (``--parts``; all by default), each printed as a markdown table:
     linear in V (the fitted exponent of time vs V is printed).
 ``step``
     Time per step of a jitted step block (``dynamics.run_block`` /
-    ``run_block_fire``, 50 steps per call) for level x dtype x force mode x
+    ``run_block_fire`` / ``run_block_precond``, 50 steps per call) for level x dtype x force mode x
     route (quick mode: float64/analytic with both routes, and float32 and
     autodiff with Euler), for the two scenes: ``membrane`` (bending + area +
     volume: the sphere and the biconcave vesicle) and ``window`` (bending +
@@ -63,7 +63,11 @@ Routes. ``euler`` is the paper's forward Euler (eq. 18) at the paper's
 dt = 0.01, gamma = 1: it follows the paper's dynamics in physical time.
 ``fire`` (FIRE 2.0, starting at dt = 0.01, dt_max = 0.1) only reaches the
 equilibria of the same forces; its time is fictitious and its trajectory is
-not the paper's. Where Euler at dt = 0.01 diverges (measured: the level-4
+not the paper's. ``precond`` (the smoothed gradient flow
+``dynamics.run_block_precond``, at ``PRECOND_DT`` per level) also reaches the same
+equilibria in fictitious time, for particle-free membranes only: it is run for
+the sphere and the biconcave vesicle, not for the window (``WINDOW_ROUTES``), nor
+in the batch part. Where Euler at dt = 0.01 diverges (measured: the level-4
 biconcave start and the umbrella windows, see ``dt``), the ``euler`` route is
 rerun at the next of ``--euler-dts`` and the row says which dt it used; the
 diverged attempts are rows too.
@@ -388,6 +392,8 @@ def part_step(rep, levels, combos, repeats, n_steps=50):
         V = M.icosphere(level).vertices.shape[0]
         for scene in ("membrane", "window"):
             for dtype, mode, route in combos:
+                if scene == "window" and route not in WINDOW_ROUTES:
+                    continue
                 run, first, _ = _block_fn(scene, level, dtype, mode, route, n_steps)
                 steady = median_time(run, repeats)
                 rows.append(dict(scene=scene, level=level, V=V, dtype=dtype, force_mode=mode, route=route,
@@ -471,6 +477,8 @@ def part_compile(rep, level, modes, routes):
     for scene in ("membrane", "window"):
         for mode in modes:
             for route in routes:
+                if scene == "window" and route not in WINDOW_ROUTES:
+                    continue
                 run, first, first_cpu = _block_fn(scene, level, "float64", mode, route, 100)
                 steady = median_time(run, 2)
                 steady_cpu = cpu_time(run)
