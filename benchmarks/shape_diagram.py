@@ -91,6 +91,13 @@ def default_dt(route, level):
     return PRECOND_DT[level]
 
 
+SLIVER_DEG = 5.0
+"""A cup run that ends on its step budget with a corner below this many degrees
+is reported as stopped by a neck below mesh resolution: measured at level 3,
+v = 0.6, the remesh restores 23 degrees but within five blocks slivers form
+again (22 -> 0.5 degrees, every cycle) and the run never settles."""
+
+
 def run_point(v, branch, level, kappa, max_steps, route="fire", dt=None):
     t0 = time.perf_counter()
     dt = default_dt(route, level) if dt is None else dt
@@ -99,11 +106,15 @@ def run_point(v, branch, level, kappa, max_steps, route="fire", dt=None):
         res = driver.reduced_volume_vesicle(v, level=level, start=BRANCH_START[branch], kappa_a=kappa,
                                             kappa_v=kappa, max_steps=max_steps, route=route, dt=dt)
         x = np.asarray(res.state.x)
+        status = res.reason
+        if branch == "stomatocyte" and asymmetry(x) <= 0.02:
+            status += "; the cup opened into a symmetric discocyte"
+        elif branch == "stomatocyte" and not res.converged and res.last["min_angle_deg"] < SLIVER_DEG:
+            status = (f"stopped: neck below mesh resolution (slivers re-form between remeshes, smallest "
+                      f"angle {res.last['min_angle_deg']:.1f} deg at the end)")
         row.update(v_reached=res.last["reduced_volume"],
                    E_b_norm=res.last["E_bending"] / (8 * np.pi * 0.01),
-                   steps=res.last["step"], converged=res.converged,
-                   status=(res.reason if branch != "stomatocyte" or asymmetry(x) > 0.02
-                           else f"{res.reason}; the cup opened into a symmetric discocyte"),
+                   steps=res.last["step"], converged=res.converged, status=status,
                    asymmetry=asymmetry(x), centre_to_rim=centre_to_rim(x),
                    min_angle_deg=res.last["min_angle_deg"])
     except driver.DivergenceError as err:

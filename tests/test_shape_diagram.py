@@ -5,6 +5,7 @@ Tolerance: `benchmarks/shape_diagram.py --levels 3` measured level-3 errors of
 3% bounds that with margin, and the sign is asserted too.
 """
 import csv
+import importlib.util
 import pathlib
 
 import numpy as np
@@ -13,6 +14,10 @@ import pytest
 from jaxvesicle import driver
 
 REF = pathlib.Path(__file__).parent / "data" / "shapes_h0.csv"  # copy of shared/reference
+_spec = importlib.util.spec_from_file_location(
+    "shape_diagram", pathlib.Path(__file__).parent.parent / "benchmarks" / "shape_diagram.py")
+shape_diagram = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(shape_diagram)
 
 
 def _reference():
@@ -40,7 +45,9 @@ def test_level3_shape_energy_against_reference(v, branch, start):
 
 
 def test_cup_start_that_closes_is_stopped_with_a_clear_status():
-    # level 3 cannot resolve the stomatocyte's neck: the run must stop, not return a wrong shape
-    with pytest.raises(driver.DivergenceError, match="triangles inverted|NaN"):
-        driver.reduced_volume_vesicle(0.6, level=3, start="cup", kappa_a=100.0, kappa_v=100.0,
-                                      max_steps=20000)
+    # level 3 cannot resolve the stomatocyte's neck: the run must stop with that status, not return a
+    # wrong shape. How it stops depends on round-off: a fold (DivergenceError; the kernel before
+    # 4950cec) or slivers that re-form after every remesh until the step budget (measured since then)
+    row = shape_diagram.run_point(0.6, "stomatocyte", 3, 100.0, 20000)
+    assert not row["converged"]
+    assert row["status"].startswith("stopped: neck below mesh resolution"), row["status"]
