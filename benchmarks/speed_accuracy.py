@@ -361,7 +361,8 @@ def _block_fn(scene, level, dtype, mode, route, n_steps):
         carry = D.init_fire(s, p)
         run = lambda: _ready(D.run_block_fire(carry, f, p, n_steps=n_steps, terms=t)[1].energies)  # noqa: E731
     elif route == "precond":
-        run = lambda: _ready(D.run_block_precond(s, f, p, n_steps=n_steps, terms=t)[1].energies)  # noqa: E731
+        pc = D.init_precond(s)
+        run = lambda: _ready(D.run_block_precond(pc, f, p, n_steps=n_steps, terms=t)[1].energies)  # noqa: E731
     else:
         run = lambda: _ready(D.run_block(s, f, p, n_steps=n_steps, terms=t)[1].energies)  # noqa: E731
     t0, c0 = time.perf_counter(), time.process_time()

@@ -210,6 +210,7 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
                         np.asarray(params.radius), np.asarray(params.rho), where=" (relax start)")
     faces = jnp.asarray(faces, jnp.int32)
     fire = D.init_fire(state, params) if route == "fire" else None
+    pv = jnp.zeros_like(state.x) if route == "precond" else None   # the heavy-ball velocity
     t_start = _time.perf_counter()
     history: list = []
     e0_stats = jax.jit(D.block_stats, static_argnames=("t",))(state, faces, params, terms)
@@ -225,6 +226,11 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
     eff = ramped_targets(target, e0_stats.chi, bias_ramp) if ramped else target.copy()
     if resume is not None:
         state, fire, faces = _restore(resume, state, fire)
+        if pv is not None:
+            if "precond_v" not in resume:
+                raise ValueError("resume: the checkpoint has no precond velocity; resume with the route "
+                                 "it was run with")
+            pv = jnp.asarray(resume["precond_v"], state.x.dtype)
         block, e_prev, good_streak = int(resume["block"]), float(resume["e_prev"]), int(resume["good_streak"])
         n_flipped, e0, scale = int(resume["n_flipped"]), float(resume["e0"]), float(resume["scale"])
         eff = np.asarray(resume["eff"], np.float64).copy()
@@ -235,7 +241,9 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
         p_blk = (dataclasses.replace(params, chi_target=jnp.asarray(eff, params.chi_target.dtype))
                  if ramped else params)
         if route == "precond":
-            new_state, stats = D.run_block_precond(state, faces, p_blk, n_steps=block_steps, terms=terms)
+            new_pc, stats = D.run_block_precond(D.PrecondState(state=state, v=pv), faces, p_blk,
+                                                n_steps=block_steps, terms=terms)
+            new_state, new_pv = new_pc.state, new_pc.v
         elif fire is None:
             new_state, stats = D.run_block(state, faces, p_blk, n_steps=block_steps, terms=terms)
         else:
@@ -270,6 +278,8 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
                         new_fire = dataclasses.replace(
                             new_fire, state=new_state, v=jnp.zeros_like(new_fire.v),
                             alpha=jnp.full_like(new_fire.alpha, D.FIRE_DEFAULTS["alpha0"]))
+                    if pv is not None:
+                        new_pv = jnp.zeros_like(new_pv)
         elif not math.isfinite(etot) or etot > e0 + blowup * scale:
             problem = f"energy blew up ({etot:.4g}, started at {e0:.4g})"
         if problem is not None:
@@ -285,6 +295,8 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
         state = new_state
         if fire is not None:
             fire = new_fire
+        if pv is not None:
+            pv = new_pv
         q = _quality(state, faces)
         row = _row(block, state, stats, dt_block, e_prev, q, n_flipped, _time.perf_counter() - t_start)
         row["repaired"] = repaired
@@ -315,9 +327,11 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
             if fire is not None:  # a remesh moves vertices: restart FIRE's inertia
                 fire = dataclasses.replace(fire, state=state, v=jnp.zeros_like(fire.v),
                                            alpha=jnp.full_like(fire.alpha, D.FIRE_DEFAULTS["alpha0"]))
+            if pv is not None:    # and the heavy ball's
+                pv = jnp.zeros_like(pv)
             faces = jnp.asarray(f, jnp.int32)
         if checkpoint is not None:
-            checkpoint(_pack(state, fire, faces, block=block, e_prev=e_prev, good_streak=good_streak,
+            checkpoint(_pack(state, fire, faces, pv=pv, block=block, e_prev=e_prev, good_streak=good_streak,
                              n_flipped=n_flipped, e0=e0, scale=scale, eff=eff, history=history))
     return RelaxResult(state=state, faces=np.asarray(faces), history=history, converged=converged,
                        reason=reason, wall_time_s=_time.perf_counter() - t_start, compile_s=compile_s)
@@ -353,17 +367,20 @@ def push_out_of_particles(x, centers, radii):
 
 relax_checkpoint_keys = ("state_x", "state_centers", "state_step", "state_time", "faces", "block",
                          "e_prev", "good_streak", "n_flipped", "e0", "scale", "eff", "history",
-                         "fire_v", "fire_vc", "fire_dt", "fire_alpha", "fire_n_pos")
-"""Keys of the dict `relax` hands to ``checkpoint`` (the fire_* ones only on the FIRE route)."""
+                         "fire_v", "fire_vc", "fire_dt", "fire_alpha", "fire_n_pos", "precond_v")
+"""Keys of the dict `relax` hands to ``checkpoint`` (the fire_* ones only on the FIRE route,
+``precond_v`` only on the precond route)."""
 
 
-def _pack(state, fire, faces, **scalars):
+def _pack(state, fire, faces, pv=None, **scalars):
     out = {"state_x": np.asarray(state.x), "state_centers": np.asarray(state.centers),
            "state_step": np.asarray(state.step), "state_time": np.asarray(state.time),
            "faces": np.asarray(faces)}
     if fire is not None:
         out.update(fire_v=np.asarray(fire.v), fire_vc=np.asarray(fire.vc), fire_dt=np.asarray(fire.dt),
                    fire_alpha=np.asarray(fire.alpha), fire_n_pos=np.asarray(fire.n_pos))
+    if pv is not None:
+        out["precond_v"] = np.asarray(pv)
     scalars["history"] = list(scalars["history"])
     out.update(scalars)
     return out

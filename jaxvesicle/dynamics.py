@@ -42,7 +42,8 @@ from .geometry import Geometry, compute_geometry, dot_last
 __all__ = ["Terms", "Params", "State", "BlockStats", "make_params", "init_state",
            "energy_terms", "total_energy", "compute_forces", "euler_step", "run_block",
            "block_stats", "count_inverted", "FireState", "init_fire", "fire_step", "run_block_fire", "ENERGY_NAMES",
-           "ROUTES", "PARTICLE_ROUTES", "PRECOND_DEFAULTS", "graph_smoother", "precond_step", "run_block_precond"]
+           "ROUTES", "PARTICLE_ROUTES", "PRECOND_DEFAULTS", "graph_smoother", "PrecondState", "init_precond", "precond_step",
+           "run_block_precond"]
 
 ROUTES = ("euler", "fire", "precond")
 """Routes in time: ``"euler"`` is the paper's forward Euler (eq. 18, physical
@@ -512,9 +513,10 @@ def run_block_fire(fs: FireState, faces, params: Params, *, n_steps: int, terms:
 # smoothed (preconditioned) gradient flow: a fast route to the same equilibria
 
 
-PRECOND_DEFAULTS = dict(sweeps=4, omega=0.4, max_move=0.1)
-"""Smoother of the ``"precond"`` route: ``M = (I - omega S)^sweeps``; no vertex
-moves more than ``max_move`` mean edge lengths in one step (see `precond_step`).
+PRECOND_DEFAULTS = dict(sweeps=4, omega=0.4, max_move=0.1, beta=0.8)
+"""The ``"precond"`` route: smoother ``M = (I - omega S)^sweeps``; a step of
+``M f`` is shortened so that it moves no vertex more than ``max_move`` mean
+edge lengths; heavy-ball momentum ``beta`` (see `precond_step`).
 
 Measured on the biconcave vesicle (v = 0.65, kappa_a = kappa_v = 100, level
 4): with these values the flow is stable at dt = 0.05, ten times the largest
@@ -579,52 +581,75 @@ def _check_precond_terms(t: Terms):
                          f"Use one of {PARTICLE_ROUTES}.")
 
 
-def precond_step(state: State, faces, p: Params, t: Terms, smooth, max_len=None) -> State:
-    """One step of the smoothed gradient flow ``x += h M f / gamma``.
+@_pytree
+@dataclasses.dataclass(frozen=True)
+class PrecondState:
+    """State of the smoothed flow: the `State` and the heavy-ball velocity ``v (V, 3)``."""
+
+    state: State
+    v: jax.Array
+
+
+def init_precond(state: State) -> PrecondState:
+    """A `PrecondState` at rest."""
+    return PrecondState(state=state, v=jnp.zeros_like(state.x))
+
+
+def precond_step(ps: PrecondState, faces, p: Params, t: Terms, smooth, max_len=None,
+                 beta: float = PRECOND_DEFAULTS["beta"]) -> PrecondState:
+    """One step of the smoothed heavy-ball flow ``v = beta v + h M f / gamma``, ``x += v``.
 
     ``smooth`` is `graph_smoother` of ``faces``. The step is ``h = dt``
-    unless a vertex would move farther than ``max_len`` (a length; None: no
-    limit), then ``h = max_len gamma / max_i |(M f)_i|``: a positive scalar,
-    so the fixed points stay f = 0. (Far from equilibrium, e.g. a long
-    prolate start at v = 0.6, the full dt = 0.05 diverged within 20 steps at
-    level 4.) Particle-free terms only (`PARTICLE_ROUTES`). Not the paper's
-    dynamics: ``time`` (the sum of the steps h) is fictitious.
+    unless ``h M f / gamma`` would move a vertex farther than ``max_len`` (a
+    length; None: no limit), then ``h = max_len gamma / max_i |(M f)_i|``.
+    Both h and the momentum (Polyak's heavy ball, ``0 <= beta < 1``) leave the
+    fixed points at f = 0 (with v = 0). (Far from equilibrium, e.g. a long
+    prolate start at v = 0.6, dt = 0.05 without the limit diverged within 20
+    steps at level 4.) Particle-free terms only (`PARTICLE_ROUTES`). Not the
+    paper's dynamics: ``time`` (the sum of the steps h) is fictitious.
     """
     _check_precond_terms(t)
-    fx, _ = compute_forces(state.x, state.centers, faces, p, t)
+    s = ps.state
+    fx, _ = compute_forces(s.x, s.centers, faces, p, t)
     z = smooth(fx) / p.gamma
     h = p.dt
     if max_len is not None:
         zmax = jnp.sqrt(jnp.max(dot_last(z, z)))
         h = jnp.minimum(p.dt, max_len / jnp.maximum(zmax, 1e-300))
-    return State(x=state.x + h * z, centers=state.centers, step=state.step + 1, time=state.time + h)
+    v = beta * ps.v + h * z
+    return PrecondState(state=State(x=s.x + v, centers=s.centers, step=s.step + 1, time=s.time + h), v=v)
 
 
-@partial(jax.jit, static_argnames=("n_steps", "terms", "sweeps", "omega", "max_move"))
-def run_block_precond(state: State, faces, params: Params, *, n_steps: int, terms: Terms,
+@partial(jax.jit, static_argnames=("n_steps", "terms", "sweeps", "omega", "max_move", "beta"))
+def run_block_precond(ps: PrecondState, faces, params: Params, *, n_steps: int, terms: Terms,
                       sweeps: int = PRECOND_DEFAULTS["sweeps"], omega: float = PRECOND_DEFAULTS["omega"],
-                      max_move: float | None = PRECOND_DEFAULTS["max_move"]):
-    """``n_steps`` of the smoothed gradient flow in one ``lax.scan``; ``(State, BlockStats)``.
+                      max_move: float | None = PRECOND_DEFAULTS["max_move"],
+                      beta: float = PRECOND_DEFAULTS["beta"]):
+    """``n_steps`` of the smoothed flow in one ``lax.scan``; ``(PrecondState, BlockStats)``.
 
-    ``x += dt M f / gamma`` with the SPD smoother ``M`` of `graph_smoother`
+    ``v = beta v + dt M f / gamma``, ``x += v`` with the SPD smoother ``M`` of `graph_smoother`
     (built once per block: the faces do not change inside it). Its fixed
     points are those of Euler (f = 0), but the mesh-scale bending modes are
     damped, so a much larger dt is stable (README: Speed and accuracy). Use
     it for equilibria; its path and time are not the paper's dynamics.
-    ``max_move``: the largest move of a vertex in one step, in mean edge
-    lengths of the block's start (None: no limit; see `precond_step`).
+    ``max_move``: the largest move of a vertex by ``dt M f`` in one step, in
+    mean edge lengths of the block's start (None: no limit); ``beta``: the
+    momentum (0: plain smoothed gradient flow); see `precond_step`.
     Non-finite positions freeze the state as in `run_block`.
 
     Raises:
       ValueError: ``terms`` has particles (use a route of `PARTICLE_ROUTES`).
     """
     _check_precond_terms(terms)
-    smooth = graph_smoother(faces, state.x.shape[0], sweeps=sweeps, omega=omega, dtype=state.x.dtype)
+    if not 0.0 <= beta < 1.0:
+        raise ValueError(f"beta (momentum) must lie in [0, 1), got {beta!r}")
+    x0 = ps.state.x
+    smooth = graph_smoother(faces, x0.shape[0], sweeps=sweeps, omega=omega, dtype=x0.dtype)
     max_len = None
     if max_move is not None:
-        e = state.x[faces[:, 1]] - state.x[faces[:, 0]]
+        e = x0[faces[:, 1]] - x0[faces[:, 0]]
         max_len = max_move * jnp.sqrt(jnp.mean(dot_last(e, e)))
 
-    state, bad = _frozen_scan(lambda s: precond_step(s, faces, params, terms, smooth, max_len), state,
-                              lambda s: s, n_steps)
-    return state, block_stats(state, faces, params, terms, bad)
+    ps, bad = _frozen_scan(lambda c: precond_step(c, faces, params, terms, smooth, max_len, beta), ps,
+                           lambda c: c.state, n_steps)
+    return ps, block_stats(ps.state, faces, params, terms, bad)

@@ -288,10 +288,18 @@ def test_precond_block_is_x_plus_dt_M_f():
     fj = jnp.asarray(f)
     fx, _ = D.compute_forces(s.x, s.centers, fj, p, t)
     M = D.graph_smoother(fj, s.x.shape[0])
-    s1, st = D.run_block_precond(s, f, p, n_steps=1, terms=t)
+    pc, st = D.run_block_precond(D.init_precond(s), f, p, n_steps=1, terms=t)
+    s1 = pc.state
     np.testing.assert_allclose(s1.x, s.x + 0.02 * M(fx), rtol=1e-14, atol=1e-16)
+    np.testing.assert_allclose(pc.v, 0.02 * M(fx), rtol=1e-14, atol=1e-16)
     assert int(s1.step) == 1 and float(s1.time) == pytest.approx(0.02)
     assert int(st.first_bad_step) == -1
+    # the second step adds the heavy-ball momentum beta v (default 0.8) to dt M f
+    pc2, _ = D.run_block_precond(pc, f, p, n_steps=1, terms=t)
+    fx1, _ = D.compute_forces(s1.x, s.centers, fj, p, t)
+    np.testing.assert_allclose(pc2.state.x, s1.x + 0.8 * pc.v + 0.02 * M(fx1), rtol=1e-13, atol=1e-16)
+    with pytest.raises(ValueError, match="beta"):
+        D.run_block_precond(pc, f, p, n_steps=1, terms=t, beta=1.0)
 
 
 def test_precond_step_moves_no_vertex_more_than_max_move_edge_lengths():
@@ -301,15 +309,15 @@ def test_precond_step_moves_no_vertex_more_than_max_move_edge_lengths():
     x0 = np.asarray(s.x)
     e = x0[f[:, 1]] - x0[f[:, 0]]
     h = np.sqrt(np.mean(np.sum(e * e, axis=1)))
-    s1, _ = D.run_block_precond(s, f, p, n_steps=1, terms=t)
+    s1 = D.run_block_precond(D.init_precond(s), f, p, n_steps=1, terms=t)[0].state
     move = np.linalg.norm(np.asarray(s1.x) - x0, axis=1)
     assert move.max() == pytest.approx(0.1 * h, rel=1e-12)          # the limit is active
     assert 0 < float(s1.time) < 100.0                                # and the step h < dt
     fx, _ = D.compute_forces(s.x, s.centers, jnp.asarray(f), p, t)
     z = np.asarray(D.graph_smoother(jnp.asarray(f), x0.shape[0])(fx))
     np.testing.assert_allclose(np.asarray(s1.x), x0 + float(s1.time) * z, rtol=1e-13, atol=1e-15)
-    free, _ = D.run_block_precond(s, f, p, n_steps=1, terms=t, max_move=None)   # no limit: the full dt
-    np.testing.assert_allclose(np.asarray(free.x), x0 + 100.0 * z, rtol=1e-13, atol=1e-13)
+    free = D.run_block_precond(D.init_precond(s), f, p, n_steps=1, terms=t, max_move=None)[0].state
+    np.testing.assert_allclose(np.asarray(free.x), x0 + 100.0 * z, rtol=1e-13, atol=1e-13)   # the full dt
 
 
 def test_precond_reaches_euler_sphere_at_a_dt_where_euler_diverges():
@@ -354,7 +362,7 @@ def test_precond_refuses_particles_before_compiling():
     with pytest.raises(ValueError, match="particle-free membranes"):
         driver.relax(s, b.faces[0], p, b.terms, route="precond", max_steps=10)
     with pytest.raises(ValueError, match="particle-free membranes"):
-        D.run_block_precond(s, b.faces[0], p, n_steps=1, terms=b.terms)
+        D.run_block_precond(D.init_precond(s), b.faces[0], p, n_steps=1, terms=b.terms)
     with pytest.raises(ValueError, match="for umbrella windows.*loses the contact"):
         U.run_windows(b, route="precond", max_steps=10)
 
