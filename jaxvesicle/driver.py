@@ -153,8 +153,9 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
       route: ``"euler"`` (the paper's forward Euler, physical time),
         ``"fire"`` (FIRE minimiser: the same forces and equilibria, many
         fewer steps, fictitious time; see `dynamics.run_block_fire`) or
-        ``"precond"`` (smoothed gradient flow ``x += dt M f``: the same
-        equilibria, stable at a larger ``params.dt``, fictitious time; see
+        ``"precond"`` (smoothed heavy-ball flow ``v = beta v + dt M f``,
+        ``x += v``: the same equilibria, stable at a larger ``params.dt``,
+        fictitious time; the velocity restarts at every remesh; see
         `dynamics.run_block_precond`). The energy rate of the convergence
         test is per unit of each route's own time.
       bias_ramp: with a bias (``terms.bias``), move each particle's

@@ -48,7 +48,7 @@ __all__ = ["Terms", "Params", "State", "BlockStats", "make_params", "init_state"
 ROUTES = ("euler", "fire", "precond")
 """Routes in time: ``"euler"`` is the paper's forward Euler (eq. 18, physical
 time); ``"fire"`` is the FIRE minimiser and ``"precond"`` the smoothed
-(preconditioned) gradient flow of `run_block_precond` (same forces, same
+(preconditioned) heavy-ball flow of `run_block_precond` (same forces, same
 equilibria, fictitious time)."""
 
 DEFAULT_K_CHI = 10.0
