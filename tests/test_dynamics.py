@@ -377,3 +377,18 @@ def test_cli_relax_precond_uses_its_own_default_dt(tmp_path):
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["route"] == "precond" and s["dt"] == 0.05
     assert s["converged"] and abs(s["reduced_volume"] - 0.9) < 0.002
+
+
+@pytest.mark.parametrize("route", ["precond", "fire"])
+def test_relax_resumes_from_a_checkpoint_to_the_same_result(route):
+    s, f = _ellipsoid_state(2, 1.3)
+    t = D.Terms(bending=True, area=True)
+    p = D.make_params(dt=0.02)
+    kw = dict(block_steps=50, max_steps=600, remesh_every=3, e_tol=0.0, route=route)
+    saved = []
+    full = driver.relax(s, f, p, t, checkpoint=saved.append, **kw)
+    cut = saved[4]                                   # after block 5 (and its remesh, if any)
+    assert ("precond_v" in cut) == (route == "precond") and ("fire_v" in cut) == (route == "fire")
+    resumed = driver.relax(s, f, p, t, resume=cut, **kw)
+    np.testing.assert_array_equal(np.asarray(resumed.state.x), np.asarray(full.state.x))
+    assert resumed.last["E_total"] == full.last["E_total"]
