@@ -836,6 +836,15 @@ def load_rows(paths):
     return rows
 
 
+def _latest(rows, key):
+    """One row per ``key`` (a tuple of column names): the last one, so a later run replaces an
+    earlier one when several CSVs are merged (``--plot-only``); sorted by the key."""
+    out = {}
+    for r in rows:
+        out[tuple(r[k] for k in key)] = r
+    return [out[k] for k in sorted(out)]
+
+
 def plot(rows, path):
     import matplotlib
 
@@ -850,7 +859,7 @@ def plot(rows, path):
                     key=lambda r: r["V"])
         ax.loglog([r["V"] for r in rs], [r["ms_per_step"] for r in rs], "o-" if key[0] == "window" else "s--",
                   label=" ".join(key), lw=1, ms=3)
-    kern = [r for r in rows if r["part"] == "kernel" and r["dtype"] == "float64"]
+    kern = _latest([r for r in rows if r["part"] == "kernel" and r["dtype"] == "float64"], ("level",))
     if kern:
         ax.loglog([r["V"] for r in kern], [r["numba_bending_ms"] for r in kern], "k:", lw=2,
                   label="numba bending energy alone")
@@ -862,9 +871,10 @@ def plot(rows, path):
     ax.legend(fontsize=5, ncol=2)
 
     ax = axes[1]
-    eq = [r for r in rows if r["part"] == "equilibrium" and not str(r["status"]).startswith("diverged")]
+    eq = _latest([r for r in rows if r["part"] == "equilibrium" and not str(r["status"]).startswith("diverged")],
+                 ("scene", "level", "dtype", "force_mode", "route"))
     marker = {"sphere": "o", "window": "^", "biconcave": "s"}
-    color = {"euler": "C0", "fire": "C1"}
+    color = {"euler": "C0", "fire": "C1", "precond": "C2"}
     for r in eq:
         err = r.get("err_E_total")
         if err is None or not np.isfinite(err):
@@ -935,7 +945,8 @@ def main(argv=None):
     ap.add_argument("--out", default="runs/speed_accuracy")
     ap.add_argument("--plot", default="docs/speed_accuracy.png")
     ap.add_argument("--plot-only", nargs="+", metavar="CSV",
-                    help="only redraw the plot from earlier speed_accuracy.csv files (merged)")
+                    help="only redraw the plot from earlier speed_accuracy.csv files (merged; for the kernel "
+                         "and equilibrium panels a later file's row replaces an earlier one's)")
     ap.add_argument("--_batch-worker", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     a.levels = a.levels or ([3, 4] if a.quick else [3, 4, 5, 6])
