@@ -3,7 +3,8 @@
 Relaxes particle-free vesicles (H0 = 0, kappa_b = 0.01) at reduced volumes
 v on three branches — prolate (prolate spheroid start), oblate/discocyte
 (oblate spheroid start) and stomatocyte (cup start, `jaxvesicle.mesh.cup`) —
-with FIRE (or ``--route precond``, the smoothed gradient flow, or Euler), and compares E_b/(8 pi kappa_b) with the axisymmetric reference
+with FIRE (or ``--route precond``, the smoothed heavy-ball flow, or Euler), and compares
+E_b/(8 pi kappa_b) with the axisymmetric reference
 minimisers of ``shared/reference/shapes_h0.csv``.
 
 Penalties: eqs. (2)-(3) are penalties, not constraints. Table 1's

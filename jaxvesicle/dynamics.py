@@ -42,8 +42,8 @@ from .geometry import Geometry, compute_geometry, dot_last
 __all__ = ["Terms", "Params", "State", "BlockStats", "make_params", "init_state",
            "energy_terms", "total_energy", "compute_forces", "euler_step", "run_block",
            "block_stats", "count_inverted", "FireState", "init_fire", "fire_step", "run_block_fire", "ENERGY_NAMES",
-           "ROUTES", "PARTICLE_ROUTES", "PRECOND_DEFAULTS", "graph_smoother", "PrecondState", "init_precond", "precond_step",
-           "run_block_precond"]
+           "ROUTES", "PARTICLE_ROUTES", "PRECOND_DEFAULTS", "graph_smoother", "PrecondState", "init_precond",
+           "precond_step", "run_block_precond"]
 
 ROUTES = ("euler", "fire", "precond")
 """Routes in time: ``"euler"`` is the paper's forward Euler (eq. 18, physical
