@@ -241,6 +241,7 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
         t0 = _time.perf_counter()
         p_blk = (dataclasses.replace(params, chi_target=jnp.asarray(eff, params.chi_target.dtype))
                  if ramped else params)
+        new_fire = new_pv = None
         if route == "precond":
             new_pc, stats = D.run_block_precond(D.PrecondState(state=state, v=pv), faces, p_blk,
                                                 n_steps=block_steps, terms=terms)
@@ -275,12 +276,7 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
                     n_flipped += info["n_flipped"]
                     new_state = dataclasses.replace(new_state, x=jnp.asarray(x, new_state.x.dtype))
                     faces = jnp.asarray(f, jnp.int32)
-                    if fire is not None:
-                        new_fire = dataclasses.replace(
-                            new_fire, state=new_state, v=jnp.zeros_like(new_fire.v),
-                            alpha=jnp.full_like(new_fire.alpha, D.FIRE_DEFAULTS["alpha0"]))
-                    if pv is not None:
-                        new_pv = jnp.zeros_like(new_pv)
+                    new_fire, new_pv = _restart_inertia(new_fire, new_pv, new_state)
         elif not math.isfinite(etot) or etot > e0 + blowup * scale:
             problem = f"energy blew up ({etot:.4g}, started at {e0:.4g})"
         if problem is not None:
@@ -325,17 +321,27 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
             if terms.adhesion:  # averaging at a contact line can push vertices into a particle
                 x = push_out_of_particles(x, np.asarray(state.centers), np.asarray(params.radius))
             state = dataclasses.replace(state, x=jnp.asarray(x, state.x.dtype))
-            if fire is not None:  # a remesh moves vertices: restart FIRE's inertia
-                fire = dataclasses.replace(fire, state=state, v=jnp.zeros_like(fire.v),
-                                           alpha=jnp.full_like(fire.alpha, D.FIRE_DEFAULTS["alpha0"]))
-            if pv is not None:    # and the heavy ball's
-                pv = jnp.zeros_like(pv)
+            fire, pv = _restart_inertia(fire, pv, state)
             faces = jnp.asarray(f, jnp.int32)
         if checkpoint is not None:
             checkpoint(_pack(state, fire, faces, pv=pv, block=block, e_prev=e_prev, good_streak=good_streak,
                              n_flipped=n_flipped, e0=e0, scale=scale, eff=eff, history=history))
     return RelaxResult(state=state, faces=np.asarray(faces), history=history, converged=converged,
                        reason=reason, wall_time_s=_time.perf_counter() - t_start, compile_s=compile_s)
+
+
+def _restart_inertia(fire, pv, state):
+    """After a remesh (it moves vertices): FIRE and the heavy ball start again at rest.
+
+    ``fire``: the `dynamics.FireState` or None; ``pv``: the precond velocity or
+    None; ``state``: the remeshed `dynamics.State`. Returns ``(fire, pv)``.
+    """
+    if fire is not None:
+        fire = dataclasses.replace(fire, state=state, v=jnp.zeros_like(fire.v),
+                                   alpha=jnp.full_like(fire.alpha, D.FIRE_DEFAULTS["alpha0"]))
+    if pv is not None:
+        pv = jnp.zeros_like(pv)
+    return fire, pv
 
 
 def ramped_targets(target, chi, ramp):

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 
 from . import energies as E
 from . import forces as Fo
-from .geometry import Geometry, compute_geometry, dot_last
+from .geometry import Geometry, _face_soa, compute_geometry, dot_last
 
 __all__ = ["Terms", "Params", "State", "BlockStats", "make_params", "init_state",
            "energy_terms", "total_energy", "compute_forces", "euler_step", "run_block",
@@ -646,9 +646,9 @@ def run_block_precond(ps: PrecondState, faces, params: Params, *, n_steps: int, 
     x0 = ps.state.x
     smooth = graph_smoother(faces, x0.shape[0], sweeps=sweeps, omega=omega, dtype=x0.dtype)
     max_len = None
-    if max_move is not None:
-        e = x0[faces[:, 1]] - x0[faces[:, 0]]
-        max_len = max_move * jnp.sqrt(jnp.mean(dot_last(e, e)))
+    if max_move is not None:   # the mean edge length, from the kernel's squared edge lengths
+        l2 = _face_soa(x0, faces).l2
+        max_len = max_move * jnp.mean(jnp.sqrt(jnp.stack(l2)))
 
     ps, bad = _frozen_scan(lambda c: precond_step(c, faces, params, terms, smooth, max_len, beta), ps,
                            lambda c: c.state, n_steps)

@@ -57,7 +57,7 @@ def dot_last(a, b):
     the elementwise work around it; the written-out sum fuses with it.
     """
     if a.shape[-1] == 3:
-        return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+        return _dot3(tuple(a[..., c] for c in range(3)), tuple(b[..., c] for c in range(3)))
     return jnp.sum(a * b, axis=-1)
 
 

@@ -307,8 +307,7 @@ def test_precond_step_moves_no_vertex_more_than_max_move_edge_lengths():
     t = D.Terms(bending=True, area=True)
     p = D.make_params(dt=100.0)
     x0 = np.asarray(s.x)
-    e = x0[f[:, 1]] - x0[f[:, 0]]
-    h = np.sqrt(np.mean(np.sum(e * e, axis=1)))
+    h = remesh.mesh_quality(x0, f)["mean_edge"]                     # every edge once
     s1 = D.run_block_precond(D.init_precond(s), f, p, n_steps=1, terms=t)[0].state
     move = np.linalg.norm(np.asarray(s1.x) - x0, axis=1)
     assert move.max() == pytest.approx(0.1 * h, rel=1e-12)          # the limit is active
