@@ -2,7 +2,9 @@
 
 Relaxes particle-free vesicles (H0 = 0, kappa_b = 0.01) at reduced volumes
 v on three branches — prolate (prolate spheroid start), oblate/discocyte
-(oblate spheroid start) and stomatocyte (cup start, `jaxvesicle.mesh.cup`) —
+(oblate spheroid start) and stomatocyte (two nested spheres joined by a resolved
+neck, `jaxvesicle.mesh.stomatocyte`; ``--stomatocyte-start cup`` gives the bent
+oblate of `jaxvesicle.mesh.cup` instead, which relaxes to a cup-shaped discocyte) —
 with FIRE (or ``--route precond``, the smoothed heavy-ball flow, or Euler), and compares
 E_b/(8 pi kappa_b) with the axisymmetric reference
 minimisers of ``shared/reference/shapes_h0.csv``.
@@ -33,7 +35,7 @@ import numpy as np
 
 from jaxvesicle import driver
 
-BRANCH_START = {"prolate": "prolate", "oblate": "oblate", "stomatocyte": "cup"}
+BRANCH_START = {"prolate": "prolate", "oblate": "oblate", "stomatocyte": "stomatocyte"}
 HERE = pathlib.Path(__file__).resolve().parent
 # beyond the reference rows: where the branches cross, both must be computed
 EXTRA_V = {"prolate": [], "oblate": [0.57, 0.56, 0.55], "stomatocyte": [0.59, 0.57, 0.56]}
@@ -99,12 +101,99 @@ v = 0.6, the remesh restores 23 degrees but within five blocks slivers form
 again (22 -> 0.5 degrees, every cycle) and the run never settles."""
 
 
-def run_point(v, branch, level, kappa, max_steps, route="fire", dt=None):
-    t0 = time.perf_counter()
-    dt = default_dt(route, level) if dt is None else dt
-    row = {"level": level, "branch": branch, "v_target": v, "route": route, "dt": dt}
+STOMA_DT = {3: 0.02, 4: 0.02, 5: 0.01}
+"""dt of the precond route from the stomatocyte start (measured: 0.05 inverts the neck
+at level 4 within 300 steps)."""
+
+STOMA_STEPS = {3: 5000, 4: 5000, 5: 20000}
+"""Step budget from the stomatocyte start by level: at levels 3-4 its neck closes within
+~500 steps, then the run folds or wanders (the remesh perturbs the pinched neck) instead
+of converging; at level 5 (dt = 0.01) the neck was still 1.5 mean edges wide at step 3,600."""
+
+
+def inner_mask(start):
+    """Vertices of a `mesh.stomatocyte` start beyond its neck waist (the inner sphere).
+
+    Its vertex ids run along the generating curve ring by ring, so the waist is
+    the first ring after the outer equator whose radius is a local minimum.
+    """
+    x = np.asarray(start.vertices)
+    z, ids = np.unique(x[:, 2], return_index=True)
+    order = np.argsort(ids)                 # rings in id order
+    rz = np.array([np.hypot(x[x[:, 2] == zz, 0], x[x[:, 2] == zz, 1]).mean() for zz in z[order]])
+    k0 = int(np.argmax(rz))
+    k = next(k for k in range(k0 + 1, len(rz) - 1) if rz[k] <= rz[k - 1] and rz[k] <= rz[k + 1])
+    return np.arange(len(x)) >= ids[order][k]
+
+
+def neck_radius(x, faces, inner):
+    """Radius of the loop of edge midpoints between outer and inner vertices (the neck)."""
+    f = np.asarray(faces)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e = e[inner[e[:, 0]] != inner[e[:, 1]]]
+    mid = 0.5 * (x[e[:, 0]] + x[e[:, 1]])
+    return float(np.sqrt(((mid - mid.mean(axis=0)) ** 2).sum(axis=1).mean()))
+
+
+def run_stomatocyte(v, level, kappa, max_steps, route, dt):
+    """Relax a `mesh.stomatocyte` start and report its lowest-E_total state.
+
+    The continuous minimisers' necks are nearly closed; on the mesh the neck
+    pinches to a loop of about one edge within ~500 steps, then the remesh keeps
+    perturbing it and the run does not converge. The row reports the state of
+    lowest E_total seen (an upper bound: a narrower neck is below the mesh
+    resolution) with the neck radius in mean edge lengths, and how the run ended.
+    """
+    from jaxvesicle import mesh as M
+    from jaxvesicle.remesh import mesh_quality
+
+    start = M.stomatocyte(level, v)
+    inner = inner_mask(start)
+    best = {}
+
+    def keep_best(d):
+        h = d["history"][-1]
+        if not best or h["E_total"] < best["row"]["E_total"]:
+            best.update(row=dict(h), x=np.asarray(d["state_x"]), faces=np.asarray(d["faces"]))
+
     try:
-        res = driver.reduced_volume_vesicle(v, level=level, start=BRANCH_START[branch], kappa_a=kappa,
+        res = driver.reduced_volume_vesicle(v, level=level, start=start, kappa_a=kappa, kappa_v=kappa,
+                                            max_steps=max_steps, route=route, dt=dt, checkpoint=keep_best)
+        ended, steps = res.reason, res.last["step"]
+    except driver.DivergenceError as err:
+        ended, steps = f"diverged at step {err.step}", err.step
+    if not best:
+        return dict(v_reached=float("nan"), E_b_norm=float("nan"), steps=steps, converged=False,
+                    status=f"stopped: {ended} before the first block ended", asymmetry=float("nan"),
+                    centre_to_rim=float("nan"), min_angle_deg=float("nan"), neck_edges=float("nan"))
+    x, f, h = best["x"], best["faces"], best["row"]
+    neck = neck_radius(x, f, inner) / mesh_quality(x, f)["mean_edge"]
+    closed = neck < 1.5
+    status = (f"{'stopped: neck below mesh resolution' if closed else 'open neck'} (radius {neck:.2f} mean "
+              f"edges at the lowest E_total, step {h['step']}); run: {ended}")
+    return dict(v_reached=h["reduced_volume"], E_b_norm=h["E_bending"] / (8 * np.pi * 0.01), steps=steps,
+                converged=False, status=status, asymmetry=asymmetry(x), centre_to_rim=centre_to_rim(x),
+                min_angle_deg=h["min_angle_deg"], neck_edges=neck)
+
+
+def run_point(v, branch, level, kappa, max_steps, route="fire", dt=None, start=None):
+    """One point of the diagram: a dict with the `CSV_KEYS` except the reference columns.
+
+    ``start`` overrides the branch's start (`BRANCH_START`), e.g. ``"cup"``.
+    """
+    t0 = time.perf_counter()
+    start = BRANCH_START[branch] if start is None else start
+    if start == "stomatocyte":
+        dt = STOMA_DT.get(level, 0.01) if dt is None and route == "precond" else dt
+    dt = default_dt(route, level) if dt is None else dt
+    row = {"level": level, "branch": branch, "v_target": v, "route": route, "dt": dt,
+           "neck_edges": float("nan")}
+    if start == "stomatocyte":
+        row.update(run_stomatocyte(v, level, kappa, min(max_steps, STOMA_STEPS.get(level, 20000)), route, dt))
+        row["wall_s"] = time.perf_counter() - t0
+        return row
+    try:
+        res = driver.reduced_volume_vesicle(v, level=level, start=start, kappa_a=kappa,
                                             kappa_v=kappa, max_steps=max_steps, route=route, dt=dt)
         x = np.asarray(res.state.x)
         status = res.reason
@@ -130,7 +219,7 @@ def run_point(v, branch, level, kappa, max_steps, route="fire", dt=None):
 
 
 CSV_KEYS = ["level", "branch", "v_target", "v_reached", "E_b_norm", "E_b_ref", "rel_error", "steps",
-            "converged", "status", "asymmetry", "centre_to_rim", "min_angle_deg", "route", "dt", "wall_s"]
+            "converged", "status", "asymmetry", "centre_to_rim", "min_angle_deg", "route", "dt", "wall_s", "neck_edges"]
 
 
 def merge_csv(paths):
@@ -144,7 +233,7 @@ def merge_csv(paths):
                 row["dt"] = float(row["dt"]) if row["dt"] else 0.01
                 row["level"] = int(row["level"])
                 for k in ("v_target", "v_reached", "E_b_norm", "E_b_ref", "rel_error", "asymmetry",
-                          "centre_to_rim", "min_angle_deg", "wall_s"):
+                          "centre_to_rim", "min_angle_deg", "wall_s", "neck_edges"):
                     row[k] = float(row[k]) if row[k] not in ("", None) else float("nan")
                 row["steps"] = int(float(row["steps"]))
                 row["converged"] = row["converged"] == "True"
@@ -227,6 +316,8 @@ def main(argv=None):
                     help="route to equilibrium (default fire; precond is faster at level 4 and up)")
     ap.add_argument("--dt", type=float, default=None,
                     help="time step (default 0.01; precond: 0.05 at levels 3-4, 0.02 at level 5)")
+    ap.add_argument("--stomatocyte-start", choices=["stomatocyte", "cup"], default="stomatocyte",
+                    help="start of the stomatocyte branch (default: nested spheres with a neck)")
     ap.add_argument("--out", default="runs/shape_diagram")
     ap.add_argument("--stiffness-study", action="store_true", help="only the penalty-stiffness table")
     ap.add_argument("--from-csv", nargs="+", metavar="CSV",
@@ -246,7 +337,8 @@ def main(argv=None):
         for b in a.branches:
             vs = a.vs if a.vs is not None else sorted(set(ref[b]) | set(EXTRA_V[b]), reverse=True)
             for v in vs:
-                r = run_point(v, b, level, a.kappa, a.max_steps, a.route, a.dt)
+                r = run_point(v, b, level, a.kappa, a.max_steps, a.route, a.dt,
+                              start=a.stomatocyte_start if b == "stomatocyte" else None)
                 rv = ref[b].get(v)
                 r["E_b_ref"] = rv if rv is not None else float("nan")
                 r["rel_error"] = (r["E_b_norm"] - rv) / rv if rv is not None else float("nan")

@@ -422,9 +422,12 @@ def reduced_volume_vesicle(v: float, *, level: int = 3, start="oblate", kappa_b:
       v: target reduced volume in (0, 1]; sets ``V0 = v A0^(3/2) / (6 sqrt pi)``.
       level: icosphere level of the mesh.
       start: ``"oblate"`` (gives the discocyte / biconcave shape at v = 0.65),
-        ``"prolate"``, ``"sphere"``, ``"cup"`` (a bent oblate, for the
-        stomatocyte branch; see `mesh.cup`), or a `Mesh` to start from. Spheroid
-        starts already have the target reduced volume.
+        ``"prolate"``, ``"sphere"``, ``"stomatocyte"`` (two nested spheres
+        joined by a resolved neck, `mesh.stomatocyte`; about as many faces as
+        the icosphere ``level``), ``"cup"`` (a bent oblate, `mesh.cup`; it
+        relaxes to a cup-shaped discocyte, not a stomatocyte), or a `Mesh` to
+        start from. Spheroid and stomatocyte starts already have the target
+        reduced volume.
       kappa_a, kappa_v: area and volume penalty moduli. Table 1's (1, 2) are
         the defaults; they are penalties, not constraints, so the reached v
         differs from the target (measured at level 3, v = 0.65 from an
@@ -437,7 +440,7 @@ def reduced_volume_vesicle(v: float, *, level: int = 3, start="oblate", kappa_b:
     Returns:
       the `RelaxResult` of the relaxation (``.state.x``, ``.faces``).
     """
-    from .mesh import Mesh, cup, spheroid, spheroid_with_reduced_volume
+    from .mesh import Mesh, cup, spheroid, spheroid_with_reduced_volume, stomatocyte
 
     if not 0.0 < v <= 1.0:
         raise ValueError(f"reduced volume must lie in (0, 1], got {v!r}")
@@ -449,8 +452,11 @@ def reduced_volume_vesicle(v: float, *, level: int = 3, start="oblate", kappa_b:
         mesh = spheroid_with_reduced_volume(level, v, start, area=A0)
     elif start == "cup":
         mesh = cup(level, v, area=A0)
+    elif start == "stomatocyte":
+        mesh = stomatocyte(level, v, area=A0)
     else:
-        raise ValueError(f"start must be 'sphere', 'oblate', 'prolate', 'cup' or a Mesh, got {start!r}")
+        raise ValueError("start must be 'sphere', 'oblate', 'prolate', 'stomatocyte', 'cup' or a Mesh, "
+                         f"got {start!r}")
     V0 = volume_for_reduced_volume(v, A0)
     terms = D.Terms(bending=True, area=True, volume=kappa_v > 0, force_mode=force_mode)
     params = D.make_params(kappa_b=kappa_b, kappa_a=kappa_a, A0=A0, kappa_v=kappa_v, V0=V0, dt=dt,

@@ -18,7 +18,7 @@ from typing import Any
 import jax
 import numpy as np
 
-__all__ = ["Mesh", "icosphere", "spheroid", "spheroid_with_reduced_volume", "cup", "validate_mesh", "load", "save", "edges_of", "euler_characteristic"]
+__all__ = ["Mesh", "icosphere", "spheroid", "spheroid_with_reduced_volume", "cup", "stomatocyte", "surface_of_revolution", "level_edge_length", "validate_mesh", "load", "save", "edges_of", "euler_characteristic"]
 
 
 @jax.tree_util.register_pytree_node_class
@@ -407,3 +407,154 @@ def cup(level: int, v: float, *, bend: float = 0.4, area: float = 4.0 * np.pi) -
     a, b, c = x[f[:, 0]], x[f[:, 1]], x[f[:, 2]]
     A = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
     return Mesh(x * np.sqrt(area / A), f)
+
+
+# --------------------------------------------------------------------------
+# Surfaces of revolution (the stomatocyte start)
+
+
+def level_edge_length(level: int, area: float = 4.0 * np.pi) -> float:
+    """Edge length of equilateral triangles that tile ``area`` with as many faces as
+    icosphere level ``level`` (``20 * 4**level``): ``sqrt(4 A / (sqrt(3) F))``."""
+    return float(np.sqrt(4.0 * area / (np.sqrt(3.0) * 20 * 4 ** int(level))))
+
+
+def _strip(a, b, ta, tb):
+    """Triangles between two rings of vertex ids ``a`` (lower) and ``b`` with angles
+    ``ta``, ``tb`` in [0, 2 pi): one zipper pass, ``len(a) + len(b)`` triangles."""
+    na, nb = len(a), len(b)
+    ua = np.concatenate([ta, ta[:1] + 2 * np.pi])
+    ub = np.concatenate([tb, tb[:1] + 2 * np.pi])
+    out, i, j = [], 0, 0
+    while i < na or j < nb:
+        if i < na and (j == nb or ua[i + 1] <= ub[j + 1]):
+            out.append((a[i % na], a[(i + 1) % na], b[j % nb]))
+            i += 1
+        else:
+            out.append((a[i % na], b[(j + 1) % nb], b[j % nb]))
+            j += 1
+    return out
+
+
+def surface_of_revolution(r, z, edge: float) -> Mesh:
+    """A closed mesh of the surface swept by the generating curve ``(r, z)`` about z.
+
+    Args:
+      r, z: ``(n,)`` float arrays, a polyline in the (r, z) half-plane from one
+        pole (``r[0] = 0``) to the other (``r[-1] = 0``), ``r > 0`` in between,
+        not self-intersecting. Any orientation: the faces are turned outward.
+      edge: target edge length. Rings are laid at arclength spacing
+        ``edge * sqrt(3) / 2`` with ``round(2 pi r / edge)`` (at least 3)
+        vertices each, staggered by half a spacing, so the triangles are close
+        to equilateral wherever the curve is resolved.
+
+    Returns:
+      a validated `Mesh` (genus 0, outward).
+    """
+    r = np.asarray(r, dtype=np.float64)
+    z = np.asarray(z, dtype=np.float64)
+    if r.ndim != 1 or r.shape != z.shape or r.size < 3:
+        raise ValueError(f"r and z must be 1-d arrays of one length >= 3, got {r.shape} and {z.shape}")
+    if abs(r[0]) > 1e-12 or abs(r[-1]) > 1e-12 or (r[1:-1] <= 0).any():
+        raise ValueError("the generating curve must start and end on the axis (r = 0) and keep r > 0 between")
+    if not edge > 0:
+        raise ValueError(f"edge must be positive, got {edge!r}")
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(r), np.diff(z)))])
+    n_rings = max(2, int(round(s[-1] / (edge * np.sqrt(3.0) / 2))))
+    sk = np.linspace(0.0, s[-1], n_rings + 1)[1:-1]
+    rk, zk = np.interp(sk, s, r), np.interp(sk, s, z)
+    verts, rings, angles = [np.array([0.0, 0.0, z[0]])], [], []
+    nid = 1
+    for k, (rr, zz) in enumerate(zip(rk, zk)):
+        n = max(3, int(round(2 * np.pi * rr / edge)))
+        t = 2 * np.pi * (np.arange(n) + 0.5 * (k % 2)) / n
+        verts.append(np.stack([rr * np.cos(t), rr * np.sin(t), np.full(n, zz)], axis=1))
+        rings.append(np.arange(nid, nid + n))
+        angles.append(t)
+        nid += n
+    top = nid
+    verts.append(np.array([0.0, 0.0, z[-1]]))
+    x = np.vstack([np.atleast_2d(p) for p in verts])
+    faces = [(0, rings[0][(j + 1) % len(rings[0])], rings[0][j]) for j in range(len(rings[0]))]
+    for k in range(len(rings) - 1):
+        faces += _strip(rings[k], rings[k + 1], angles[k], angles[k + 1])
+    last = rings[-1]
+    faces += [(top, last[j], last[(j + 1) % len(last)]) for j in range(len(last))]
+    f = np.asarray(faces, dtype=np.int64)
+    if _signed_volume(x, f) < 0:
+        f = f[:, ::-1]
+    return Mesh(x, f)
+
+
+def _stomatocyte_profile(q, neck, tube, n=4000):
+    """Generating curve of two nested spheres (outer radius 1, inner ``q``) joined at
+    the top by a half-torus neck of waist radius ``neck`` and tube radius ``tube``."""
+    rc = neck + tube
+    a1, a2 = np.arcsin(rc), np.arcsin(rc / q)
+    zm = np.cos(a1) - tube
+    zc = zm - tube - q * np.cos(a2)
+    # arclengths of the three pieces set how many samples each gets
+    l1, l2, l3 = (np.pi - a1), np.pi * tube, q * (np.pi - a2)
+    m = [max(8, int(n * li / (l1 + l2 + l3))) for li in (l1, l2, l3)]
+    th = np.linspace(np.pi, a1, m[0])
+    p1 = np.stack([np.sin(th), np.cos(th)], 1)
+    ph = np.linspace(np.pi / 2, 1.5 * np.pi, m[1])[1:]
+    p2 = np.stack([rc + tube * np.cos(ph), zm + tube * np.sin(ph)], 1)
+    th = np.linspace(a2, np.pi, m[2])[1:]
+    p3 = np.stack([q * np.sin(th), zc + q * np.cos(th)], 1)
+    p = np.concatenate([p1, p2, p3])
+    for _ in range(50):  # round the two kinks where the neck meets the spheres
+        p[1:-1] = 0.5 * p[1:-1] + 0.25 * (p[:-2] + p[2:])
+    p[0, 0] = p[-1, 0] = 0.0
+    return p[:, 0], p[:, 1]
+
+
+def _profile_reduced_volume(r, z):
+    ds = np.hypot(np.diff(r), np.diff(z))
+    rm = 0.5 * (r[1:] + r[:-1])
+    area = np.sum(2 * np.pi * rm * ds)
+    vol = np.sum(np.pi * (r[1:] ** 2 + r[1:] * r[:-1] + r[:-1] ** 2) / 3 * np.diff(z))
+    return 6.0 * np.sqrt(np.pi) * abs(vol) / area ** 1.5, area
+
+
+def stomatocyte(level: int, v: float, *, neck: float = 0.15, tube: float = 0.15,
+                area: float = 4.0 * np.pi) -> Mesh:
+    """A stomatocyte start: a sphere with a smaller sphere inside, hanging from a
+    resolved neck at the top (the stomatocyte branch of the shape diagram).
+
+    The continuous stomatocytes of ``shapes_h0.csv`` have nearly closed necks; a
+    mesh cannot follow a neck narrower than its edges, so this start opens the
+    neck to ``neck`` (waist radius) with a half-torus of tube radius ``tube``
+    (both in units of the outer radius) and lets the relaxation narrow it.
+
+    Args:
+      level: sets the resolution: the mesh has about as many faces as
+        icosphere ``level`` (`level_edge_length`); the vertex count differs.
+      v: target reduced volume; the inner radius is found by bisection on the
+        generating curve, so the mesh's v matches to O(edge^2).
+      neck, tube: neck waist and tube radius over the outer radius.
+      area: the area the mesh is scaled to.
+    """
+    if not 0.0 < v < 1.0:
+        raise ValueError(f"reduced volume must lie in (0, 1), got {v!r}")
+    if not (neck > 0 and tube > 0 and neck + tube < 0.5):
+        raise ValueError(f"need neck > 0, tube > 0 and neck + tube < 0.5, got neck={neck!r}, tube={tube!r}")
+    lo, hi = neck + tube + 0.02, 0.98
+    if not _profile_reduced_volume(*_stomatocyte_profile(lo, neck, tube))[0] > v > \
+            _profile_reduced_volume(*_stomatocyte_profile(hi, neck, tube))[0]:
+        raise ValueError(f"no stomatocyte with neck={neck}, tube={tube} has reduced volume {v}")
+    for _ in range(60):
+        q = 0.5 * (lo + hi)
+        if _profile_reduced_volume(*_stomatocyte_profile(q, neck, tube))[0] > v:
+            lo = q
+        else:
+            hi = q
+    r, z = _stomatocyte_profile(0.5 * (lo + hi), neck, tube)
+    a = _profile_reduced_volume(r, z)[1]
+    scale = np.sqrt(area / a)
+    m = surface_of_revolution(r * scale, z * scale, level_edge_length(level, area))
+    x = np.asarray(m.vertices)
+    fa = m.faces
+    p, b, c = x[fa[:, 0]], x[fa[:, 1]], x[fa[:, 2]]
+    A = 0.5 * np.linalg.norm(np.cross(b - p, c - p), axis=1).sum()
+    return Mesh(x * np.sqrt(area / A), fa)

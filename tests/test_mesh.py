@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 import jaxvesicle as jv
+from jaxvesicle import mesh, remesh
 from jaxvesicle.mesh import euler_characteristic
 
 
@@ -140,3 +141,56 @@ def test_load_reports_path(tmp_path):
     meshio.write(p, meshio.Mesh(m.vertices, [("triangle", m.faces[1:])]))
     with pytest.raises(ValueError, match="open.ply: mesh is open"):
         jv.load(p)
+
+
+def test_surface_of_revolution_of_a_circle_is_a_good_sphere():
+    t = np.linspace(np.pi, 0.0, 2001)
+    h = mesh.level_edge_length(3)
+    m = mesh.surface_of_revolution(np.sin(t), np.cos(t), h)   # south to north pole
+    x = np.asarray(m.vertices)
+    # rings lie on the 2000-segment polyline: off the circle by at most its sagitta (pi/2000)^2/8
+    np.testing.assert_allclose(np.linalg.norm(x, axis=1), 1.0, atol=(np.pi / 2000) ** 2 / 8 + 1e-12)
+    q = remesh.mesh_quality(x, m.faces)
+    # the faces of icosphere level 3 (1,280) to within 10 %, close to equilateral
+    assert abs(m.n_faces - 1280) < 128, m.n_faces
+    assert q["min_angle_deg"] > 25.0 and abs(q["mean_edge"] - h) < 0.1 * h
+    assert abs(q["area"] - 4 * np.pi) < 0.02 * 4 * np.pi
+    assert q["volume"] > 0                                         # turned outward
+    m2 = mesh.surface_of_revolution(np.sin(t)[::-1], np.cos(t)[::-1], h)   # either direction
+    assert remesh.mesh_quality(np.asarray(m2.vertices), m2.faces)["volume"] > 0
+
+
+def test_surface_of_revolution_rejects_bad_curves():
+    t = np.linspace(np.pi, 0.0, 101)
+    with pytest.raises(ValueError, match="axis"):
+        mesh.surface_of_revolution(np.sin(t) + 0.1, np.cos(t), 0.1)
+    with pytest.raises(ValueError, match="same length|one length"):
+        mesh.surface_of_revolution(np.sin(t), np.cos(t)[:-1], 0.1)
+    with pytest.raises(ValueError, match="edge"):
+        mesh.surface_of_revolution(np.sin(t), np.cos(t), 0.0)
+
+
+@pytest.mark.parametrize("level,v", [(3, 0.55), (4, 0.6)])
+def test_stomatocyte_start(level, v):
+    m = mesh.stomatocyte(level, v)
+    x = np.asarray(m.vertices)
+    q = remesh.mesh_quality(x, m.faces)
+    assert abs(mesh._reduced_volume_np(x, m.faces) - v) < 0.005
+    assert abs(q["area"] - 4 * np.pi) < 1e-9
+    assert abs(m.n_faces - 20 * 4 ** level) < 0.05 * 20 * 4 ** level
+    assert q["min_angle_deg"] > 25.0
+    # an inner sphere hangs inside the outer one: points on the axis at three heights cross the
+    # surface four times (outer, inner, inner, outer) — here: vertices near the axis at 4 z-levels
+    near = np.hypot(x[:, 0], x[:, 1]) < 0.3 * q["mean_edge"]
+    assert near.sum() == 2                 # the two poles: the outer south pole, the inner bottom pole
+    zs = np.sort(x[near, 2])
+    assert zs[0] < -0.8 and -0.5 < zs[1] < 0.0
+
+
+def test_stomatocyte_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="reduced volume"):
+        mesh.stomatocyte(3, 1.2)
+    with pytest.raises(ValueError, match="neck"):
+        mesh.stomatocyte(3, 0.55, neck=0.3, tube=0.3)
+    with pytest.raises(ValueError, match="no stomatocyte"):
+        mesh.stomatocyte(3, 0.95)

@@ -48,6 +48,21 @@ def test_cup_start_that_closes_is_stopped_with_a_clear_status():
     # level 3 cannot resolve the stomatocyte's neck: the run must stop with that status, not return a
     # wrong shape. How it stops depends on round-off: a fold (DivergenceError; the kernel before
     # 4950cec) or slivers that re-form after every remesh until the step budget (measured since then)
-    row = shape_diagram.run_point(0.6, "stomatocyte", 3, 100.0, 20000)
+    row = shape_diagram.run_point(0.6, "stomatocyte", 3, 100.0, 20000, start="cup")
     assert not row["converged"]
     assert row["status"].startswith("stopped: neck below mesh resolution"), row["status"]
+
+
+def test_stomatocyte_start_pinches_its_neck_and_matches_the_reference():
+    # nested spheres with a resolved neck (mesh.stomatocyte): the neck closes to about one edge, the
+    # run is reported as stopped by it, with the lowest-energy state. The benchmark measured level-3
+    # errors of -1.24% to +0.03% at the three reference points (level 4: +0.30% to +0.39%), and the
+    # 3% of the other branches' level-3 test bounds them
+    v = 0.6
+    ref = float(_reference()[v]["stomatocyte"])
+    row = shape_diagram.run_point(v, "stomatocyte", 3, 100.0, 5000, route="precond")
+    assert not row["converged"]
+    assert row["status"].startswith("stopped: neck below mesh resolution"), row["status"]
+    assert row["neck_edges"] < 1.5
+    assert abs(row["E_b_norm"] - ref) / ref < 0.03, (row["E_b_norm"], ref)
+    assert abs(row["v_reached"] - v) < 0.002
