@@ -101,14 +101,15 @@ v = 0.6, the remesh restores 23 degrees but within five blocks slivers form
 again (22 -> 0.5 degrees, every cycle) and the run never settles."""
 
 
-STOMA_DT = {3: 0.02, 4: 0.02, 5: 0.01}
+STOMA_DT = {3: 0.02, 4: 0.02, 5: 0.02}
 """dt of the precond route from the stomatocyte start (measured: 0.05 inverts the neck
 at level 4 within 300 steps)."""
 
-STOMA_STEPS = {3: 5000, 4: 5000, 5: 20000}
+STOMA_STEPS = {3: 5000, 4: 5000, 5: 30000}
 """Step budget from the stomatocyte start by level: at levels 3-4 its neck closes within
 ~500 steps, then the run folds or wanders (the remesh perturbs the pinched neck) instead
-of converging; at level 5 (dt = 0.01) the neck was still 1.5 mean edges wide at step 3,600."""
+of converging; at level 5 the neck narrows slowly (v = 0.6, dt = 0.02: 1.8 mean edges
+wide after 30,000 steps, the lowest E_total at step 29,800)."""
 
 
 def inner_mask(start):
