@@ -288,7 +288,22 @@ def plot(rows, ref, path):
     ax.set_xlabel("reduced volume v (reached)")
     ax.set_ylabel(r"$E_b / 8\pi\kappa_b$")
     ax.set_title("Shape diagram, H0 = 0")
-    ax.legend(fontsize=6, ncol=2)
+    ax.legend(fontsize=6, ncol=2, loc="upper right")
+    # the oblate/stomatocyte crossing, magnified
+    ins = ax.inset_axes([0.08, 0.08, 0.38, 0.38])
+    for b, c in colors.items():
+        vs = sorted(v for v in ref[b] if v <= 0.62)
+        ins.plot(vs, [ref[b][v] for v in vs], "-", color=c, lw=1.2)
+        for level in sorted({r["level"] for r in rows}):
+            pts = [(r["v_reached"], r["E_b_norm"]) for r in rows if r["branch"] == b and r["level"] == level
+                   and np.isfinite(r["E_b_norm"]) and r["v_reached"] <= 0.62]
+            if pts:
+                px, py = zip(*pts)
+                ins.plot(px, py, marks.get(level, "x"), color=c, mfc="none", ms=4)
+    ins.set_xlim(0.545, 0.615)
+    ins.set_ylim(1.93, 2.1)
+    ins.tick_params(labelsize=5)
+    ins.set_title("v = 0.55-0.61", fontsize=6)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
