@@ -29,10 +29,12 @@ Parts (``--parts``; all by default), each printed as a markdown table:
     At ``--batch-level`` (4), a window-step in a vmapped batch of 8 windows
     (each with its own faces after a remesh) against a lone window-step
     (``run_block`` on one window), measured alternately in one process:
-    the plain ``jit(vmap(...))`` of ``umbrella._batched_block``, the windows
-    one after another in one program (``lax.map``, for comparison), and the
-    vmapped batch sharded over the CPU cores as host devices (a subprocess
-    with ``--xla_force_host_platform_device_count``). Targets: <= 0.8x on the
+    ``umbrella._batched_block`` with ``batching="vmap"`` (one vectorised
+    program) and ``"map"`` (``lax.map``: the windows one after another, the
+    CPU default), each on one device and sharded over the CPU cores as host
+    devices (a subprocess with ``--xla_force_host_platform_device_count``;
+    ``"map"`` then maps over each device's share with ``jax.shard_map``, as
+    ``jaxvesicle landscape --devices cores`` does). Targets: <= 0.8x on the
     2-core CPU, 0.1x on a GPU (the same code runs there when
     ``jax.default_backend()`` is ``gpu``).
 ``dt``
@@ -539,13 +541,10 @@ def batch_measure(level, W, steps, repeats, devices=None):
         if devices is not None:
             place = U._window_placer(devices, W)
             cW, fW, pW = place(cW), place(fW), place(pW)
-        variants = [("vmap (umbrella._batched_block)", U._batched_block(route, steps, b.terms))]
-        if devices is None:
-            # for comparison: the windows one after another inside one compiled program
-            one = (lambda c, f, p: D.run_block_fire(c, f, p, n_steps=steps, terms=b.terms)) if route == "fire" \
-                else (lambda c, f, p: D.run_block(c, f, p, n_steps=steps, terms=b.terms))
-            variants.append(("lax.map (sequential, one program)",
-                             jax.jit(lambda c, f, p: jax.lax.map(lambda a: one(*a), (c, f, p)))))
+        devs = None if devices is None else tuple(devices)
+        variants = [("vmap (batching='vmap')", U._batched_block(route, steps, b.terms, batching="vmap")),
+                    ("map (batching='map', lax.map per device)",
+                     U._batched_block(route, steps, b.terms, batching="map", devices=devs))]
         for name, blk in variants:
             batched = lambda: _ready(blk(cW, fW, pW)[1].energies)  # noqa: E731
             ratio, t_b, t_1 = paired_ratio(batched, lone, repeats)
@@ -578,7 +577,7 @@ def part_batch(rep, level, W, steps, repeats):
             rep.say(f"sharded batch worker failed (rc {res.returncode}):\n{res.stderr[-2000:]}")
         else:
             for r in json.loads(line[0][len("BATCH_JSON "):]):
-                r["variant"] = f"vmap sharded over {r['devices']} host devices"
+                r["variant"] = r["variant"].split(" (")[0] + f" sharded over {r['devices']} host devices"
                 rows.append(r)
     cols = ["variant", "route", "level", "W", "distinct_faces", "backend", "lone_ms_per_step",
             "batch_ms_per_window_step", "ratio"]
@@ -586,8 +585,7 @@ def part_batch(rep, level, W, steps, repeats):
               title=f"Batch: a window-step in a batch of {W} vs a lone window-step (level {level}, "
                     f"{steps}-step blocks, paired medians)")
     target = 0.1 if jax.default_backend() == "gpu" else 0.8  # the targets
-    best = min((r["ratio"] for r in rows if r["route"] == "euler" and "vmap" in r["variant"]),
-               default=float("nan"))
+    best = min((r["ratio"] for r in rows if r["route"] == "euler"), default=float("nan"))
     rep.say(f"target 2 ({jax.default_backend()}: <= {target}x): best Euler ratio {best:.2f}x -> "
             f"{'met' if best <= target else 'NOT met'}")
     return rows

@@ -3,9 +3,12 @@
 Run:  python benchmarks/umbrella_batch.py [--level 4] [--batches 1 4 8 16] [--steps 50]
 
 For each batch size W it builds W single-particle windows (R_p = 0.3 outside)
-and times one jitted, vmapped block of `--steps` steps (warm-up first,
+and times one jitted block of `--steps` steps over the batch (warm-up first,
 compile time apart, `block_until_ready`, median of `--repeats`), for the
-Euler and FIRE routes. It prints the wall time per window-step and its ratio
+Euler and FIRE routes and both batchings of `umbrella.run_windows`
+(``map``: the windows one after another, the CPU default; ``vmap``). With
+``XLA_FLAGS=--xla_force_host_platform_device_count=2`` the batch is sharded
+over the two host devices (W a multiple of 2). It prints the wall time per window-step and its ratio
 to the lone window (W = 1) measured in the same run: batching pays when the
 ratio is below 1.
 """
@@ -33,30 +36,36 @@ def main(argv=None):
     a = ap.parse_args(argv)
     print(f"jax {jax.__version__}, backend {jax.default_backend()}, devices {jax.devices()}, "
           f"cores {os.cpu_count()}, level {a.level}, {a.steps} steps per block")
-    print("| route | W | compile_s | block_ms | ms per window-step | ratio to W=1 |")
-    print("|---|---:|---:|---:|---:|---:|")
-    for route in ("euler", "fire"):
+    print("| route | batching | W | compile_s | block_ms | ms per window-step | ratio to W=1 |")
+    print("|---|---|---:|---:|---:|---:|---:|")
+    devs = tuple(jax.devices())
+    for route, batching in [(r, bt) for r in ("euler", "fire") for bt in U.BATCHINGS]:
         base = None
         for W in a.batches:
             b = U.single_particle_windows([0.1 + 0.8 * i / max(W - 1, 1) for i in range(W)], level=a.level)
-            block = U._batched_block(route, a.steps, b.terms)
+            shard = len(devs) > 1 and W % len(devs) == 0
+            block = U._batched_block(route, a.steps, b.terms, batching=batching, devices=devs if shard else None)
             carry = jax.vmap(D.init_fire)(b.state, b.params) if route == "fire" else b.state
-            faces = jnp.asarray(b.faces)
+            faces, params = jnp.asarray(b.faces), b.params
+            if shard:
+                place = U._window_placer(devs, W)
+                carry, faces, params = place(carry), place(faces), place(params)
             t0 = time.perf_counter()
-            carry, st = block(carry, faces, b.params)
+            carry, st = block(carry, faces, params)
             jax.block_until_ready(st.energies)
             compile_s = time.perf_counter() - t0
             ts = []
             for _ in range(a.repeats):
                 t0 = time.perf_counter()
-                carry, st = block(carry, faces, b.params)
+                carry, st = block(carry, faces, params)
                 jax.block_until_ready(st.energies)
                 ts.append(time.perf_counter() - t0)
             med = statistics.median(ts)
             per = med / (W * a.steps)
             base = per if W == 1 else base
             ratio = f"{per / base:.2f}" if base else "n/a"
-            print(f"| {route} | {W} | {compile_s:.2f} | {1e3 * med:.1f} | {1e3 * per:.3f} | {ratio} |",
+            how = f"{batching} over {len(devs)} devices" if shard else batching
+            print(f"| {route} | {how} | {W} | {compile_s:.2f} | {1e3 * med:.1f} | {1e3 * per:.3f} | {ratio} |",
                   flush=True)
 
 

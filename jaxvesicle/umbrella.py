@@ -164,13 +164,43 @@ def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separa
     return _window_batch(mesh, centers, p1, terms, targets, dtype)
 
 
+BATCHINGS = ("map", "vmap")
+
+
+def default_batching() -> str:
+    """``"map"`` on the CPU, ``"vmap"`` on accelerators (see `run_windows`)."""
+    return "map" if jax.default_backend() == "cpu" else "vmap"
+
+
 @lru_cache(maxsize=None)
-def _batched_block(route: str, n_steps: int, terms: D.Terms):
+def _batched_block(route: str, n_steps: int, terms: D.Terms, batching: str = "vmap", devices=None):
+    """One jitted block for a batch of windows (leading window axis).
+
+    ``batching="vmap"``: one vectorised program over the window axis (with
+    ``devices``, the caller shards its inputs and XLA partitions it).
+    ``"map"``: ``lax.map``, the windows one after another; with more than one
+    device (``devices``: a tuple, the cache key), each device maps over its own
+    share (``jax.shard_map``), so the devices run side by side. Each window's
+    arithmetic is that of a lone window. Cached: one jitted block per arguments.
+    """
+    if batching not in BATCHINGS:
+        raise ValueError(f"batching must be one of {BATCHINGS}, got {batching!r}")
     if route == "fire":
         fn = lambda fs, f, p: D.run_block_fire(fs, f, p, n_steps=n_steps, terms=terms)  # noqa: E731
     else:
         fn = lambda s, f, p: D.run_block(s, f, p, n_steps=n_steps, terms=terms)  # noqa: E731
-    return jax.jit(jax.vmap(fn))
+    if batching == "vmap":
+        return jax.jit(jax.vmap(fn))
+    body = lambda c, f, p: jax.lax.map(lambda a: fn(*a), (c, f, p))  # noqa: E731
+    devices = list(devices) if devices is not None else []
+    if len(devices) <= 1:
+        return jax.jit(body)
+    from jax.sharding import Mesh, PartitionSpec
+
+    mesh = Mesh(np.array(devices), ("window",))
+    # check_vma=False: the scan carries of the step blocks start as unvarying constants
+    return jax.jit(jax.shard_map(body, mesh=mesh, in_specs=PartitionSpec("window"),
+                                 out_specs=PartitionSpec("window"), check_vma=False))
 
 
 def _min_angle_deg(x, faces):
@@ -240,7 +270,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                 remesh_every=5, remesh_min_angle=DEFAULT_REMESH_MIN_ANGLE, averaging="tangential",
                 flips=True, ramp=None, repair_inverted=False,
                 f_tol=math.inf, e_tol=1e-4, chi_tol=2e-3, patience=2,
-                devices=None, callback=None, checkpoint=None, resume=None):
+                devices=None, batching=None, callback=None, checkpoint=None, resume=None):
     """Run every window to convergence (or the step budget) in one batch.
 
     ``devices``: None (default device) or a sequence of JAX devices (e.g.
@@ -250,6 +280,18 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     Results equal the single-device run to round-off. For several GPUs or
     hosts, call ``jax.distributed.initialize()`` first and pass
     ``jax.devices()`` (all processes' devices).
+
+    ``batching``: ``"vmap"`` (one vectorised program over the windows: the
+    choice on a GPU) or ``"map"`` (``lax.map``: each device advances its
+    windows one after another, with a lone window's arithmetic); None
+    (default): `default_batching`, ``"map"`` on the CPU. Measured at level 4,
+    W = 8 on the 2-core CPU: a vmapped window-step costs 1.3x a lone one (its
+    scatters and gathers carry a batch dimension) and a mapped one 1.0x; with
+    the CPU split into one XLA device per core
+    (``XLA_FLAGS=--xla_force_host_platform_device_count=2``, or
+    ``jaxvesicle landscape --devices cores``) and ``devices=jax.devices()``,
+    the mapped batch runs at 0.5x a lone window-step, the vmapped one at 1.0x.
+    Results agree to round-off.
 
     ``averaging``/``flips`` configure the host remesh (`remesh.regularize`).
     ``repair_inverted`` (default False: any inverted triangle stops the
@@ -313,7 +355,9 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
         carry = state
     else:
         raise ValueError(f"route must be one of {D.ROUTES}, got {route!r}")
-    block = _batched_block(route, int(block_steps), terms)
+    batching = default_batching() if batching is None else batching
+    block = _batched_block(route, int(block_steps), terms, batching=batching,
+                           devices=None if devices is None else tuple(devices))
     place = _window_placer(devices, W)
     carry = place(carry)
     radii = np.asarray(params.radius)

@@ -97,8 +97,8 @@ def test_crash_in_a_block_and_in_a_checkpoint_write_lose_nothing(tmp_path, unint
     real = umbrella._batched_block
     calls = {"n": 0}
 
-    def crashing(route, n_steps, terms):
-        fn = real(route, n_steps, terms)
+    def crashing(route, n_steps, terms, **kw):
+        fn = real(route, n_steps, terms, **kw)
 
         def wrapped(*a):
             calls["n"] += 1

@@ -158,3 +158,26 @@ def test_sharded_landscape_pads_an_odd_number_of_windows(tmp_path):
                          env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-2000:]
     assert not (tmp_path / "a" / "window_03.vtu").exists()  # the padding window is not written
+
+
+def test_cli_devices_cores_splits_the_cpu_and_matches_one_device(tmp_path):
+    # --devices cores sets --xla_force_host_platform_device_count before JAX starts (a fresh process)
+    import os
+    import subprocess
+    import sys
+
+    args = ["landscape", "--level", "2", "--targets", "0.1,0.2", "--max-steps", "120", "--block-steps", "20",
+            "--quiet"]
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    code = "import sys; from jaxvesicle.cli import main; sys.exit(main(sys.argv[1:]))"
+    for name, extra in (("cores", ["--devices", "cores"]), ("one", [])):
+        out = subprocess.run([sys.executable, "-c", code, *args, "--out", str(tmp_path / name), *extra],
+                             env=env, capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    assert int(io.read_run(tmp_path / "cores" / "run.h5")[3]["n_devices"]) == cores
+    a = list(csv.DictReader(open(tmp_path / "cores" / "landscape.csv")))
+    b = list(csv.DictReader(open(tmp_path / "one" / "landscape.csv")))
+    for ra, rb in zip(a, b):
+        assert abs(float(ra["E_total"]) - float(rb["E_total"])) < 1e-10 and ra["steps"] == rb["steps"]

@@ -58,13 +58,14 @@ import jaxvesicle as jv
 from jaxvesicle import dynamics as D
 from jaxvesicle import umbrella as U
 assert len(jax.devices()) == 2, jax.devices()
-kw = dict(block_steps=20, max_steps=100, remesh_every=2)
-one = U.run_windows(U.single_particle_windows([0.1, 0.2], level=2), **kw)
-two = U.run_windows(U.single_particle_windows([0.1, 0.2], level=2), devices=jax.devices(), **kw)
-for a, b in zip(one, two):
-    np.testing.assert_allclose(a["x"], b["x"], rtol=1e-10, atol=1e-12)
-    np.testing.assert_array_equal(a["faces"], b["faces"])
-    assert a["status"] == b["status"]
+for batching in ("map", "vmap"):   # map: each device maps over its own windows (jax.shard_map)
+    kw = dict(block_steps=20, max_steps=100, remesh_every=2, batching=batching)
+    one = U.run_windows(U.single_particle_windows([0.1, 0.2], level=2), **kw)
+    two = U.run_windows(U.single_particle_windows([0.1, 0.2], level=2), devices=jax.devices(), **kw)
+    for a, b in zip(one, two):
+        np.testing.assert_allclose(a["x"], b["x"], rtol=1e-10, atol=1e-12)
+        np.testing.assert_array_equal(a["faces"], b["faces"])
+        assert a["status"] == b["status"]
 print("SHARDED-OK")
 """
 
@@ -79,6 +80,19 @@ def test_windows_sharded_over_two_host_devices():
                          timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "SHARDED-OK" in out.stdout
+
+
+def test_mapped_batch_equals_the_vmapped_one():
+    # "map" (the CPU default) runs each window with a lone window's arithmetic; "vmap" vectorises
+    b = U.single_particle_windows([0.1, 0.2], level=2)
+    kw = dict(block_steps=20, max_steps=200, remesh_every=5)
+    mapped, vm = U.run_windows(b, batching="map", **kw), U.run_windows(b, batching="vmap", **kw)
+    for a, c in zip(mapped, vm):
+        np.testing.assert_allclose(a["x"], c["x"], rtol=1e-10, atol=1e-12)
+        assert a["steps"] == c["steps"] and a["status"] == c["status"]
+    assert U.default_batching() == "map"   # the tests run on the CPU
+    with pytest.raises(ValueError, match="batching must be one of"):
+        U.run_windows(b, batching="pmap", **kw)
 
 
 def test_uneven_sharding_is_refused():
