@@ -291,7 +291,9 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     (``XLA_FLAGS=--xla_force_host_platform_device_count=2``, or
     ``jaxvesicle landscape --devices cores``) and ``devices=jax.devices()``,
     the mapped batch runs at 0.5x a lone window-step, the vmapped one at 1.0x.
-    Results agree to round-off.
+    A block's results agree to round-off between the batchings and device
+    counts; over a long run the remesh can amplify that difference (README:
+    "The windows are sensitive to round-off").
 
     ``averaging``/``flips`` configure the host remesh (`remesh.regularize`).
     ``repair_inverted`` (default False: any inverted triangle stops the
