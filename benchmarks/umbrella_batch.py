@@ -1,14 +1,16 @@
-"""Throughput of umbrella windows in one vmapped batch.
+"""Throughput of umbrella windows in one batch.
 
-Run:  python benchmarks/umbrella_batch.py [--level 4] [--batches 1 4 8 16] [--steps 50]
+Run:  python benchmarks/umbrella_batch.py [--level 4] [--batches 1 4 8 16] [--steps 50] [--host-devices N]
 
 For each batch size W it builds W single-particle windows (R_p = 0.3 outside)
 and times one jitted block of `--steps` steps over the batch (warm-up first,
 compile time apart, `block_until_ready`, median of `--repeats`), for the
 Euler and FIRE routes and both batchings of `umbrella.run_windows`
 (``map``: the windows one after another, the CPU default; ``vmap``). With
-``XLA_FLAGS=--xla_force_host_platform_device_count=2`` the batch is sharded
-over the two host devices (W a multiple of 2). It prints the wall time per window-step and its ratio
+``--host-devices N`` (it sets ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
+before JAX starts, as ``jaxvesicle landscape --devices cores`` does) every batch
+whose W is a multiple of N is sharded over the N host devices; the lone window
+runs on one of them. It prints the wall time per window-step and its ratio
 to the lone window (W = 1) measured in the same run: batching pays when the
 ratio is below 1.
 """
@@ -20,12 +22,6 @@ import os
 import statistics
 import time
 
-import jax
-import jax.numpy as jnp
-
-from jaxvesicle import dynamics as D
-from jaxvesicle import umbrella as U
-
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -33,7 +29,22 @@ def main(argv=None):
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 4, 8, 16])
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--host-devices", type=int, default=None,
+                    help="split the CPU into this many XLA devices (default: as XLA_FLAGS says, usually 1)")
     a = ap.parse_args(argv)
+    if a.host_devices is not None:
+        if a.host_devices < 1:
+            raise SystemExit(f"--host-devices must be >= 1, got {a.host_devices}")
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                                   f" --xla_force_host_platform_device_count={a.host_devices}").strip()
+    import jax  # after XLA_FLAGS: the CPU backend reads it when it starts
+    import jax.numpy as jnp
+
+    from jaxvesicle import dynamics as D
+    from jaxvesicle import umbrella as U
+
+    if a.host_devices is not None and len(jax.devices()) != a.host_devices:
+        raise SystemExit(f"--host-devices {a.host_devices}: JAX started with {len(jax.devices())} devices")
     print(f"jax {jax.__version__}, backend {jax.default_backend()}, devices {jax.devices()}, "
           f"cores {os.cpu_count()}, level {a.level}, {a.steps} steps per block")
     print("| route | batching | W | compile_s | block_ms | ms per window-step | ratio to W=1 |")
