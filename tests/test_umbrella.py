@@ -168,3 +168,22 @@ def test_inverted_triangles_the_remesh_cannot_repair_stop_the_window(monkeypatch
         assert r["status"] == "diverged: 2 triangles inverted, 2 left after a remesh (block 1)"
         assert r["repairs"] == 0
         np.testing.assert_array_equal(r["x"], np.asarray(b.state.x[0]))  # the block's start state
+
+
+def test_umbrella_batch_benchmark_runs_sharded_over_host_devices():
+    # a smoke run of benchmarks/umbrella_batch.py: --host-devices sets the device count before JAX starts
+    import os
+    import pathlib
+    import subprocess
+    import sys
+
+    script = pathlib.Path(__file__).parent.parent / "benchmarks" / "umbrella_batch.py"
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    out = subprocess.run([sys.executable, str(script), "--level", "1", "--batches", "1", "2", "--steps", "2",
+                          "--repeats", "1", "--host-devices", "2"], env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    rows = [ln for ln in out.stdout.splitlines() if ln.startswith("| euler") or ln.startswith("| fire")]
+    assert len(rows) == 8, out.stdout
+    assert sum("over 2 devices" in r for r in rows) == 4
