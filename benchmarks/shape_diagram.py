@@ -85,13 +85,16 @@ PRECOND_DT = {3: 0.05, 4: 0.05, 5: 0.02}
 v = 0.65 vesicle; README: Speed and accuracy)."""
 
 
-def default_dt(route, level):
-    """Table 1's 0.01 for FIRE and Euler; `PRECOND_DT` for the smoothed flow."""
+def default_dt(route, level, start=None):
+    """Table 1's 0.01 for FIRE and Euler; for the smoothed flow `PRECOND_DT`, or
+    `STOMA_DT` from the stomatocyte start."""
     if route != "precond":
         return 0.01
-    if level not in PRECOND_DT:
-        raise SystemExit(f"no measured precond dt for level {level}: pass --dt")
-    return PRECOND_DT[level]
+    table = STOMA_DT if start == "stomatocyte" else PRECOND_DT
+    if level not in table:
+        raise SystemExit(f"no measured precond dt for level {level}{' from this start' if start else ''}: "
+                         "pass --dt")
+    return table[level]
 
 
 SLIVER_DEG = 5.0
@@ -129,8 +132,9 @@ def inner_mask(start):
 
 def neck_radius(x, faces, inner):
     """Radius of the loop of edge midpoints between outer and inner vertices (the neck)."""
-    f = np.asarray(faces)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    from jaxvesicle.mesh import edges_of
+
+    e = edges_of(faces)
     e = e[inner[e[:, 0]] != inner[e[:, 1]]]
     mid = 0.5 * (x[e[:, 0]] + x[e[:, 1]])
     return float(np.sqrt(((mid - mid.mean(axis=0)) ** 2).sum(axis=1).mean()))
@@ -184,9 +188,7 @@ def run_point(v, branch, level, kappa, max_steps, route="fire", dt=None, start=N
     """
     t0 = time.perf_counter()
     start = BRANCH_START[branch] if start is None else start
-    if start == "stomatocyte":
-        dt = STOMA_DT.get(level, 0.01) if dt is None and route == "precond" else dt
-    dt = default_dt(route, level) if dt is None else dt
+    dt = default_dt(route, level, start) if dt is None else dt
     row = {"level": level, "branch": branch, "v_target": v, "route": route, "dt": dt,
            "neck_edges": float("nan")}
     if start == "stomatocyte":

@@ -565,10 +565,10 @@ def _batch_worker(args):
 
 def part_batch(rep, level, W, steps, repeats):
     rows = batch_measure(level, W, steps, repeats)
-    ncores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    ncores = U.cpu_core_count()
     if jax.default_backend() == "cpu" and ncores > 1 and W % ncores == 0:
         env = dict(os.environ)
-        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={ncores}").strip()
+        env["XLA_FLAGS"] = U.xla_flags_with_host_devices(env.get("XLA_FLAGS", ""), ncores)
         cmd = [sys.executable, __file__, "--_batch-worker", "--batch-level", str(level), "--batch-size", str(W),
                "--batch-steps", str(steps), "--repeats", str(repeats)]
         res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)

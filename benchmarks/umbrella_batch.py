@@ -32,21 +32,20 @@ def main(argv=None):
     ap.add_argument("--host-devices", type=int, default=None,
                     help="split the CPU into this many XLA devices (default: as XLA_FLAGS says, usually 1)")
     a = ap.parse_args(argv)
-    if a.host_devices is not None:
-        if a.host_devices < 1:
-            raise SystemExit(f"--host-devices must be >= 1, got {a.host_devices}")
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                                   f" --xla_force_host_platform_device_count={a.host_devices}").strip()
-    import jax  # after XLA_FLAGS: the CPU backend reads it when it starts
+    if a.host_devices is not None and a.host_devices < 1:
+        raise SystemExit(f"--host-devices must be >= 1, got {a.host_devices}")
+    import jax  # the CPU backend reads XLA_FLAGS when it starts, at the first device query below
     import jax.numpy as jnp
 
     from jaxvesicle import dynamics as D
     from jaxvesicle import umbrella as U
 
-    if a.host_devices is not None and len(jax.devices()) != a.host_devices:
-        raise SystemExit(f"--host-devices {a.host_devices}: JAX started with {len(jax.devices())} devices")
+    if a.host_devices is not None:
+        os.environ["XLA_FLAGS"] = U.xla_flags_with_host_devices(os.environ.get("XLA_FLAGS", ""), a.host_devices)
+        if len(jax.devices()) != a.host_devices:
+            raise SystemExit(f"--host-devices {a.host_devices}: JAX started with {len(jax.devices())} devices")
     print(f"jax {jax.__version__}, backend {jax.default_backend()}, devices {jax.devices()}, "
-          f"cores {os.cpu_count()}, level {a.level}, {a.steps} steps per block")
+          f"cores {U.cpu_core_count()}, level {a.level}, {a.steps} steps per block")
     print("| route | batching | W | compile_s | block_ms | ms per window-step | ratio to W=1 |")
     print("|---|---|---:|---:|---:|---:|---:|")
     devs = tuple(jax.devices())

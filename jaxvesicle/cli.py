@@ -138,33 +138,15 @@ def _cmd_relax(args) -> int:
     return 0
 
 
-def _cpu_core_devices():
-    """One XLA CPU device per core (``--devices cores``): sets
-    ``--xla_force_host_platform_device_count`` before JAX starts its CPU backend."""
-    import os
-
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    flag = f"--xla_force_host_platform_device_count={cores}"
-    if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
-    import jax
-
-    devs = jax.devices("cpu")
-    if len(devs) < 2 and cores > 1:
-        raise SystemExit(f"--devices cores: JAX started with {len(devs)} CPU device before the flag could be "
-                         f"set; run with XLA_FLAGS={flag} instead")
-    return devs
-
-
 def _cmd_landscape(args) -> int:
     import jax
 
-    from . import landscape
+    from . import landscape, umbrella
 
     opts = {k: getattr(args, k) for k in landscape.DEFAULTS if getattr(args, k, None) is not None}
     if not args.resume:
         landscape.parse_targets(opts.get("targets", landscape.DEFAULTS["targets"]))  # fail early
-    devices = _cpu_core_devices() if args.devices == "cores" else (
+    devices = umbrella.cpu_core_devices() if args.devices == "cores" else (
         jax.devices() if args.devices == "all" else None)
     bar = None
     if not args.quiet:

@@ -151,6 +151,12 @@ def _signed_volume(v, f):
     return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
 
 
+def _area_np(v, f) -> float:
+    """Total area of a mesh (numpy, host side)."""
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    return float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
+
+
 def _vertex_fan_count(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     """Number of separate face fans (link cycles) around each vertex.
 
@@ -354,17 +360,12 @@ def spheroid(level: int, aspect: float, *, area: float | None = 4.0 * np.pi,
     if area is not None:
         if area <= 0:
             raise ValueError(f"area must be positive, got {area!r}")
-        a, b, c = v[m.faces[:, 0]], v[m.faces[:, 1]], v[m.faces[:, 2]]
-        A = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
-        v = v * np.sqrt(area / A)
+        v = v * np.sqrt(area / _area_np(v, m.faces))
     return Mesh(v.astype(dtype), m.faces)
 
 
 def _reduced_volume_np(v, f):
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    A = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
-    V = np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0
-    return 6.0 * np.sqrt(np.pi) * V / A ** 1.5
+    return 6.0 * np.sqrt(np.pi) * _signed_volume(v, f) / _area_np(v, f) ** 1.5
 
 
 def spheroid_with_reduced_volume(level: int, v: float, kind: str = "oblate", *,
@@ -403,10 +404,7 @@ def cup(level: int, v: float, *, bend: float = 0.4, area: float = 4.0 * np.pi) -
     m = spheroid_with_reduced_volume(level, v, "oblate", area=area)
     x = np.asarray(m.vertices, dtype=np.float64).copy()
     x[:, 2] += bend * (x[:, 0] ** 2 + x[:, 1] ** 2)
-    f = m.faces
-    a, b, c = x[f[:, 0]], x[f[:, 1]], x[f[:, 2]]
-    A = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
-    return Mesh(x * np.sqrt(area / A), f)
+    return Mesh(x * np.sqrt(area / _area_np(x, m.faces)), m.faces)
 
 
 # --------------------------------------------------------------------------
@@ -554,7 +552,4 @@ def stomatocyte(level: int, v: float, *, neck: float = 0.15, tube: float = 0.15,
     scale = np.sqrt(area / a)
     m = surface_of_revolution(r * scale, z * scale, level_edge_length(level, area))
     x = np.asarray(m.vertices)
-    fa = m.faces
-    p, b, c = x[fa[:, 0]], x[fa[:, 1]], x[fa[:, 2]]
-    A = 0.5 * np.linalg.norm(np.cross(b - p, c - p), axis=1).sum()
-    return Mesh(x * np.sqrt(area / A), fa)
+    return Mesh(x * np.sqrt(area / _area_np(x, m.faces)), m.faces)

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import re
 from functools import lru_cache
 
 import jax
@@ -206,6 +208,37 @@ def _batched_block(route: str, n_steps: int, terms: D.Terms, batching: str = "vm
 def _min_angle_deg(x, faces):
     """Smallest corner angle of a mesh in degrees (the remesher's corner angles)."""
     return float(np.degrees(np.min(R._corner_angles(np.asarray(x, np.float64), np.asarray(faces)))))
+
+def cpu_core_count() -> int:
+    """Cores this process may run on (its CPU affinity where the OS reports it)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def xla_flags_with_host_devices(flags: str, n: int) -> str:
+    """``flags`` (an ``XLA_FLAGS`` string) with ``--xla_force_host_platform_device_count=n``,
+    replacing any count already there. It takes effect only in a process whose JAX
+    CPU backend has not started yet."""
+    rest = re.sub(r"\s*--xla_force_host_platform_device_count=\S*", "", flags or "")
+    return (rest + f" --xla_force_host_platform_device_count={int(n)}").strip()
+
+
+def cpu_core_devices():
+    """One XLA CPU device per core (``jaxvesicle landscape --devices cores``).
+
+    Sets ``XLA_FLAGS`` (unless it already asks for host devices) and returns
+    ``jax.devices("cpu")``. Raises SystemExit if JAX's CPU backend had already
+    started with one device, naming the ``XLA_FLAGS`` to set instead.
+    """
+    cores = cpu_core_count()
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = xla_flags_with_host_devices(flags, cores)
+    devs = jax.devices("cpu")
+    if len(devs) < 2 and cores > 1:
+        raise SystemExit(f"--devices cores: JAX started with {len(devs)} CPU device before the flag could be "
+                         f"set; run with XLA_FLAGS={xla_flags_with_host_devices('', cores)} instead")
+    return devs
+
 
 def _window_placer(devices, W):
     """A function placing a pytree with a leading window axis on the devices."""

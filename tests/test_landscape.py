@@ -175,7 +175,9 @@ def test_cli_devices_cores_splits_the_cpu_and_matches_one_device(tmp_path):
         out = subprocess.run([sys.executable, "-c", code, *args, "--out", str(tmp_path / name), *extra],
                              env=env, capture_output=True, text=True, timeout=300)
         assert out.returncode == 0, out.stderr[-2000:]
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    from jaxvesicle import umbrella
+
+    cores = umbrella.cpu_core_count()
     assert int(io.read_run(tmp_path / "cores" / "run.h5")[3]["n_devices"]) == cores
     a = list(csv.DictReader(open(tmp_path / "cores" / "landscape.csv")))
     b = list(csv.DictReader(open(tmp_path / "one" / "landscape.csv")))
