@@ -2,17 +2,21 @@
 
 Run from the repository root:
 
-    python benchmarks/landscapes.py                                   # R_p 0.2 0.3 0.4, both sides, level 4
-    python benchmarks/landscapes.py --levels 5 --radii 0.2            # the finer mesh of Fig. S8
-    python benchmarks/landscapes.py --plot-only runs/landscapes/landscapes.csv
+    python benchmarks/landscapes.py --devices cores                   # R_p 0.2 0.3 0.4, both sides, level 4
+    python benchmarks/landscapes.py --devices cores --levels 5        # the finer mesh of Fig. S8
+    python benchmarks/landscapes.py --start touching                  # the windows that start touching
+    python benchmarks/landscapes.py --plot-only runs/landscapes_wrapped/landscapes.csv
 
 Each (radius, side, level) is one `jaxvesicle landscape` job (`landscape.run_landscape`,
-the job's defaults: FIRE, chi* = 0.1 .. 0.9, 10,000 steps per window; inside windows
-use a target ramp of 0.05 per block and 20,000 steps, see ``--inside-ramp``) written to
-``OUT/R{radius}_{side}_L{level}/``; a run that finished earlier is read back, not redone,
+the job's defaults: FIRE, chi* = 0.1 .. 0.9, 10,000 steps per window, each window
+starting wrapped to its chi*; with ``--start touching`` the inside windows use a target
+ramp of 0.05 per block and 20,000 steps, see ``--inside-ramp``) written to
+``OUT/R{radius}_{side}_L{level}/`` (OUT: ``runs/landscapes_wrapped`` or
+``runs/landscapes``); a run that finished earlier is read back, not redone,
 so the script can be stopped and restarted. It writes ``OUT/landscapes.csv`` (one row
-per window with ``radius, side, level`` and the landscape columns), ``OUT/landscapes.md``
-(the tables) and the plot ``--plot`` (default ``docs/landscapes.png``): normalised total
+per window with ``radius, side, level, start`` and the landscape columns), ``OUT/landscapes.md``
+(the tables) and the plot ``--plot`` (default ``docs/landscapes.png``, or
+``docs/landscapes_touching.png`` with ``--start touching``): normalised total
 and bending energy against the reached chi, one row per level, filled markers outside
 (C_r > 0), open markers inside (C_r < 0); windows on the step budget drawn faint, diverged
 windows (their last good state) as crosses.
@@ -29,7 +33,7 @@ import time
 import numpy as np
 
 COLORS = {0.2: "tab:blue", 0.3: "tab:orange", 0.4: "tab:green"}
-FIELDS = ["radius", "side", "level"]
+FIELDS = ["radius", "side", "level", "start"]
 
 
 def _read_csv(path):
@@ -44,7 +48,9 @@ def _num(r, k):
 
 def run_all(a):
     from jaxvesicle import landscape as L
+    from jaxvesicle import umbrella
 
+    devices = umbrella.cpu_core_devices() if a.devices == "cores" else None
     rows = []
     for level in a.levels:
         for radius in a.radii:
@@ -56,15 +62,15 @@ def run_all(a):
                     got = _read_csv(csv_path)
                     how = "read back"
                 else:
-                    inside = side == "inside"
-                    L.run_landscape(out, radius=radius, side=side, level=level,
-                                    max_steps=a.inside_max_steps if inside else a.max_steps,
-                                    ramp=a.inside_ramp if inside else None)
+                    slow = side == "inside" and a.start == "touching"
+                    L.run_landscape(out, radius=radius, side=side, level=level, start=a.start,
+                                    max_steps=a.inside_max_steps if slow else a.max_steps,
+                                    ramp=a.inside_ramp if slow else None, devices=devices)
                     got = _read_csv(csv_path)
                     how = f"{time.perf_counter() - t0:.0f} s"
                 print(f"R_p = {radius} {side} level {level}: {how}", flush=True)
                 for r in got:
-                    rows.append({"radius": radius, "side": side, "level": level, **r})
+                    rows.append({"radius": radius, "side": side, "level": level, "start": a.start, **r})
     return rows
 
 
@@ -143,8 +149,9 @@ def plot(rows, path):
         for ax in axes[i]:
             ax.set_ylim(lo, hi)
     axes[0, 0].legend(fontsize=7, ncol=2)
-    fig.suptitle("single-particle landscapes: o converged, faint o step budget, x diverged (last good state)",
-                 fontsize=10)
+    starts = sorted({r.get("start", "touching") for r in rows})
+    fig.suptitle(f"single-particle landscapes ({', '.join(starts)} start): o converged, faint o step budget, "
+                 f"x diverged (last good state)", fontsize=10)
     fig.tight_layout()
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -157,15 +164,27 @@ def main(argv=None):
     ap.add_argument("--sides", nargs="+", choices=["outside", "inside"], default=["outside", "inside"])
     ap.add_argument("--levels", type=int, nargs="+", default=[4])
     ap.add_argument("--max-steps", type=int, default=10000)
+    ap.add_argument("--start", choices=["wrapped", "touching"], default="wrapped",
+                    help="window start (default wrapped: each window starts wrapped to its chi*)")
     ap.add_argument("--inside-max-steps", type=int, default=20000,
-                    help="step budget of the inside windows (they wrap slowly with the smaller ramp)")
+                    help="step budget of the inside windows that start touching (they wrap slowly with the "
+                         "smaller ramp)")
     ap.add_argument("--inside-ramp", type=float, default=0.05,
-                    help="target ramp of the inside windows (0.1 makes spikes at the contact line)")
-    ap.add_argument("--out", default="runs/landscapes")
-    ap.add_argument("--plot", default="docs/landscapes.png")
+                    help="target ramp of the inside windows that start touching (0.1 makes spikes at the "
+                         "contact line)")
+    ap.add_argument("--devices", choices=["one", "cores"], default="one",
+                    help="cores: one XLA CPU device per core, the windows split over them (about 2x faster on "
+                         "2 cores)")
+    ap.add_argument("--out", help="output folder (default runs/landscapes_wrapped, or runs/landscapes with "
+                                  "--start touching)")
+    ap.add_argument("--plot", help="plot path (default docs/landscapes.png, or docs/landscapes_touching.png "
+                                   "with --start touching)")
     ap.add_argument("--redo", action="store_true", help="rerun jobs whose landscape.csv exists")
     ap.add_argument("--plot-only", metavar="CSV", help="only redraw the plot and tables from a landscapes.csv")
     a = ap.parse_args(argv)
+    touching = a.start == "touching"
+    a.out = a.out or ("runs/landscapes" if touching else "runs/landscapes_wrapped")
+    a.plot = a.plot or ("docs/landscapes_touching.png" if touching else "docs/landscapes.png")
     if a.plot_only:
         rows = _read_csv(a.plot_only)
     else:

@@ -180,10 +180,11 @@ def membrane_problem(level, dtype, force_mode, *, v=BICONCAVE_V, kappa=BICONCAVE
     return D.init_state(np.asarray(mesh.vertices), dtype=dtype), mesh.faces, params, terms
 
 
-def window_batch(level, dtype, force_mode, targets=(WINDOW_TARGET,), dt=PAPER_DT):
-    """The R_p = 0.3 outside umbrella windows (`umbrella.single_particle_windows`)."""
+def window_batch(level, dtype, force_mode, targets=(WINDOW_TARGET,), dt=PAPER_DT, start="touching"):
+    """The R_p = 0.3 outside umbrella windows (`umbrella.single_particle_windows`; they
+    start touching unless ``start="wrapped"``)."""
     return U.single_particle_windows(list(targets), radius=WINDOW_RADIUS, side="outside", level=level,
-                                     force_mode=force_mode, dtype=getattr(jnp, dtype), dt=dt)
+                                     force_mode=force_mode, dtype=getattr(jnp, dtype), dt=dt, start=start)
 
 
 def _take(tree, i):
@@ -461,7 +462,7 @@ def sweep_compiles(level=2, steps=200):
     out.append(("driver.relax: kappa_b, dt, kappa_a = kappa_v", len(c0.names), len(c1.names), 3, c1.names))
     # (2) umbrella.run_windows over targets (and k_chi), same number of windows
     def windows_once(targets, k_chi):
-        b = U.single_particle_windows(targets, level=level, k_chi=k_chi)
+        b = U.single_particle_windows(targets, level=level, k_chi=k_chi, start="touching")
         U.run_windows(b, route="fire", block_steps=50, max_steps=steps, remesh_every=2)
 
     with CompileCounter() as c0:

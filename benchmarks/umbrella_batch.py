@@ -52,7 +52,8 @@ def main(argv=None):
     for route, batching in [(r, bt) for r in ("euler", "fire") for bt in U.BATCHINGS]:
         base = None
         for W in a.batches:
-            b = U.single_particle_windows([0.1 + 0.8 * i / max(W - 1, 1) for i in range(W)], level=a.level)
+            b = U.single_particle_windows([0.1 + 0.8 * i / max(W - 1, 1) for i in range(W)], level=a.level,
+                                              start="touching")
             shard = len(devs) > 1 and W % len(devs) == 0
             block = U._batched_block(route, a.steps, b.terms, batching=batching, devices=devs if shard else None)
             carry = jax.vmap(D.init_fire)(b.state, b.params) if route == "fire" else b.state

@@ -16,7 +16,7 @@ import numpy as np
 from . import io, umbrella
 from .mesh import Mesh, save
 
-__all__ = ["LANDSCAPE_COLUMNS", "TWO_PARTICLE_COLUMNS", "DEFAULTS", "parse_targets", "run_landscape"]
+__all__ = ["LANDSCAPE_COLUMNS", "TWO_PARTICLE_COLUMNS", "ONE_PARTICLE_COLUMNS", "DEFAULTS", "parse_targets", "run_landscape"]
 
 LANDSCAPE_COLUMNS = ["chi_target", "chi", "E_total", "E_bending", "E_area", "E_volume", "E_adhesion",
                      "E_bias", "E_total_norm", "E_bending_norm", "steps", "converged", "status", "repairs",
@@ -26,7 +26,7 @@ LANDSCAPE_COLUMNS = ["chi_target", "chi", "E_total", "E_bending", "E_area", "E_v
 DEFAULTS = dict(radius=0.3, side="outside", level=4, targets="0.1:0.9:0.1", particles=1, dtype="float64",
                 force_mode="analytic", route="fire", max_steps=10000, block_steps=100,
                 remesh_every=5, k_chi=umbrella.D.DEFAULT_K_CHI, u=2.0, rho=0.01, e_tol=1e-4,
-                ramp=None, kappa_a=1.0, repair_inverted=False)
+                ramp=None, kappa_a=1.0, repair_inverted=False, start="wrapped")
 """The embedded default job: R_p = 0.3 outside, level 4, chi* = 0.1 .. 0.9, one particle.
 ``particles=2``: two particles 90 degrees apart, both biased to chi*, free to
 move (space frame, excluded volume; Figs. 4-5); the CSV then adds
@@ -34,10 +34,16 @@ move (space frame, excluded volume; Figs. 4-5); the CSV then adds
 change of a window's effective target per block (None: `umbrella.DEFAULT_RAMP` of
 the route). ``kappa_a``: the area modulus (Table 1: 1; the windows stretch the
 membrane by up to several per cent with it, see the README). ``repair_inverted``:
-see `umbrella.run_windows` (off by default)."""
+see `umbrella.run_windows` (off by default). ``start``: ``"wrapped"`` (default: each
+window starts wrapped to its chi*; one particle only) or ``"touching"`` (the unit
+sphere touching the particle), see `umbrella.single_particle_windows`."""
 
 TWO_PARTICLE_COLUMNS = ["chi_0", "chi_1", "distance"]
 """Extra columns of landscape.csv with ``particles=2``."""
+
+ONE_PARTICLE_COLUMNS = ["center_x", "center_y", "center_z"]
+"""Extra columns of landscape.csv with one particle: its (fixed, body-frame) centre,
+one per window with the wrapped start."""
 
 
 def parse_targets(text) -> list:
@@ -108,6 +114,14 @@ def run_landscape(out: str, *, resume: bool = False, devices=None, progress=None
     n_part = int(opts.get("particles", 1))
     if n_part not in (1, 2):
         raise ValueError(f"particles must be 1 or 2, got {opts.get('particles')!r}")
+    start = opts.get("start", "touching")  # runs stored before the option existed started touching
+    if start not in umbrella.STARTS:
+        raise ValueError(f"start must be one of {umbrella.STARTS}, got {start!r}")
+    if n_part == 2 and start != "touching":
+        if not resume and options.get("start") == "wrapped":
+            raise ValueError("--start wrapped is for one particle; two-particle windows start touching")
+        start = opts["start"] = "touching"  # the default start of two-particle windows
+    start_kw = {"start": start} if n_part == 1 else {}
     make = umbrella.single_particle_windows if n_part == 1 else umbrella.two_particle_windows
     n_dev = len(list(devices)) if devices is not None else 1
     pad = (-len(targets)) % max(n_dev, 1)  # sharding needs a multiple of the devices: repeat the last
@@ -117,8 +131,8 @@ def run_landscape(out: str, *, resume: bool = False, devices=None, progress=None
                          f"call needs {pad}: resume on the same number of devices (--devices)")
     batch = make(run_targets, radius=opts["radius"], side=opts["side"], level=opts["level"], u=opts["u"],
                  rho=opts["rho"], k_chi=opts["k_chi"], force_mode=opts["force_mode"], dtype=dtype,
-                 kappa_a=float(opts.get("kappa_a", 1.0)))
-    columns = LANDSCAPE_COLUMNS + (TWO_PARTICLE_COLUMNS if n_part == 2 else [])
+                 kappa_a=float(opts.get("kappa_a", 1.0)), **start_kw)
+    columns = LANDSCAPE_COLUMNS + (TWO_PARTICLE_COLUMNS if n_part == 2 else ONE_PARTICLE_COLUMNS)
     meta = {"job": "landscape", "options": opts, "targets": targets, "padded_windows": pad,
             "dtype": opts["dtype"],
             "params": _params_dict(batch.params)}  # every effective model parameter (window 0)
@@ -140,6 +154,9 @@ def run_landscape(out: str, *, resume: bool = False, devices=None, progress=None
         repair_inverted=bool(opts.get("repair_inverted", False)), devices=devices, callback=progress, checkpoint=checkpoint,
         resume=state)
     rows = rows[:len(targets)]  # drop the padding windows
+    if n_part == 1:
+        for r in rows:
+            r.update(zip(ONE_PARTICLE_COLUMNS, map(float, np.asarray(r["centers"])[0])))
     for i, r in enumerate(rows):
         save(Mesh(np.asarray(r["x"], np.float64), r["faces"]), os.path.join(out, f"window_{i:02d}.vtu"))
     io.write_csv(os.path.join(out, "landscape.csv"), rows, columns)
@@ -147,5 +164,5 @@ def run_landscape(out: str, *, resume: bool = False, devices=None, progress=None
 
     plot_landscape(rows, os.path.join(out, "landscape.png"),
                    title=f"{'two particles, ' if n_part == 2 else ''}R_p = {opts['radius']} {opts['side']}, "
-                         f"level {opts['level']}")
+                         f"level {opts['level']}" + (", wrapped start" if start == "wrapped" else ""))
     return [{k: r[k] for k in columns} for r in rows]

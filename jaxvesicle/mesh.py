@@ -18,7 +18,7 @@ from typing import Any
 import jax
 import numpy as np
 
-__all__ = ["Mesh", "icosphere", "spheroid", "spheroid_with_reduced_volume", "cup", "stomatocyte", "surface_of_revolution", "level_edge_length", "validate_mesh", "load", "save", "edges_of", "euler_characteristic"]
+__all__ = ["Mesh", "icosphere", "wrapped_profile", "wrapped_vesicle", "spheroid", "spheroid_with_reduced_volume", "cup", "stomatocyte", "surface_of_revolution", "level_edge_length", "validate_mesh", "load", "save", "edges_of", "euler_characteristic"]
 
 
 @jax.tree_util.register_pytree_node_class
@@ -553,3 +553,234 @@ def stomatocyte(level: int, v: float, *, neck: float = 0.15, tube: float = 0.15,
     m = surface_of_revolution(r * scale, z * scale, level_edge_length(level, area))
     x = np.asarray(m.vertices)
     return Mesh(x * np.sqrt(area / _area_np(x, m.faces)), m.faces)
+
+
+# --------------------------------------------------------------------------
+# Pre-wrapped starts (umbrella windows that begin at their target chi*)
+
+
+def _wrapped_arcs(radius, side, angle, fillet, rv):
+    """The generating curve of a vesicle wrapped round a particle, as three circle arcs.
+
+    In the (r, z) half-plane, from the vesicle's south pole to the point of the
+    particle on the axis: the vesicle sphere (centre 0, radius ``rv``), a fillet
+    of radius ``fillet`` tangent to both spheres, and the particle sphere
+    (centre ``(0, zc)``, radius ``radius``) over the wrap ``angle`` (radians,
+    from the particle's point nearest the vesicle centre for ``"outside"``,
+    farthest for ``"inside"``). Returns ``(arcs, zc)`` with each arc a tuple
+    ``(centre (2,), radius, a0, a1)`` traversed from angle a0 to a1, or None
+    where the geometry does not exist.
+    """
+    s, c = np.sin(angle), np.cos(angle)
+    rf = radius + fillet
+    if side == "outside":
+        u = np.array([s, -c])
+        q = (rv - fillet) ** 2 - (rf * s) ** 2
+        if q <= 0:
+            return None
+        zc = rf * c + np.sqrt(q)
+        P = np.array([0.0, zc])
+        C = P + rf * u
+        a0, a1 = np.arctan2(C[1], C[0]), np.arctan2(-u[1], -u[0])
+        a1 += 2 * np.pi * np.ceil((a0 - a1) / (2 * np.pi))          # counter-clockwise
+        b0, b1 = np.arctan2(u[1], u[0]), -np.pi / 2
+        b1 -= 2 * np.pi * np.ceil((b1 - b0) / (2 * np.pi))          # clockwise to the bottom
+        big = (np.zeros(2), rv, -np.pi / 2, a0)
+    else:
+        u = np.array([s, c])
+        q = (rv + fillet) ** 2 - (rf * s) ** 2
+        if q <= 0:
+            return None
+        zc = np.sqrt(q) - rf * c
+        P = np.array([0.0, zc])
+        C = P + rf * u
+        a0, a1 = np.arctan2(-C[1], -C[0]), np.arctan2(-u[1], -u[0])
+        a1 -= 2 * np.pi * np.ceil((a1 - a0) / (2 * np.pi))          # clockwise (a concave neck)
+        b0, b1 = np.arctan2(u[1], u[0]), np.pi / 2
+        b1 += 2 * np.pi * np.ceil((b0 - b1) / (2 * np.pi))          # counter-clockwise to the top
+        big = (np.zeros(2), rv, -np.pi / 2, np.arctan2(C[1], C[0]))
+    if not np.isfinite(zc):
+        return None
+    arcs = [big, (C, fillet, a0, a1), (P, radius, b0, b1)]
+    if (_arc_points(arcs, 600)[1:-1, 0] <= 0).any():  # the rim would cross the axis
+        return None
+    return arcs, zc
+
+
+def _arc_points(arcs, n=3000):
+    """``(m, 2)`` points along the arcs, about ``n`` in all, by arclength."""
+    lengths = [rad * abs(a1 - a0) for _, rad, a0, a1 in arcs]
+    parts = []
+    for k, ((cen, rad, a0, a1), ln) in enumerate(zip(arcs, lengths)):
+        t = np.linspace(a0, a1, max(16, int(n * ln / sum(lengths))))
+        p = np.stack([cen[0] + rad * np.cos(t), cen[1] + rad * np.sin(t)], 1)
+        parts.append(p if k == 0 else p[1:])
+    p = np.concatenate(parts)
+    p[0, 0] = p[-1, 0] = 0.0
+    return p
+
+
+def _profile_chi(p, zc, radius, rho):
+    """Wrapping fraction of the surface swept by the polyline ``p`` under the Morse
+    well (SPEC §1: the adhesion energy over ``-4 pi U R_p^2``)."""
+    mid = 0.5 * (p[1:] + p[:-1])
+    ds = np.hypot(*np.diff(p, axis=0).T)
+    d = np.hypot(mid[:, 0], mid[:, 1] - zc) - radius
+    return float(np.sum((2 * np.exp(-d / rho) - np.exp(-2 * d / rho)) * 2 * np.pi * mid[:, 0] * ds)
+                 / (4 * np.pi * radius ** 2))
+
+
+def wrapped_profile(radius: float, side: str, chi: float, *, fillet: float | None = None,
+                    rho: float = 0.01, area: float = 4.0 * np.pi):
+    """The axisymmetric shape of a vesicle wrapped to ``chi`` round a particle.
+
+    The membrane lies on the particle (the Morse minimum, d = 0) over a
+    spherical cap, leaves it through a fillet of radius ``fillet`` and joins a
+    sphere whose radius makes the area ``area``. The wrap angle is bisected so
+    that the continuum wrapping fraction of the shape (Morse tail included)
+    is ``chi``.
+
+    Args:
+      radius: particle radius R_p (vesicle radius about 1).
+      side: ``"outside"`` (the membrane indents under the particle) or
+        ``"inside"`` (the membrane buds over it).
+      chi: target wrapping fraction in (0, 1).
+      fillet: radius of the rim joining the particle cap to the vesicle.
+        None (default): R_p, the contact curvature of adhesion at u = 2 (the
+        free membrane's curvature at the contact line differs from the
+        particle's by sqrt(2 U / kappa_b) = 2 / R_p), shrunk by factors of
+        0.8 where a shape of rim R_p cannot reach ``chi`` (a narrow neck at
+        large chi). Measured at level 4, R_p = 0.3 outside, chi* = 0.7: rims
+        of 0.05, 0.1, 0.2, 0.3 relaxed to E_total/8 pi kb = 1.177, 1.163, 1.105,
+        1.094 (the rim is held by the pinned contact line).
+      rho: Morse range. area: total membrane area.
+
+    Returns:
+      ``(arcs, zc, angle, rv)``: the arcs of `_wrapped_arcs`, the particle
+      centre's height on the z axis, the wrap angle (radians) and the vesicle
+      sphere's radius.
+    """
+    if side not in ("outside", "inside"):
+        raise ValueError(f"side must be 'outside' or 'inside', got {side!r}")
+    if not 0.0 < chi < 1.0:
+        raise ValueError(f"chi must lie in (0, 1), got {chi!r}")
+    if not (0.0 < radius < 1.0 and rho > 0.0 and (fillet is None or fillet > 0.0)):
+        raise ValueError(f"need 0 < radius < 1, fillet > 0 and rho > 0, got {radius!r}, {fillet!r}, {rho!r}")
+    if fillet is None:
+        f = radius
+        while f > 0.01 * radius:
+            try:
+                return wrapped_profile(radius, side, chi, fillet=f, rho=rho, area=area)
+            except ValueError:
+                f *= 0.8
+        raise ValueError(f"no wrapped shape with R_p = {radius} reaches chi = {chi}")
+
+    def for_angle(angle):
+        lo, hi = 0.3, 3.0
+        for _ in range(45):  # the vesicle radius that gives the area
+            rv = 0.5 * (lo + hi)
+            g = _wrapped_arcs(radius, side, angle, fillet, rv)
+            if g is None or _profile_reduced_volume(*_arc_points(g[0]).T)[1] < area:
+                lo = rv
+            else:
+                hi = rv
+        g = _wrapped_arcs(radius, side, angle, fillet, hi)
+        if g is None or abs(_profile_reduced_volume(*_arc_points(g[0]).T)[1] / area - 1.0) > 1e-6:
+            return None  # no vesicle radius gives the area with this rim
+        return g[0], g[1], hi
+
+    def chi_of(angle):
+        g = for_angle(angle)
+        return np.nan if g is None else _profile_chi(_arc_points(g[0]), g[1], radius, rho)
+
+    lo, hi = 1e-3, np.pi - 0.05
+    while hi - lo > 0.05 and not np.isfinite(chi_of(hi)):
+        hi -= 0.05
+    c_lo, c_hi = chi_of(lo), chi_of(hi)
+    if not c_lo < chi < c_hi:
+        raise ValueError(f"no wrapped shape with R_p = {radius}, fillet = {fillet} reaches chi = {chi} "
+                         f"(range {c_lo:.3f} - {c_hi:.3f}): use a smaller fillet")
+    for _ in range(40):
+        angle = 0.5 * (lo + hi)
+        c = chi_of(angle)
+        if not np.isfinite(c):
+            raise ValueError(f"the wrapped shapes with R_p = {radius}, fillet = {fillet} have a gap below "
+                             f"chi = {chi}: use a smaller fillet")
+        if c < chi:
+            lo = angle
+        else:
+            hi = angle
+    arcs, zc, rv = for_angle(hi)
+    return arcs, zc, hi, rv
+
+
+def _project_to_arcs(x, arcs):
+    """Closest points on the surface swept by the arcs about z, per vertex ``x (V, 3)``."""
+    rho_, ph = np.hypot(x[:, 0], x[:, 1]), np.arctan2(x[:, 1], x[:, 0])
+    q = np.stack([rho_, x[:, 2]], 1)
+    best, best_d = None, np.full(len(q), np.inf)
+    for cen, rad, a0, a1 in arcs:
+        span, sgn = abs(a1 - a0), np.sign(a1 - a0)
+        t = np.mod(sgn * (np.arctan2(q[:, 1] - cen[1], q[:, 0] - cen[0]) - a0), 2 * np.pi)
+        t = np.where(t <= span, t, np.where(t - span < 2 * np.pi - t, span, 0.0))  # clamp to the nearer end
+        a = a0 + sgn * t
+        p = np.stack([cen[0] + rad * np.cos(a), cen[1] + rad * np.sin(a)], 1)
+        d = np.sum((q - p) ** 2, 1)
+        take = d < best_d
+        best = p if best is None else np.where(take[:, None], p, best)
+        best_d = np.minimum(d, best_d)
+    r = np.maximum(best[:, 0], 0.0)
+    return np.stack([r * np.cos(ph), r * np.sin(ph), best[:, 1]], 1)
+
+
+def _wrapped_mesh(level, arcs, passes):
+    """Icosphere ``level`` moved onto the surface swept by ``arcs`` (see `wrapped_vesicle`)."""
+    from .remesh import regularize  # host side, numpy only
+
+    ico = icosphere(level)
+    v, f = np.asarray(ico.vertices, np.float64), np.asarray(ico.faces)
+    p = _arc_points(arcs, 8000)
+    ds = np.hypot(*np.diff(p, axis=0).T)
+    cum = np.concatenate([[0.0], np.cumsum(2 * np.pi * 0.5 * (p[1:, 0] + p[:-1, 0]) * ds)])
+    s = np.concatenate([[0.0], np.cumsum(ds)])
+    sv = np.interp(0.5 * (1.0 + v[:, 2]) * cum[-1], cum, s)
+    ph = np.arctan2(v[:, 1], v[:, 0])
+    r = np.interp(sv, s, p[:, 0])
+    x = _project_to_arcs(np.stack([r * np.cos(ph), r * np.sin(ph), np.interp(sv, s, p[:, 1])], 1), arcs)
+    for _ in range(passes):
+        x, f, _ = regularize(x, f)
+        x = _project_to_arcs(x, arcs)
+    return x, f
+
+
+def wrapped_vesicle(level: int, radius: float, side: str, chi: float, *, fillet: float | None = None,
+                    rho: float = 0.01, area: float = 4.0 * np.pi, passes: int = 20):
+    """A vesicle already wrapped to ``chi`` round a particle, with icosphere ``level``'s
+    vertex count (so that windows of different chi* batch together).
+
+    The icosphere's vertices are moved, at fixed azimuth, to the equal-area
+    points of `wrapped_profile`'s surface of revolution (the fraction of area
+    below a vertex is kept), and ``passes`` rounds of `remesh.regularize`
+    followed by a projection back onto the surface even the triangles out.
+    Vertices on the particle cap end on the Morse minimum (d = 0). The shape is
+    built twice: the second time for the area the first mesh fell short of
+    (an inscribed mesh has less area than its surface), so the mesh has
+    ``area`` to about 1e-4.
+
+    Args:
+      level: icosphere level (V = 10 * 4**level + 2).
+      radius, side, chi, fillet, rho, area: see `wrapped_profile`.
+      passes: regularise-and-project rounds (>= 0).
+
+    Returns:
+      ``(mesh, center)``: the `Mesh` (its faces differ from the icosphere's
+      after the flips) and the particle centre ``(3,)`` on the z axis.
+    """
+    if int(passes) != passes or passes < 0:
+        raise ValueError(f"passes must be a non-negative integer, got {passes!r}")
+    target = area
+    for _ in range(2):  # the second round corrects the area the inscribed mesh loses (0.1% at level 4)
+        arcs, zc, _, _ = wrapped_profile(radius, side, chi, fillet=fillet, rho=rho, area=target)
+        x, f = _wrapped_mesh(level, arcs, int(passes))
+        target *= area / _area_np(x, f)
+    return Mesh(x, np.asarray(f, np.int32)), np.array([0.0, 0.0, zc])

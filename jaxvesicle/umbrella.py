@@ -36,7 +36,7 @@ from .driver import push_out_of_particles, ramped_targets
 from .geometry import total_area
 from .mesh import icosphere
 
-__all__ = ["WindowBatch", "single_particle_windows", "two_particle_windows", "run_windows", "DEFAULT_RAMP"]
+__all__ = ["WindowBatch", "STARTS", "single_particle_windows", "two_particle_windows", "run_windows", "DEFAULT_RAMP"]
 
 DEFAULT_REMESH_MIN_ANGLE = 0.0
 """Off by default: remesh a window between its scheduled remeshes as soon as a
@@ -82,47 +82,91 @@ def _check_window_args(targets, side, radius) -> np.ndarray:
         raise ValueError(f"side must be 'outside' or 'inside', got {side!r}")
     if not (0 < radius < 1):
         raise ValueError(f"particle radius must lie in (0, 1) (the vesicle radius is 1), got {radius!r}")
+    for t in targets:
+        D.make_params(radius=[1.0], chi_target=t)  # validates each target before any start is built
     return targets
 
 
 def _window_batch(mesh, centers, p1: D.Params, terms: D.Terms, targets, dtype) -> WindowBatch:
-    """W copies of one start (mesh, ``centers (P, 3)``, params ``p1``), window w biased to
-    ``targets[w]`` for every particle."""
-    W, P = targets.size, centers.shape[0]
+    """W windows from one start or one start per window, window w biased to ``targets[w]``
+    for every particle.
+
+    ``mesh``: one `Mesh` shared by every window, or a list of W meshes with one
+    vertex count. ``centers``: ``(P, 3)`` shared, or ``(W, P, 3)``.
+    """
+    W = targets.size
     for t in targets:
         D.make_params(radius=[1.0], chi_target=t)  # validates each target
+    meshes = list(mesh) if isinstance(mesh, (list, tuple)) else [mesh] * W
+    centers = np.asarray(centers, np.float64)
+    centers = np.broadcast_to(centers, (W,) + centers.shape) if centers.ndim == 2 else centers
+    P = centers.shape[1]
     params = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (W,) + a.shape), p1)
     tg = np.repeat(targets[:, None], P, axis=1)
     params = dataclasses.replace(params, chi_target=jnp.asarray(tg, dtype))
-    x = np.broadcast_to(mesh.vertices, (W,) + mesh.vertices.shape)
-    state = D.State(x=jnp.asarray(x, dtype), centers=jnp.asarray(np.broadcast_to(centers, (W, P, 3)), dtype),
+    x = np.stack([np.asarray(m.vertices, np.float64) for m in meshes])
+    state = D.State(x=jnp.asarray(x, dtype), centers=jnp.asarray(centers, dtype),
                     step=jnp.zeros((W,), jnp.int64), time=jnp.zeros((W,), dtype))
-    faces = np.broadcast_to(mesh.faces, (W,) + mesh.faces.shape).copy()
+    faces = np.stack([np.asarray(m.faces, np.int32) for m in meshes])
     return WindowBatch(state=state, faces=faces, params=params, terms=terms, targets=tg)
 
 
+STARTS = ("touching", "wrapped")
+"""Window starts: ``"touching"`` (the unit sphere touching the particle, every
+window the same) or ``"wrapped"`` (each window already wrapped to its chi*,
+`mesh.wrapped_vesicle`)."""
+
 def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2.0, rho=0.01,
                             k_chi=D.DEFAULT_K_CHI, force_mode="analytic", dtype=jnp.float64,
-                            **param_kw) -> WindowBatch:
-    """One particle touching a unit spherical vesicle, one window per target.
+                            start="wrapped", fillet=None, **param_kw) -> WindowBatch:
+    """One particle and a vesicle of area 4 pi, one window per target.
 
     Args:
       targets: chi* values, each in (0, 1).
       radius: particle radius R_p (C_r = +R_p outside, -R_p inside).
-      side: ``"outside"`` (centre at (0, 0, 1 + R_p)) or ``"inside"``
-        (centre at (0, 0, 1 - R_p)). Body frame: the particle is fixed.
+      side: ``"outside"`` or ``"inside"``. Body frame: the particle is fixed.
       level: icosphere level; other keywords go to `dynamics.make_params`
         (Table 1 defaults, kappa_v = 0).
+      start: ``"wrapped"`` (default) or ``"touching"``. ``"touching"``: the unit
+        sphere with the particle touching it
+        (centre at (0, 0, 1 + R_p) outside, (0, 0, 1 - R_p) inside); the bias
+        has to drive the contact line all the way to chi*, and at levels 4
+        and 5 the mesh pins it first (README). ``"wrapped"``:
+        window w starts from `mesh.wrapped_vesicle` at chi = targets[w] (the
+        membrane on the particle over a cap, joined to the vesicle by a rim of
+        radius ``fillet``, default R_p (`mesh.wrapped_profile`); the particle
+        centre on the z axis), so the bias
+        only has to hold it there while the shape relaxes. Raises ValueError
+        where the mesh is too coarse for a window's neck (the particle ends
+        up on the wrong side, or straddles the membrane).
     """
+    from .mesh import wrapped_vesicle
+
     targets = _check_window_args(targets, side, radius)
-    mesh = icosphere(level)
-    c = np.array([0.0, 0.0, 1.0 + radius if side == "outside" else 1.0 - radius])
-    check_particles(mesh.vertices, mesh.faces, c[None], [radius], rho,
-                    where=f" (umbrella windows, {side})")  # before anything compiles
+    if start not in STARTS:
+        raise ValueError(f"start must be one of {STARTS}, got {start!r}")
     p1 = D.make_params(radius=[radius], u=u, rho=rho, k_chi=k_chi, dtype=dtype, **param_kw)
+    if start == "touching":
+        mesh = icosphere(level)
+        c = np.array([0.0, 0.0, 1.0 + radius if side == "outside" else 1.0 - radius])[None]
+        check = [(mesh, c)]
+    else:
+        built = [wrapped_vesicle(level, radius, side, float(t), fillet=fillet, rho=rho,
+                                 area=float(np.asarray(p1.A0))) for t in targets]
+        mesh = [m for m, _ in built]
+        c = np.stack([cw[None] for _, cw in built])
+        check = [(m, cw[None]) for m, cw in built]
+    for (m, cw), t in zip(check, targets):
+        where = f" (umbrella window chi* = {t:g}, {side}, {start} start)" if start == "wrapped" else \
+            f" (umbrella windows, {side})"
+        got = check_particles(m.vertices, m.faces, cw, [radius], rho, where=where)  # before anything compiles
+        if got[0]["side"] != side:
+            raise ValueError(f"the wrapped start at chi* = {t:g} puts the particle {got[0]['side']} the mesh, "
+                             f"not {side}: level {level} is too coarse for its neck; use a higher level, a "
+                             f"smaller chi* or start='touching'")
     terms = D.Terms(bending=True, area=True, n_particles=1, bias=True, frame="body",
                     force_mode=force_mode)
-    return _window_batch(mesh, c[None], p1, terms, targets, dtype)
+    return _window_batch(mesh, c, p1, terms, targets, dtype)
 
 
 def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separation_deg=90.0, u=2.0,

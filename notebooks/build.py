@@ -269,9 +269,12 @@ LANDSCAPE = [
         # An energy landscape (paper Fig. 3)
 
         Umbrella windows over the wrapping fraction χ: each window holds one particle of
-        radius `RADIUS` against a spherical vesicle (R_v = 1) with a harmonic bias
-        k_χ/2 (χ − χ*)² towards its target χ*, and relaxes to equilibrium (FIRE). The
-        landscape is the equilibrium energy against the χ each window reached. This is the
+        radius `RADIUS` against a vesicle of area 4π (R_v = 1) with a harmonic bias
+        k_χ/2 (χ − χ*)² towards its target χ*, and relaxes to equilibrium (FIRE). Each window
+        starts already wrapped to its χ* (the job's default `start="wrapped"`: the membrane
+        lies on the particle over a cap and joins the vesicle through a rim), so the bias only
+        holds it there. The landscape is the equilibrium energy against the χ each window
+        reached. This is the
         `jaxvesicle landscape` job (`jaxvesicle.landscape.run_landscape`); it writes
         `landscape.csv`, `landscape.png`, one `window_NN.vtu` per window and `run.h5` into a
         folder (here a temporary one).
@@ -282,23 +285,21 @@ LANDSCAPE = [
         N_WINDOWS = 3               # windows with targets chi* evenly from 0.1 to 0.9 (paper: 9 or more)
         MAX_STEPS = 1000            # step budget per window (paper quality: 10000, the job's default)
         BLOCK_STEPS = 50            # steps between host checks / remeshes (job default: 100)
-        RHO = 0.05                  # Morse range; paper (Table 1): 0.01 -- see below
+        RHO = 0.01                  # Morse range (Table 1)
         RADIUS = 0.3                # particle radius R_p (Table 1: 0.2-0.4)
         SIDE = "outside"            # or "inside"
     """),
     ("md", """
         **For paper quality** set `LEVEL = 4`, `N_WINDOWS = 9` (χ* = 0.1, 0.2, ..., 0.9),
-        `MAX_STEPS = 10000`, `BLOCK_STEPS = 100` and **`RHO = 0.01`** (these are the defaults of
-        `jaxvesicle landscape`, about 4 minutes on 2 cores; see the README for its table).
+        `MAX_STEPS = 10000` and `BLOCK_STEPS = 100` (the defaults of `jaxvesicle landscape`,
+        about 2 minutes on 2 cores; see the README for its table: the outside landscape has its
+        maximum near χ = 0.6–0.7).
 
-        Why the small setting widens the Morse range: with ρ = 0.01 the bias does not wrap the
-        membrane around the particle on a coarse mesh — measured with these settings, χ stays at
-        0.06 for every target at level 3 and at 0.10 at level 2 (our reading: the edges,
-        ≈ 0.15 R_v at level 3, are fifteen times ρ, so the next ring of vertices hardly feels the
-        well). With ρ = 0.05 the level-3 mesh wraps, so the notebook shows the whole pipeline in
-        seconds, **but its landscape is not the paper's**: the width of the well changes how much
-        the membrane must bend for a given χ, and the barrier that the default job finds at
-        χ ≈ 0.5–0.6 need not appear.
+        Windows that start from the sphere merely touching the particle
+        (`start="touching"`) have to be wrapped by the bias, and on these meshes the Morse
+        well (ρ = 0.01, a fraction of an edge) pins the contact line first: at level 3 χ
+        stayed at 0.06 for every target. The wrapped start avoids that; the README compares
+        the two.
     """),
     ("code", """
         %matplotlib inline
@@ -351,24 +352,25 @@ LANDSCAPE = [
         y = 0 plane.
     """),
     ("code", """
-        center = np.array([0.0, 0.0, 1.0 + RADIUS if SIDE == "outside" else 1.0 - RADIUS])
+        # each window has its own particle centre (the wrapped start): the CSV columns center_*
+        centers = [np.array([r["center_x"], r["center_y"], r["center_z"]]) for r in rows]
         meshes = [jv.load(os.path.join(out_dir, f"window_{i:02d}.vtu")) for i in range(len(rows))]
         CLIM = (-3.0, 3.0)  # one colour scale for every window (H beyond it is clipped)
         fig = plt.figure(figsize=(4.2 * len(rows) + 1.0, 4.2))
         axes = [fig.add_subplot(1, len(rows), i + 1, projection="3d") for i in range(len(rows))]
         for i, (m, r, ax) in enumerate(zip(meshes, rows, axes)):
-            plot_mesh(m.vertices, m.faces, centers=center, radii=RADIUS, ax=ax, view=(10, -60), clim=CLIM,
+            plot_mesh(m.vertices, m.faces, centers=centers[i], radii=RADIUS, ax=ax, view=(10, -60), clim=CLIM,
                       colorbar=axes if i == len(rows) - 1 else False,  # one bar for the row
                       title=f"chi* = {r['chi_target']:.2f}: chi = {r['chi']:.2f}")
         plt.show()
 
         fig, ax = plt.subplots(figsize=(5, 5))
-        for m, r in zip(meshes, rows):
+        t = np.linspace(0, 2 * np.pi, 200)
+        for m, r, c in zip(meshes, rows, centers):
             x = np.asarray(m.vertices)
             band = np.abs(x[:, 1]) < 0.05
-            ax.plot(x[band, 0], x[band, 2], ".", ms=4, label=f"chi = {r['chi']:.2f}")
-        t = np.linspace(0, 2 * np.pi, 200)
-        ax.plot(center[0] + RADIUS * np.cos(t), center[2] + RADIUS * np.sin(t), "k-", lw=1, label="particle")
+            (line,) = ax.plot(x[band, 0], x[band, 2], ".", ms=4, label=f"chi = {r['chi']:.2f}")
+            ax.plot(c[0] + RADIUS * np.cos(t), c[2] + RADIUS * np.sin(t), "-", lw=1, color=line.get_color())
         ax.set_aspect("equal")
         ax.set_xlabel("x")
         ax.set_ylabel("z")

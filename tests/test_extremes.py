@@ -170,7 +170,7 @@ def test_windows_check_particles_before_compiling(no_compile):
         U.single_particle_windows([0.5, 1.0], radius=0.3, level=2)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        U.single_particle_windows([0.05, 0.95], radius=0.2, side="inside", level=2)
+        U.single_particle_windows([0.05, 0.95], radius=0.2, side="inside", level=2, start="touching")
 
 
 @pytest.mark.parametrize("argv,msg", [
@@ -333,7 +333,8 @@ def _extreme_batch(level, dtype=jnp.float64):
     bs, labels = [], []
     for R_ in (0.2, 0.3):
         for side in ("outside", "inside"):
-            bs.append(U.single_particle_windows([0.05, 0.95], radius=R_, side=side, level=level, dtype=dtype))
+            bs.append(U.single_particle_windows([0.05, 0.95], radius=R_, side=side, level=level, dtype=dtype,
+                                                start="touching"))
             labels += [(R_, side, 0.05), (R_, side, 0.95)]
     cat = lambda *xs: jnp.concatenate(xs) if isinstance(xs[0], jax.Array) else np.concatenate(xs)  # noqa: E731
     return U.WindowBatch(state=jax.tree_util.tree_map(cat, *[b.state for b in bs]),
@@ -404,7 +405,7 @@ def test_a_diverged_window_reports_the_numbers_of_its_returned_mesh():
     that diverges right after a remesh reported the numbers of the mesh before
     the remesh (level 4, R_p = 0.2 outside, chi* = 0.95: 0.945 reported, 0.727
     on the returned mesh). Every reported number now belongs to the returned mesh."""
-    b = U.single_particle_windows([0.3, 0.3], radius=0.3, level=2)
+    b = U.single_particle_windows([0.3, 0.3], radius=0.3, level=2, start="touching")
     b = dataclasses.replace(b, params=dataclasses.replace(b.params, dt=jnp.asarray([0.003, 0.03])))
     rows = U.run_windows(b, route="euler", block_steps=20, max_steps=100, remesh_every=1)
     assert rows[1]["status"].startswith("diverged: NaN/inf at step")

@@ -72,12 +72,14 @@ def test_resume_without_run_file_is_refused(tmp_path):
 def test_level4_outside_windows_physics():
     """E_b/(8 pi kb) -> 1 at small chi and grows with chi (paper Fig. 3b).
 
-    Measured in the default job (10,000 steps): chi* = 0.1 -> chi 0.113,
-    E_b norm 1.001; chi* = 0.5 -> chi 0.483, E_b norm 1.488 (converged).
+    Windows that start touching (measured in the job with ``--start touching``, 10,000
+    steps): chi* = 0.1 -> chi 0.113, E_b norm 1.001; chi* = 0.5 -> chi 0.483, E_b norm
+    1.488 (converged).
     """
     from jaxvesicle import umbrella as U
 
-    rows = U.run_windows(U.single_particle_windows([0.1, 0.5], radius=0.3, side="outside", level=4),
+    rows = U.run_windows(U.single_particle_windows([0.1, 0.5], radius=0.3, side="outside", level=4,
+                                                    start="touching"),
                          max_steps=6000)
     low, mid = rows
     assert abs(low["E_bending_norm"] - 1.0) < 0.02

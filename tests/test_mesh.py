@@ -194,3 +194,53 @@ def test_stomatocyte_rejects_bad_arguments():
         mesh.stomatocyte(3, 0.55, neck=0.3, tube=0.3)
     with pytest.raises(ValueError, match="no stomatocyte"):
         mesh.stomatocyte(3, 0.95)
+
+
+@pytest.mark.parametrize("side", ["outside", "inside"])
+@pytest.mark.parametrize("chi", [0.2, 0.8])
+def test_wrapped_profile_reaches_its_chi_and_area_with_a_smooth_curve(side, chi):
+    arcs, zc, angle, rv = mesh.wrapped_profile(0.3, side, chi)
+    p = mesh._arc_points(arcs, 20000)
+    assert abs(mesh._profile_chi(p, zc, 0.3, 0.01) - chi) < 1e-3
+    assert abs(mesh._profile_reduced_volume(*p.T)[1] - 4 * np.pi) < 1e-4
+    ends = [(c + r * np.array([np.cos(a0), np.sin(a0)]), c + r * np.array([np.cos(a1), np.sin(a1)]))
+            for c, r, a0, a1 in arcs]
+    np.testing.assert_allclose(ends[0][0], [0.0, -rv], atol=1e-12)           # the vesicle's south pole
+    for k in range(2):                                                        # the arcs join ...
+        np.testing.assert_allclose(ends[k][1], ends[k + 1][0], atol=1e-12)
+    seg = np.diff(p, axis=0)
+    seg /= np.linalg.norm(seg, axis=1, keepdims=True)
+    assert np.min(np.sum(seg[1:] * seg[:-1], axis=1)) > np.cos(np.radians(2.0))  # ... without a kink
+    np.testing.assert_allclose(ends[2][1], [0.0, zc + (0.3 if side == "inside" else -0.3)], atol=1e-12)
+    assert arcs[1][1] == pytest.approx(0.3)    # the default rim: the contact curvature radius R_p
+
+
+def test_wrapped_profile_shrinks_its_default_rim_only_where_it_must():
+    assert mesh.wrapped_profile(0.4, "outside", 0.3)[0][1][1] < 0.4    # the rim R_p leaves a gap
+    assert mesh.wrapped_profile(0.4, "inside", 0.9)[0][1][1] == pytest.approx(0.4)
+    with pytest.raises(ValueError, match="use a smaller fillet"):
+        mesh.wrapped_profile(0.4, "outside", 0.5, fillet=0.4)
+    with pytest.raises(ValueError, match="side"):
+        mesh.wrapped_profile(0.3, "above", 0.5)
+    with pytest.raises(ValueError, match=r"chi must lie in \(0, 1\)"):
+        mesh.wrapped_profile(0.3, "outside", 1.0)
+
+
+@pytest.mark.parametrize("side", ["outside", "inside"])
+def test_wrapped_vesicle_has_the_icosphere_vertex_count_and_its_chi(side):
+    import jax.numpy as jnp
+
+    from jaxvesicle import energies
+    from jaxvesicle.checks import check_particles
+
+    m, c = mesh.wrapped_vesicle(3, 0.3, side, 0.6)
+    mesh.validate_mesh(m.vertices, m.faces)
+    assert m.n_vertices == mesh.icosphere(3).n_vertices
+    q = remesh.mesh_quality(m.vertices, m.faces)
+    assert q["min_angle_deg"] > 25.0 and abs(q["area"] / (4 * np.pi) - 1) < 5e-4
+    d = np.linalg.norm(m.vertices - c, axis=1) - 0.3
+    assert d.min() > -1e-12 and (np.abs(d) < 1e-12).sum() > 10      # a cap of vertices at d = 0
+    assert check_particles(m.vertices, m.faces, c[None], [0.3], 0.01)[0]["side"] == side
+    chi = float(energies.wrapping_fraction(jnp.asarray(m.vertices), jnp.asarray(m.faces), jnp.asarray(c), 0.3,
+                                           0.01))
+    assert abs(chi - 0.6) < 0.03   # the discrete chi of the mesh (the continuum one is bisected)

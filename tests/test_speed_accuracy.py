@@ -61,7 +61,7 @@ def test_relax_parameter_sweep_does_not_recompile():
 
 def test_window_target_sweep_does_not_recompile():
     def once(targets, k_chi):
-        b = U.single_particle_windows(targets, level=1, k_chi=k_chi)
+        b = U.single_particle_windows(targets, level=1, k_chi=k_chi, start="touching")
         U.run_windows(b, route="fire", block_steps=10, max_steps=40, remesh_every=2)
 
     once([0.3, 0.6], 10.0)

@@ -10,10 +10,34 @@ from jaxvesicle.driver import push_out_of_particles
 
 
 def test_windows_are_a_batch_with_own_faces_and_targets():
-    b = U.single_particle_windows([0.2, 0.4, 0.6], radius=0.3, side="inside", level=2)
+    b = U.single_particle_windows([0.2, 0.4, 0.6], radius=0.3, side="inside", level=2, start="touching")
     assert b.state.x.shape == (3, 162, 3) and b.faces.shape == (3, 320, 3)
     np.testing.assert_allclose(np.asarray(b.params.chi_target)[:, 0], [0.2, 0.4, 0.6])
-    np.testing.assert_allclose(np.asarray(b.state.centers)[0, 0], [0, 0, 0.7])
+    np.testing.assert_allclose(np.asarray(b.state.centers)[:, 0], [[0, 0, 0.7]] * 3)
+
+
+@pytest.mark.parametrize("side", ["outside", "inside"])
+def test_wrapped_windows_start_at_their_targets(side):
+    from jaxvesicle.mesh import wrapped_vesicle
+
+    targets = [0.2, 0.5, 0.8]
+    b = U.single_particle_windows(targets, radius=0.3, side=side, level=3)   # the default start: wrapped
+    assert b.state.x.shape == (3, 642, 3) and b.faces.shape == (3, 1280, 3)
+    m, c = wrapped_vesicle(3, 0.3, side, 0.5)
+    np.testing.assert_array_equal(np.asarray(b.state.x)[1], m.vertices)
+    np.testing.assert_array_equal(b.faces[1], m.faces)
+    np.testing.assert_allclose(np.asarray(b.state.centers)[1, 0], c)
+    assert len({float(z) for z in np.asarray(b.state.centers)[:, 0, 2]}) == 3   # one centre per window
+    e, chi = U._energy_terms_jit(b.state.x[2], b.state.centers[2], jnp.asarray(b.faces[2]),
+                                 U._take(b.params, 2), t=b.terms)
+    assert abs(float(chi[0]) - 0.8) < 0.03
+
+
+def test_wrapped_start_refuses_a_mesh_too_coarse_for_its_neck():
+    with pytest.raises(ValueError, match="too coarse|straddles"):
+        U.single_particle_windows([0.9], radius=0.4, side="inside", level=1)
+    with pytest.raises(ValueError, match="start must be one of"):
+        U.single_particle_windows([0.5], level=2, start="flat")
 
 
 def test_a_diverging_window_does_not_stop_the_others():
