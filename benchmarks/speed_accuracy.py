@@ -144,6 +144,9 @@ BICONCAVE_V = 0.65
 BICONCAVE_KAPPA = 100.0          # kappa_a = kappa_v for (c); see the module docstring
 WINDOW_TARGET = 0.5
 WINDOW_RADIUS = 0.3
+WINDOW_START = {"start": "wrapped"}
+"""How the umbrella-window scene starts (``--window-start``; tables in the README measured
+before the wrapped start existed used "touching")."""
 MATCH_E_REL = 1e-3               # a fast route matches Euler: E_total within 0.1 %
 MATCH_CHI = 5e-3                 # and chi within 0.005
 SCENES = ("sphere", "window", "biconcave")
@@ -180,9 +183,10 @@ def membrane_problem(level, dtype, force_mode, *, v=BICONCAVE_V, kappa=BICONCAVE
     return D.init_state(np.asarray(mesh.vertices), dtype=dtype), mesh.faces, params, terms
 
 
-def window_batch(level, dtype, force_mode, targets=(WINDOW_TARGET,), dt=PAPER_DT, start="touching"):
-    """The R_p = 0.3 outside umbrella windows (`umbrella.single_particle_windows`; they
-    start touching unless ``start="wrapped"``)."""
+def window_batch(level, dtype, force_mode, targets=(WINDOW_TARGET,), dt=PAPER_DT, start=None):
+    """The R_p = 0.3 outside umbrella windows (`umbrella.single_particle_windows`; ``start``
+    None: `WINDOW_START`)."""
+    start = start or WINDOW_START["start"]
     return U.single_particle_windows(list(targets), radius=WINDOW_RADIUS, side="outside", level=level,
                                      force_mode=force_mode, dtype=getattr(jnp, dtype), dt=dt, start=start)
 
@@ -941,6 +945,8 @@ def main(argv=None):
     ap.add_argument("--make-reference", action="store_true", help="compute the reference and exit")
     ap.add_argument("--ref-level", type=int, default=5)
     ap.add_argument("--ref-scenes", nargs="+", choices=list(SCENES), default=list(SCENES))
+    ap.add_argument("--window-start", choices=["wrapped", "touching"], default="wrapped",
+                    help="how the umbrella-window scene starts (default wrapped, the landscape job's default)")
     ap.add_argument("--out", default="runs/speed_accuracy")
     ap.add_argument("--plot", default="docs/speed_accuracy.png")
     ap.add_argument("--plot-only", nargs="+", metavar="CSV",
@@ -948,6 +954,7 @@ def main(argv=None):
                          "and equilibrium panels a later file's row replaces an earlier one's)")
     ap.add_argument("--_batch-worker", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    WINDOW_START["start"] = a.window_start
     a.levels = a.levels or ([3, 4] if a.quick else [3, 4, 5, 6])
     a.repeats = a.repeats or (7 if a.quick else 11)
     a.max_steps = a.max_steps or (100_000 if a.quick else 400_000)

@@ -281,6 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--ramp", type=float, help="largest change of a window's effective target per block "
                                                "(default: 0.1 for fire, 0.02 for euler)")
     pl.add_argument("--kappa-a", type=float, help="area modulus kappa_a (default 1.0, Table 1)")
+    pl.add_argument("--dt", type=float, help="time step (default 0.01, Table 1; FIRE starts there)")
     pl.add_argument("--start", choices=["touching", "wrapped"],
                     help="wrapped (default, one particle): each window starts wrapped to its chi*; touching: "
                          "the unit sphere touching the particle, the bias wraps it (see the README)")

@@ -182,6 +182,7 @@ def test_windows_check_particles_before_compiling(no_compile):
     (["landscape", "--level", "2", "--max-steps", "0"], r"max_steps must be a positive integer, got 0"),
     (["landscape", "--level", "2", "--e-tol", "-1"], r"e_tol must be >= 0 \(a tolerance\), got -1\.0"),
     (["landscape", "--level", "-1"], r"icosphere level must be an integer in \[0, 8\], got -1"),
+    (["landscape", "--level", "2", "--dt", "0"], r"dt must be positive and finite, got 0\.0"),
     (["relax", "--reduced-volume", "0.9", "--dt", "-0.01"], r"dt must be positive and finite, got -0\.01"),
     (["relax", "--reduced-volume", "0.9", "--kappa-b", "0"], r"kappa_b must be positive and finite, got 0\.0"),
     (["relax", "--reduced-volume", "1.2"], r"--reduced-volume must lie in \(0, 1\], got 1\.2"),

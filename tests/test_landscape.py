@@ -106,6 +106,11 @@ def test_two_particle_landscape_adds_distance_and_keeps_particles_apart(tmp_path
     assert float(rows[1]["chi"]) > float(rows[0]["chi"])  # the higher target wraps more
 
 
+def test_two_particle_landscape_refuses_the_wrapped_start(tmp_path):
+    with pytest.raises(ValueError, match="wrapped is for one particle"):
+        landscape.run_landscape(str(tmp_path), particles=2, start="wrapped", level=2, targets="0.3")
+
+
 def test_two_particle_windows_start_touching_the_membrane():
     from jaxvesicle import umbrella
 
@@ -123,10 +128,14 @@ def test_two_particle_windows_start_touching_the_membrane():
 
 def test_ramp_and_kappa_a_options_reach_the_windows_and_the_run_file(tmp_path):
     rc = main(["landscape", "--level", "2", "--targets", "0.3", "--max-steps", "40", "--block-steps", "20",
-               "--ramp", "0.05", "--kappa-a", "3", "--repair-inverted", "--out", str(tmp_path), "--quiet"])
+               "--ramp", "0.05", "--kappa-a", "3", "--repair-inverted", "--dt", "0.004", "--start", "touching",
+               "--out", str(tmp_path), "--quiet"])
     assert rc == 0
     meta, _, hist, _ = io.read_run(str(tmp_path / "run.h5"))
     assert meta["options"]["ramp"] == 0.05 and meta["params"]["kappa_a"] == 3.0
+    assert meta["params"]["dt"] == 0.004 and meta["options"]["start"] == "touching"
+    row0 = next(csv.DictReader(open(tmp_path / "landscape.csv")))
+    assert [float(row0[k]) for k in ("center_x", "center_y", "center_z")] == [0.0, 0.0, 1.3]
     assert meta["options"]["repair_inverted"] is True
     row = next(csv.DictReader(open(tmp_path / "landscape.csv")))
     assert int(row["repairs"]) == 0
@@ -185,3 +194,28 @@ def test_cli_devices_cores_splits_the_cpu_and_matches_one_device(tmp_path):
     b = list(csv.DictReader(open(tmp_path / "one" / "landscape.csv")))
     for ra, rb in zip(a, b):
         assert abs(float(ra["E_total"]) - float(rb["E_total"])) < 1e-10 and ra["steps"] == rb["steps"]
+
+
+def test_level4_wrapped_windows_have_the_papers_barrier_outside_and_minimum_inside():
+    """Fig. 3a, R_p = 0.3, the default (wrapped) start, 4,000 FIRE steps a window.
+
+    Measured (one run): outside chi 0.297 / 0.663 / 0.905 -> E_total/8 pi kb 0.990 /
+    1.097 / 1.044 (a maximum above chi = 0.5), E_b 1.29 / 1.76 / 1.95; inside chi 0.307 /
+    0.644 / 0.858 -> 0.778 / 0.713 / 0.813 (a minimum near 0.6). The full landscapes are
+    in the README (benchmarks/landscapes.py).
+    """
+    from jaxvesicle import umbrella as U
+
+    out = U.run_windows(U.single_particle_windows([0.3, 0.65, 0.9], radius=0.3, side="outside", level=4),
+                        max_steps=4000)
+    inn = U.run_windows(U.single_particle_windows([0.3, 0.65, 0.9], radius=0.3, side="inside", level=4),
+                        max_steps=4000)
+    for r in out + inn:
+        assert not r["status"].startswith("diverged"), r["status"]
+        assert abs(r["chi"] - r["chi_target"]) < 0.05       # the bias holds each window near its chi*
+    e_out = [r["E_total_norm"] for r in out]
+    e_in = [r["E_total_norm"] for r in inn]
+    assert e_out[1] > max(e_out[0], e_out[2]) + 0.02          # the barrier
+    assert e_in[1] < min(e_in[0], e_in[2]) - 0.02             # the minimum
+    assert out[2]["E_bending_norm"] > 1.85                    # E_b towards 2 as chi -> 1
+    assert [r["E_bending_norm"] for r in out] == sorted(r["E_bending_norm"] for r in out)
