@@ -11,7 +11,8 @@ Target ramp: the harmonic bias ``k_chi/2 (chi - chi*)^2`` multiplies the
 adhesion force by ``1 - k_chi (chi - chi*) / (4 pi U R^2)``; far from the
 target this makes the Morse well so stiff that a step of dt = 0.01 diverges.
 The host therefore moves each window's *effective* target towards chi* by at
-most `ramp` per block (``chi*_eff = clip(chi*, chi - ramp, chi + ramp)``);
+most `ramp` per block (``chi*_eff = clip(chi*, chi - ramp, chi + ramp)``, with chi
+that of the window's start before the first block);
 the energy is always the harmonic bias of SPEC §1, and a window only counts
 as converged once its effective target equals chi*.
 """
@@ -448,7 +449,13 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     chi = np.zeros((W, P))
     rates = np.full(W, np.inf)
     repairs = np.zeros(W, int)
-    eff = ramped_targets(batch.targets, 0.0, ramp)  # (W, P); chi starts near 0
+    if resume is None:
+        # the ramp starts from each window's own chi: near 0 for a touching start, near chi* for a
+        # wrapped one (ramping a wrapped window from 0 would pull it off the particle at first)
+        chi = np.stack([np.asarray(_energy_terms_jit(state.x[w], state.centers[w], jnp.asarray(faces[w]),
+                                                     _take(params, w), t=terms)[1], np.float64)
+                        for w in range(W)])
+    eff = ramped_targets(batch.targets, chi, ramp)  # (W, P)
     stats = None
     n_blocks = 0
     if resume is not None:

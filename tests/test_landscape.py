@@ -199,9 +199,9 @@ def test_cli_devices_cores_splits_the_cpu_and_matches_one_device(tmp_path):
 def test_level4_wrapped_windows_have_the_papers_barrier_outside_and_minimum_inside():
     """Fig. 3a, R_p = 0.3, the default (wrapped) start, 4,000 FIRE steps a window.
 
-    Measured (one run): outside chi 0.297 / 0.663 / 0.905 -> E_total/8 pi kb 0.990 /
-    1.097 / 1.044 (a maximum above chi = 0.5), E_b 1.29 / 1.76 / 1.95; inside chi 0.307 /
-    0.644 / 0.858 -> 0.778 / 0.713 / 0.813 (a minimum near 0.6). The full landscapes are
+    Measured (one run): outside chi 0.305 / 0.662 / 0.909 -> E_total/8 pi kb 1.014 /
+    1.088 / 1.027 (a maximum above chi = 0.5), E_b 1.32 / 1.75 / 1.94; inside chi 0.313 /
+    0.651 / 0.896 -> 0.763 / 0.687 / 0.823 (a minimum near 0.6). The full landscapes are
     in the README (benchmarks/landscapes.py).
     """
     from jaxvesicle import umbrella as U
