@@ -152,8 +152,9 @@ def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2
         c = np.array([0.0, 0.0, 1.0 + radius if side == "outside" else 1.0 - radius])[None]
         check = [(mesh, c)]
     else:
-        built = [wrapped_vesicle(level, radius, side, float(t), fillet=fillet, rho=rho,
-                                 area=float(np.asarray(p1.A0))) for t in targets]
+        one = {float(t): wrapped_vesicle(level, radius, side, float(t), fillet=fillet, rho=rho,
+                                         area=float(np.asarray(p1.A0))) for t in set(targets.tolist())}
+        built = [one[float(t)] for t in targets]  # a repeated target (padding) is built once
         mesh = [m for m, _ in built]
         c = np.stack([cw[None] for _, cw in built])
         check = [(m, cw[None]) for m, cw in built]
