@@ -651,8 +651,8 @@ def wrapped_profile(radius: float, side: str, chi: float, *, fillet: float | Non
         particle's by sqrt(2 U / kappa_b) = 2 / R_p), shrunk by factors of
         0.8 where a shape of rim R_p cannot reach ``chi`` (a narrow neck at
         large chi). Measured at level 4, R_p = 0.3 outside, chi* = 0.7: rims
-        of 0.05, 0.1, 0.2, 0.3 relaxed to E_total/8 pi kb = 1.177, 1.163, 1.105,
-        1.094 (the rim is held by the pinned contact line).
+        of 0.05, 0.1, 0.2, 0.3 relaxed to E_total/8 pi kb = 1.365, 1.252, 1.134,
+        1.101 (the rim is held by the pinned contact line).
       rho: Morse range. area: total membrane area.
 
     Returns:
