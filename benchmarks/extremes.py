@@ -5,6 +5,9 @@ Run:  python benchmarks/extremes.py dt      [--levels 3 4 5 6] [--steps 2000]
       python benchmarks/extremes.py dtype   [--level 4] [--max-steps 10000] [--targets 0.05 0.5 0.9]
       python benchmarks/extremes.py all     (the three, with their defaults)
 
+Every umbrella window here starts touching (``start="touching"``, the set-up the tables in the
+README were measured with; the landscape job's default is the wrapped start).
+
 ``dt``: the largest stable forward-Euler dt per mesh level, for two scenes
 with Table 1 moduli (kappa_b = 0.01, kappa_a = 1, gamma = 1):
 
@@ -105,7 +108,7 @@ def membrane_stability(level, dts, *, steps=2000, block=100, frac=0.05, **param_
 def particle_stability(level, dts, *, steps=2000, radius=0.3, target=0.3):
     """Stable flags for one umbrella window per dt (Euler, remeshing as in the landscape job)."""
     W = len(dts)
-    b = U.single_particle_windows([target] * W, radius=radius, level=level)
+    b = U.single_particle_windows([target] * W, radius=radius, level=level, start="touching")
     b = dataclasses.replace(b, params=dataclasses.replace(b.params, dt=jnp.asarray(dts, jnp.float64)))
     out = U.run_windows(b, route="euler", block_steps=100, max_steps=steps, e_tol=0.0)
     # an unstable dt can also kick the membrane out of the Morse well without a NaN
@@ -179,7 +182,8 @@ def extreme_windows(level, *, targets=(0.05, 0.95), radii=(0.2, 0.3), sides=("ou
     bs, labels = [], []
     for R in radii:
         for side in sides:
-            bs.append(U.single_particle_windows(list(targets), radius=R, side=side, level=level, dtype=dtype))
+            bs.append(U.single_particle_windows(list(targets), radius=R, side=side, level=level, dtype=dtype,
+                                                start="touching"))
             labels += [(R, side, t) for t in targets]
     cat = lambda *xs: jnp.concatenate(xs) if isinstance(xs[0], jax.Array) else np.concatenate(xs)  # noqa: E731
     batch = U.WindowBatch(state=jax.tree_util.tree_map(cat, *[b.state for b in bs]),
@@ -212,7 +216,7 @@ def run_dtype(a):
     res = {}
     for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
         t0 = time.perf_counter()
-        b = U.single_particle_windows(list(a.targets), radius=0.3, level=a.level, dtype=dt)
+        b = U.single_particle_windows(list(a.targets), radius=0.3, level=a.level, dtype=dt, start="touching")
         res[name] = (U.run_windows(b, route="fire", max_steps=a.max_steps), time.perf_counter() - t0)
     print("| chi* | chi (f64) | chi (f32) | |d chi| | E_b/8pikb (f64) | E_b/8pikb (f32) | rel d E_b | "
           "status f64 / f32 |")
