@@ -677,7 +677,7 @@ def wrapped_profile(radius: float, side: str, chi: float, *, fillet: float | Non
 
     def for_angle(angle):
         lo, hi = 0.3, 3.0
-        for _ in range(45):  # the vesicle radius that gives the area
+        for _ in range(34):  # the vesicle radius that gives the area (to 2e-10)
             rv = 0.5 * (lo + hi)
             g = _wrapped_arcs(radius, side, angle, fillet, rv)
             if g is None or _profile_reduced_volume(*_arc_points(g[0]).T)[1] < area:
@@ -700,7 +700,7 @@ def wrapped_profile(radius: float, side: str, chi: float, *, fillet: float | Non
     if not c_lo < chi < c_hi:
         raise ValueError(f"no wrapped shape with R_p = {radius}, fillet = {fillet} reaches chi = {chi} "
                          f"(range {c_lo:.3f} - {c_hi:.3f}): use a smaller fillet")
-    for _ in range(40):
+    for _ in range(32):  # the wrap angle, to 1e-9 rad
         angle = 0.5 * (lo + hi)
         c = chi_of(angle)
         if not np.isfinite(c):

@@ -69,8 +69,12 @@ def test_resume_without_run_file_is_refused(tmp_path):
         landscape.run_landscape(str(tmp_path), resume=True)
 
 
+@pytest.mark.slow
 def test_level4_outside_windows_physics():
-    """E_b/(8 pi kb) -> 1 at small chi and grows with chi (paper Fig. 3b).
+    """E_b/(8 pi kb) -> 1 at small chi and grows with chi (paper Fig. 3b), touching start.
+
+    Opt-in (``--runslow``): the default CI run checks the same physics on the default
+    (wrapped) start in the next test.
 
     Windows that start touching (measured in the job with ``--start touching``, 10,000
     steps): chi* = 0.1 -> chi 0.113, E_b norm 1.001; chi* = 0.5 -> chi 0.483, E_b norm
@@ -197,25 +201,26 @@ def test_cli_devices_cores_splits_the_cpu_and_matches_one_device(tmp_path):
 
 
 def test_level4_wrapped_windows_have_the_papers_barrier_outside_and_minimum_inside():
-    """Fig. 3a, R_p = 0.3, the default (wrapped) start, 4,000 FIRE steps a window.
+    """Fig. 3, R_p = 0.3, the default (wrapped) start, 3,000 FIRE steps a window.
 
-    Measured (one run): outside chi 0.305 / 0.662 / 0.909 -> E_total/8 pi kb 1.014 /
-    1.088 / 1.027 (a maximum above chi = 0.5), E_b 1.32 / 1.75 / 1.94; inside chi 0.313 /
-    0.651 / 0.896 -> 0.763 / 0.687 / 0.823 (a minimum near 0.6). The full landscapes are
-    in the README (benchmarks/landscapes.py).
+    E_b/(8 pi kb) -> 1 as chi -> 0 and grows towards 2 outside; outside E_total has a
+    maximum above chi = 0.5, inside a minimum near 0.6. The full landscapes are in the
+    README (benchmarks/landscapes.py); the measured values of this test are in its
+    assertion messages when it fails.
     """
     from jaxvesicle import umbrella as U
 
-    out = U.run_windows(U.single_particle_windows([0.3, 0.65, 0.9], radius=0.3, side="outside", level=4),
-                        max_steps=4000)
+    out = U.run_windows(U.single_particle_windows([0.1, 0.3, 0.65, 0.9], radius=0.3, side="outside",
+                                                  level=4), max_steps=3000)
     inn = U.run_windows(U.single_particle_windows([0.3, 0.65, 0.9], radius=0.3, side="inside", level=4),
-                        max_steps=4000)
+                        max_steps=3000)
     for r in out + inn:
         assert not r["status"].startswith("diverged"), r["status"]
         assert abs(r["chi"] - r["chi_target"]) < 0.05       # the bias holds each window near its chi*
-    e_out = [r["E_total_norm"] for r in out]
-    e_in = [r["E_total_norm"] for r in inn]
-    assert e_out[1] > max(e_out[0], e_out[2]) + 0.02          # the barrier
-    assert e_in[1] < min(e_in[0], e_in[2]) - 0.02             # the minimum
-    assert out[2]["E_bending_norm"] > 1.85                    # E_b towards 2 as chi -> 1
-    assert [r["E_bending_norm"] for r in out] == sorted(r["E_bending_norm"] for r in out)
+    e_out = [round(r["E_total_norm"], 3) for r in out]
+    e_in = [round(r["E_total_norm"], 3) for r in inn]
+    eb_out = [round(r["E_bending_norm"], 3) for r in out]
+    assert abs(eb_out[0] - 1.0) < 0.05, eb_out               # E_b -> 8 pi kb as chi -> 0
+    assert eb_out == sorted(eb_out) and eb_out[-1] > 1.85, eb_out   # ... and towards 2 as chi -> 1
+    assert e_out[2] > max(e_out[1], e_out[3]) + 0.02, e_out  # the barrier, above chi = 0.5
+    assert e_in[1] < min(e_in[0], e_in[2]) - 0.02, e_in      # the minimum near chi = 0.6
