@@ -622,12 +622,25 @@ def _arc_points(arcs, n=3000):
 
 def _profile_chi(p, zc, radius, rho):
     """Wrapping fraction of the surface swept by the polyline ``p`` under the Morse
-    well (SPEC §1: the adhesion energy over ``-4 pi U R_p^2``)."""
+    well: the package's Morse kernel and chi normalisation (`energies.morse`,
+    `energies.chi_from_unit_adhesion`) integrated over the surface of revolution."""
+    from .energies import chi_from_unit_adhesion
+
     mid = 0.5 * (p[1:] + p[:-1])
     ds = np.hypot(*np.diff(p, axis=0).T)
     d = np.hypot(mid[:, 0], mid[:, 1] - zc) - radius
-    return float(np.sum((2 * np.exp(-d / rho) - np.exp(-2 * d / rho)) * 2 * np.pi * mid[:, 0] * ds)
-                 / (4 * np.pi * radius ** 2))
+    n = -(-len(d) // 4096) * 4096  # padded to a multiple of 4096: one compilation for every profile
+    dp, wp = np.full(n, 1e3 * rho), np.zeros(n)
+    dp[:len(d)], wp[:len(d)] = d, 2 * np.pi * mid[:, 0] * ds
+    return float(chi_from_unit_adhesion(_unit_morse_integral(dp, wp, rho), radius))
+
+
+@jax.jit
+def _unit_morse_integral(d, w, rho):
+    """``sum_k morse(d_k, 1, rho) w_k`` with the package's Morse kernel (`energies.morse`)."""
+    from .energies import morse
+
+    return jax.numpy.sum(morse(d, 1.0, rho) * w)
 
 
 def wrapped_profile(radius: float, side: str, chi: float, *, fillet: float | None = None,

@@ -69,12 +69,8 @@ def test_resume_without_run_file_is_refused(tmp_path):
         landscape.run_landscape(str(tmp_path), resume=True)
 
 
-@pytest.mark.slow
 def test_level4_outside_windows_physics():
     """E_b/(8 pi kb) -> 1 at small chi and grows with chi (paper Fig. 3b), touching start.
-
-    Opt-in (``--runslow``): the default CI run checks the same physics on the default
-    (wrapped) start in the next test.
 
     Windows that start touching (measured in the job with ``--start touching``, 10,000
     steps): chi* = 0.1 -> chi 0.113, E_b norm 1.001; chi* = 0.5 -> chi 0.483, E_b norm
