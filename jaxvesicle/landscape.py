@@ -26,7 +26,7 @@ LANDSCAPE_COLUMNS = ["chi_target", "chi", "E_total", "E_bending", "E_area", "E_v
 DEFAULTS = dict(radius=0.3, side="outside", level=4, targets="0.1:0.9:0.1", particles=1, dtype="float64",
                 force_mode="analytic", route="fire", max_steps=10000, block_steps=100,
                 remesh_every=5, k_chi=umbrella.D.DEFAULT_K_CHI, u=2.0, rho=0.01, e_tol=1e-4,
-                ramp=None, kappa_a=1.0, repair_inverted=False, start="wrapped", dt=0.01)
+                ramp=None, kappa_a=1.0, repair_inverted=False, start="wrapped", dt=None)
 """The embedded default job: R_p = 0.3 outside, level 4, chi* = 0.1 .. 0.9, one particle.
 ``particles=2``: two particles 90 degrees apart, both biased to chi*, free to
 move (space frame, excluded volume; Figs. 4-5); the CSV then adds
@@ -37,7 +37,8 @@ membrane by up to several per cent with it, see the README). ``repair_inverted``
 see `umbrella.run_windows` (off by default). ``start``: ``"wrapped"`` (default: each
 window starts wrapped to its chi*; one particle only) or ``"touching"`` (the unit
 sphere touching the particle), see `umbrella.single_particle_windows`. ``dt``: the time
-step (Table 1: 0.01; FIRE's starting step, which it grows up to 10 dt)."""
+step (None: `dynamics.make_params`' Table 1 default, 0.01; FIRE's starting step, which it
+grows up to 10 dt)."""
 
 TWO_PARTICLE_COLUMNS = ["chi_0", "chi_1", "distance"]
 """Extra columns of landscape.csv with ``particles=2``."""
@@ -132,7 +133,8 @@ def run_landscape(out: str, *, resume: bool = False, devices=None, progress=None
                          f"call needs {pad}: resume on the same number of devices (--devices)")
     batch = make(run_targets, radius=opts["radius"], side=opts["side"], level=opts["level"], u=opts["u"],
                  rho=opts["rho"], k_chi=opts["k_chi"], force_mode=opts["force_mode"], dtype=dtype,
-                 kappa_a=float(opts.get("kappa_a", 1.0)), dt=float(opts.get("dt", 0.01)), **start_kw)
+                 kappa_a=float(opts.get("kappa_a", 1.0)), **start_kw,
+                 **({} if opts.get("dt") is None else {"dt": float(opts["dt"])}))
     columns = LANDSCAPE_COLUMNS + (TWO_PARTICLE_COLUMNS if n_part == 2 else ONE_PARTICLE_COLUMNS)
     meta = {"job": "landscape", "options": opts, "targets": targets, "padded_windows": pad,
             "dtype": opts["dtype"],
