@@ -38,7 +38,8 @@ from . import remesh as R
 from .checks import check_mesh_defects, check_particles, check_run_options
 from .mesh import validate_mesh
 
-__all__ = ["DivergenceError", "RelaxResult", "relax", "DEFAULT_F_TOL", "DEFAULT_E_TOL",
+__all__ = ["DivergenceError", "RelaxResult", "relax", "DEFAULT_F_TOL", "DEFAULT_E_TOL", "FIRE_STALL_FRACTION",
+           "fire_stalled",
            "reduced_volume_vesicle", "volume_for_reduced_volume", "push_out_of_particles", "ramped_targets",
            "relax_checkpoint_keys"]
 
@@ -51,6 +52,25 @@ so a tighter default would never be met; the energy rate is the sharp test."""
 
 DEFAULT_E_TOL = 1e-5
 """Default tolerance on the relative energy change per unit time."""
+
+FIRE_STALL_FRACTION = 0.1
+"""A FIRE block that advanced less fictitious time than this fraction of an Euler block
+(``block_steps * dt``) has stalled, and its small energy change says nothing about convergence.
+
+FIRE halves its step at every uphill step (``F . v <= 0``). Where the force field is
+discontinuous the power turns negative at almost every step and the step collapses: measured in
+umbrella windows (level 4, R_p = 0.3 outside, wrapped start, default settings) FIRE's step fell to
+5e-9-2e-6 in 4 of 9 windows, which the energy-rate test then called converged. The
+discontinuity: contact-line vertices whose mean-curvature vector K_i is tangent to n_i, where
+H_i = sign(K_i . n_i)|K_i|/2 (SPEC) jumps by |K_i| (README: "FIRE stalls at the contact line").
+Membrane relaxations advance 2-10 Euler blocks of time per FIRE block (sphere and v = 0.65
+vesicle, levels 3-4), far above the threshold."""
+
+
+def fire_stalled(block_time, block_steps, dt) -> bool:
+    """Whether a FIRE block that advanced ``block_time`` of fictitious time in ``block_steps``
+    steps of nominal step ``dt`` has stalled (`FIRE_STALL_FRACTION`)."""
+    return bool(block_time < FIRE_STALL_FRACTION * block_steps * dt)
 
 
 class DivergenceError(RuntimeError):
@@ -69,8 +89,11 @@ class RelaxResult:
     Attributes:
       state: final `dynamics.State`; faces: final ``(F, 3)`` int32 (after flips).
       history: one dict per block (see `relax`).
-      converged: whether the convergence criterion was met.
-      reason: ``"converged"`` or ``"step budget"``.
+      converged: whether the convergence criterion was met (and, on the FIRE route, FIRE had
+        not stalled, `fire_stalled`).
+      reason: ``"converged"``, ``"step budget"`` or ``"stalled"`` (FIRE only: the convergence
+        test passed in a block whose fictitious time was below `FIRE_STALL_FRACTION` of an
+        Euler block; the run stops there, not converged).
       wall_time_s: host wall time of the whole run; compile_s: of the first block.
     """
 
@@ -157,7 +180,8 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
         ``x += v``: the same equilibria, stable at a larger ``params.dt``,
         fictitious time; the velocity restarts at every remesh; see
         `dynamics.run_block_precond`). The energy rate of the convergence
-        test is per unit of each route's own time.
+        test is per unit of each route's own time; a FIRE run that passes it
+        while its step has collapsed ends ``"stalled"``, not converged.
       bias_ramp: with a bias (``terms.bias``), move each particle's
         *effective* target towards ``params.chi_target`` by at most this much
         per block (``clip(chi*, chi - ramp, chi + ramp)``), as the umbrella
@@ -310,7 +334,10 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
         if ramped:
             eff = ramped_targets(target, stats.chi, bias_ramp)
         if good_streak >= patience and int(state.step) >= min_steps:
-            converged, reason = True, "converged"
+            if fire is not None and fire_stalled(dt_block, block_steps, float(params.dt)):
+                converged, reason = False, "stalled"
+            else:
+                converged, reason = True, "converged"
             break
         scheduled = bool(remesh_every) and block % remesh_every == 0
         slivers = remesh_min_angle > 0 and q["min_angle_deg"] < remesh_min_angle

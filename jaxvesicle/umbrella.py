@@ -33,7 +33,7 @@ from . import dynamics as D
 from . import energies as E
 from . import remesh as R
 from .checks import check_particles, check_run_options
-from .driver import push_out_of_particles, ramped_targets
+from .driver import fire_stalled, push_out_of_particles, ramped_targets
 from .geometry import total_area
 from .mesh import icosphere
 
@@ -408,7 +408,10 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
       a list of W dicts, one per window: ``chi_target, chi, E_total,
       E_bending, E_area, E_volume, E_adhesion, E_bias, E_total_norm,
       E_bending_norm, steps, converged, status, repairs, area_strain``
-      (status: ``"converged"``, ``"step budget"`` or ``"diverged: ..."``;
+      (status: ``"converged"``, ``"step budget"``, ``"stalled"`` (FIRE passed the
+      convergence test in a block whose fictitious time was below
+      `driver.FIRE_STALL_FRACTION` of an Euler block: its step had collapsed; the
+      window stops there, not converged) or ``"diverged: ..."``;
       repairs: inverted-triangle repairs, see ``repair_inverted``;
       area_strain: ``A / A0 - 1`` of the final mesh), plus ``x``, ``faces`` and
       ``centers`` of the final state. ``E_total`` excludes the bias; ``*_norm``
@@ -500,7 +503,8 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                 keep_old[w] = True
                 continue
             etot = en[w, 6] + en[w, 4]
-            rate = abs(etot - e_prev[w]) / max(abs(etot), 1e-300) / max(tnow[w] - t_prev[w], 1e-300)
+            block_time = tnow[w] - t_prev[w]
+            rate = abs(etot - e_prev[w]) / max(abs(etot), 1e-300) / max(block_time, 1e-300)
             dchi = float(np.max(np.abs(chi_new[w] - chi[w])))
             e_prev[w], t_prev[w], chi[w] = etot, tnow[w], chi_new[w]
             rates[w] = rate
@@ -509,7 +513,10 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                   and float(np.asarray(st.max_normal_force_density)[w]) < f_tol)
             streak[w] = streak[w] + 1 if ok else 0
             if streak[w] >= patience:
-                status[w] = "converged"
+                # FIRE's step can collapse at a discontinuity of the force field, and the energy
+                # then stops changing without the window being at equilibrium (driver.fire_stalled)
+                status[w] = ("stalled" if route == "fire" and fire_stalled(
+                    block_time, block_steps, float(np.asarray(params.dt)[w])) else "converged")
             elif int(np.asarray(new_state.step)[w]) >= max_steps:
                 status[w] = "step budget"
             eff[w] = ramped_targets(batch.targets[w], chi[w], ramp)

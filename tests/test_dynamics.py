@@ -50,6 +50,31 @@ def test_fire_and_euler_reach_the_same_sphere():
     np.testing.assert_allclose(fire.last["E_total"], eul.last["E_total"], rtol=2e-3)
 
 
+def _collapsed_fire(monkeypatch):
+    """FIRE whose step falls to 1e-11 at once and stays there: a stall, as at a discontinuity of
+    the force field (the first step has zero power, which FIRE treats as uphill: dt * f_dec).
+
+    (In umbrella windows the step collapses by itself, measured down to 5e-9; README: "FIRE stalls
+    at the contact line".) Tests using it pass a block_steps no other test uses, so the jitted
+    blocks are traced afresh with these settings."""
+    monkeypatch.setattr(D, "FIRE_DEFAULTS", {**D.FIRE_DEFAULTS, "dt_max_factor": 1e-9, "f_dec": 1e-9})
+
+
+def test_fire_that_stalls_is_not_converged(monkeypatch):
+    s, f = _ellipsoid_state(2, 1.15)
+    t = D.Terms(bending=True, area=True)
+    p = D.make_params()
+    assert driver.fire_stalled(0.099, 10, 0.1) and not driver.fire_stalled(0.1, 10, 0.1)
+    _collapsed_fire(monkeypatch)
+    r = driver.relax(s, f, p, t, route="fire", block_steps=7, max_steps=700, remesh_every=0, f_tol=np.inf)
+    assert r.history[-1]["time"] <= 1.01e-11 * 7 * len(r.history)   # the step stayed at 1e-9 dt
+    assert r.history[-1]["energy_rate"] < driver.DEFAULT_E_TOL  # the energy test alone would pass
+    assert r.reason == "stalled" and not r.converged
+    # Euler has no such state: the same settings converge or run out of steps
+    e = driver.relax(s, f, p, t, route="euler", block_steps=7, max_steps=70, remesh_every=0, f_tol=np.inf)
+    assert e.reason in ("converged", "step budget")
+
+
 def test_remesh_does_not_retrace():
     s, f = _ellipsoid_state(2, 1.5)
     t = D.Terms(bending=True, area=True)

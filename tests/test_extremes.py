@@ -21,7 +21,7 @@ from jaxvesicle import checks, driver, dynamics as D, energies as E, remesh as R
 from jaxvesicle.cli import main
 
 # statuses a window may end with (umbrella.run_windows docstring)
-STATUSES = ("converged", "step budget", "diverged: ")
+STATUSES = ("converged", "step budget", "stalled", "diverged: ")
 
 
 def _jittered_sphere(level, frac=0.05, seed=0):

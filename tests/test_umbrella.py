@@ -51,6 +51,17 @@ def test_a_diverging_window_does_not_stop_the_others():
     assert np.isfinite(out[0]["E_total"]) and np.all(np.isfinite(out[1]["x"]))
 
 
+def test_a_window_whose_fire_step_collapsed_is_stalled_not_converged(monkeypatch):
+    from jaxvesicle import driver
+
+    monkeypatch.setattr(D, "FIRE_DEFAULTS", {**D.FIRE_DEFAULTS, "dt_max_factor": 1e-9, "f_dec": 1e-9})  # a stalled FIRE
+    b = U.single_particle_windows([0.1], radius=0.3, level=2, start="touching")
+    out = U.run_windows(b, route="fire", block_steps=9, max_steps=900, remesh_every=0)
+    assert out[0]["status"] == "stalled" and not out[0]["converged"]
+    assert out[0]["steps"] < 900                       # it stopped where the energy test passed
+    assert driver.FIRE_STALL_FRACTION == 0.1
+
+
 def test_batch_equals_single_window_runs():
     both = U.run_windows(U.single_particle_windows([0.1, 0.15], level=2), block_steps=20, max_steps=200,
                          remesh_every=0)
