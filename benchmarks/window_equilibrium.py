@@ -18,15 +18,24 @@ The window: R_p = 0.3 outside, chi* = 0.5, level 4, Table 1 parameters, the wrap
 4. **Euler without any remesh slides on.** Forward Euler at dt = 0.0025 on fixed connectivity:
    E_total keeps falling past FIRE's stopping point while the largest normal force density grows.
 
-Run from the repository root (about 3 minutes on 2 idle cores)::
+Two opt-in parts:
+
+5. ``--landscape``: FIRE on the nine windows chi* = 0.1 ... 0.9 of the default landscape, with
+   the smallest step of each window, its last block's time and its status.
+6. ``--projected-h``: FIRE on the window with ``H_i = K_i . n_i / 2`` (continuous) patched into
+   `geometry.compute_geometry` for this process. That is *not* the SPEC's convention; it shows
+   what the sign discontinuity costs.
+
+Run from the repository root (parts 1-4: about 90 s on 2 idle cores)::
 
     python benchmarks/window_equilibrium.py
-    python benchmarks/window_equilibrium.py --euler-steps 20000 --fixed-steps 40000 --level 4
+    python benchmarks/window_equilibrium.py --landscape --projected-h
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import platform
 import time
 
@@ -57,26 +66,90 @@ def _dt_leaf(b):
     return marked.index(1)
 
 
-def fire_collapse(level, max_steps):
-    b = batch(level, 0.01)
+def fire_windows(level, max_steps, targets=(TARGET,)):
+    """FIRE on windows at ``targets``; per window the result, the smallest step, the step at the
+    end and the last block's fictitious time / an Euler block's."""
+    b = U.single_particle_windows(list(targets), radius=RADIUS, side=SIDE, level=level, dt=0.01,
+                                  start="wrapped")
     k = _dt_leaf(b)
-    steps, times, dts = [], [], []
-
-    def ck(a):
-        dts.append(float(a[f"carry_{k}"][0]))
-        times.append(float(a["t_prev"][0]))
-
+    W = len(targets)
+    dts, times = [], []
     t0 = time.perf_counter()
-    r = U.run_windows(b, route="fire", max_steps=max_steps, checkpoint=ck)[0]
+
+    def ck(a):   # the step of a window that has stopped stays frozen, so the last rows are its own
+        dts.append(np.asarray(a[f"carry_{k}"], float).copy())
+        times.append(np.asarray(a["t_prev"], float).copy())
+
+    rs = U.run_windows(b, route="fire", max_steps=max_steps, checkpoint=ck)
     wall = time.perf_counter() - t0
-    last_block_time = times[-1] - times[-2] if len(times) > 1 else times[-1]
+    dts, times = np.array(dts), np.array(times)
+    out = []
+    for w in range(W):
+        n = int(np.ceil(rs[w]["steps"] / 100))            # the window's own blocks
+        last = times[n - 1, w] - (times[n - 2, w] if n > 1 else 0.0)
+        out.append(dict(r=rs[w], min_dt=float(dts[:n, w].min()), end_dt=float(dts[n - 1, w]),
+                        last_block=last / (100 * 0.01)))
+    return b, out, wall
+
+
+def fire_collapse(level, max_steps):
+    b, (o,), wall = fire_windows(level, max_steps)
+    r = o["r"]
     print("\n## 1. FIRE's step (default settings: 100-step blocks, remesh every 5, e_tol 1e-4, chi_tol 2e-3)\n")
     print("| status | steps | wall s | smallest dt | dt at the end | last block's time / Euler block's "
           "| E_total/8 pi kb | chi |")
     print("|---|---|---|---|---|---|---|---|")
-    print(f"| {r['status']} | {r['steps']} | {wall:.1f} | {min(dts):.2e} | {dts[-1]:.2e} | "
-          f"{last_block_time / (100 * 0.01):.2e} | {r['E_total_norm']:.4f} | {r['chi']:.4f} |")
+    print(f"| {r['status']} | {r['steps']} | {wall:.1f} | {o['min_dt']:.2e} | {o['end_dt']:.2e} | "
+          f"{o['last_block']:.2e} | {r['E_total_norm']:.4f} | {r['chi']:.4f} |")
     return b, r
+
+
+def landscape_steps(level, max_steps):
+    targets = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9]
+    _, out, wall = fire_windows(level, max_steps, targets)
+    print(f"\n## 5. FIRE's step in the nine windows of the default landscape ({wall:.0f} s)\n")
+    print("| chi* | status | steps | smallest dt | last block's time / Euler block's | E_total/8 pi kb | chi |")
+    print("|---|---|---|---|---|---|---|")
+    for t, o in zip(targets, out):
+        r = o["r"]
+        print(f"| {t} | {r['status']} | {r['steps']} | {o['min_dt']:.1e} | {o['last_block']:.1e} | "
+              f"{r['E_total_norm']:.4f} | {r['chi']:.4f} |")
+    print(f"\n{sum(o['r']['status'] == 'stalled' for o in out)} of {len(out)} stalled")
+
+
+def projected_h(level, max_steps):
+    """Part 6: patch H = K.n / 2 into compute_geometry (this process only) and rerun FIRE."""
+    import jaxvesicle.energies as En
+    import jaxvesicle.forces as Fo
+    import jaxvesicle.geometry as G
+
+    orig = G.compute_geometry
+
+    def cg(vertices, faces):
+        g = orig(vertices, faces)
+        return dataclasses.replace(g, H=0.5 * G.dot_last(g.K, g.vertex_normal))
+
+    mods = [m for m in (G, D, Fo, En, U) if getattr(m, "compute_geometry", None) is orig]
+    for m in mods:
+        m.compute_geometry = cg
+    jax.clear_caches()
+    U._batched_block.cache_clear()
+    try:
+        b = batch(level, 0.01)
+        rows = []
+        t0 = time.perf_counter()
+        r = U.run_windows(b, route="fire", max_steps=max_steps,
+                          callback=lambda i: rows.append((i["block"], i["energies"][0][6], i["energy_rate"][0])))[0]
+        wall = time.perf_counter() - t0
+    finally:
+        for m in mods:
+            m.compute_geometry = orig
+        jax.clear_caches()
+        U._batched_block.cache_clear()
+    print("\n## 6. FIRE with H = K.n/2 (not the SPEC's convention)\n")
+    print(f"status {r['status']} after {r['steps']} steps ({wall:.1f} s); E_total {rows[0][1]:.5f} (block 1) -> "
+          f"{rows[-1][1]:.5f}; median energy rate over the last 20 blocks "
+          f"{np.median([x[2] for x in rows[-20:]]):.1e} (tolerance 1e-4)")
 
 
 def reversing_vertices(b, r, hs=(1e-6, 1e-4)):
@@ -149,14 +222,22 @@ def main(argv=None):
     ap.add_argument("--fire-steps", type=int, default=20_000)
     ap.add_argument("--euler-steps", type=int, default=20_000)
     ap.add_argument("--fixed-steps", type=int, default=40_000)
+    ap.add_argument("--landscape", action="store_true", help="part 5: the nine default windows")
+    ap.add_argument("--projected-h", action="store_true", help="part 6: FIRE with H = K.n/2 patched in")
+    ap.add_argument("--only-optional", action="store_true", help="skip parts 1-4")
     a = ap.parse_args(argv)
     print(f"# window_equilibrium: level {a.level}, R_p = {RADIUS} {SIDE}, chi* = {TARGET}, wrapped start; "
           f"jax {jax.__version__}, {platform.processor() or platform.machine()}, "
           f"stall threshold {driver.FIRE_STALL_FRACTION} of an Euler block")
-    b, r = fire_collapse(a.level, a.fire_steps)
-    reversing_vertices(b, r)
-    euler_paper(a.level, a.euler_steps)
-    euler_fixed(a.level, a.fixed_steps, r["E_total"])
+    if not a.only_optional:
+        b, r = fire_collapse(a.level, a.fire_steps)
+        reversing_vertices(b, r)
+        euler_paper(a.level, a.euler_steps)
+        euler_fixed(a.level, a.fixed_steps, r["E_total"])
+    if a.landscape:
+        landscape_steps(a.level, a.fire_steps)
+    if a.projected_h:
+        projected_h(a.level, a.fire_steps)
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ import time
 import numpy as np
 
 from . import io, umbrella
+from .checks import check_run_options
 from .mesh import Mesh, save
 
 __all__ = ["LANDSCAPE_COLUMNS", "TWO_PARTICLE_COLUMNS", "ONE_PARTICLE_COLUMNS", "DEFAULTS", "parse_targets", "run_landscape"]
@@ -116,6 +117,9 @@ def run_landscape(out: str, *, resume: bool = False, devices=None, progress=None
     n_part = int(opts.get("particles", 1))
     if n_part not in (1, 2):
         raise ValueError(f"particles must be 1 or 2, got {opts.get('particles')!r}")
+    # the loop options first: building the starts takes seconds (a wrapped start is bisected per target)
+    check_run_options(block_steps=opts["block_steps"], max_steps=opts["max_steps"],
+                      remesh_every=opts["remesh_every"], e_tol=opts["e_tol"])
     start = opts.get("start", "touching")  # runs stored before the option existed started touching
     if start not in umbrella.STARTS:
         raise ValueError(f"start must be one of {umbrella.STARTS}, got {start!r}")
