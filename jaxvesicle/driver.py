@@ -19,6 +19,10 @@ Convergence (both must hold, on `patience` consecutive blocks):
   redistributes them, and they do not vanish on a remeshed mesh;
 * ``energy_rate = |E(t) - E(t - T_block)| / (|E(t)| T_block) < e_tol`` — the
   relative change of the total energy (bias included) per unit time.
+
+On the FIRE route a run that meets both in a block whose fictitious time is below
+`FIRE_STALL_FRACTION` of an Euler block ends ``"stalled"`` instead: its step had
+collapsed, so the energy had stopped changing without the state being at rest.
 """
 
 from __future__ import annotations
