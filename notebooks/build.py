@@ -335,8 +335,9 @@ LANDSCAPE = [
         print("files:", sorted(os.listdir(out_dir)))
     """),
     ("md", """
-        The landscape as the job plots it (filled markers: converged windows; open: step budget
-        or diverged). E_b/8πκ_b starts at 1 (the free sphere) and grows as the membrane bends
+        The landscape as the job plots it (filled markers: converged windows; open: step budget,
+        stalled or diverged; a `stalled` window passed the energy test only because FIRE's step
+        had collapsed at the contact line, see the README). E_b/8πκ_b starts at 1 (the free sphere) and grows as the membrane bends
         around the particle.
     """),
     ("code", """
