@@ -93,10 +93,11 @@ import jaxvesicle as jv
 from jaxvesicle import dynamics as D
 from jaxvesicle import umbrella as U
 assert len(jax.devices()) == 2, jax.devices()
+batch = U.single_particle_windows([0.1, 0.2], level=2)   # built once: run_windows does not change it
 for batching in ("map", "vmap"):   # map: each device maps over its own windows (jax.shard_map)
     kw = dict(block_steps=20, max_steps=100, remesh_every=2, batching=batching)
-    one = U.run_windows(U.single_particle_windows([0.1, 0.2], level=2), **kw)
-    two = U.run_windows(U.single_particle_windows([0.1, 0.2], level=2), devices=jax.devices(), **kw)
+    one = U.run_windows(batch, **kw)
+    two = U.run_windows(batch, devices=jax.devices(), **kw)
     for a, b in zip(one, two):
         np.testing.assert_allclose(a["x"], b["x"], rtol=1e-10, atol=1e-12)
         np.testing.assert_array_equal(a["faces"], b["faces"])
