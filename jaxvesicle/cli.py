@@ -176,6 +176,11 @@ def _cmd_landscape(args) -> int:
         for r in rows:
             print(f"{r['chi_target']:6.3f} {r['chi']:7.4f} {r['E_total_norm']:12.4f} "
                   f"{r['E_bending_norm']:10.4f}  {r['status']}")
+        stalled = sum(r["status"] == "stalled" for r in rows)
+        if stalled:
+            print(f"{stalled} of {len(rows)} windows stalled: FIRE's step collapsed (at a contact line the "
+                  f"force field is discontinuous), so their energies are constrained states, not equilibria "
+                  f"(README: \"FIRE stalls at the contact line\")")
         print(f"wrote {args.out}/landscape.csv, landscape.png, window_*.vtu, run.h5")
     return 0
 

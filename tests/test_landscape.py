@@ -220,3 +220,17 @@ def test_level4_wrapped_windows_have_the_papers_barrier_outside_and_minimum_insi
     assert eb_out == sorted(eb_out) and eb_out[-1] > 1.85, eb_out   # ... and towards 2 as chi -> 1
     assert e_out[2] > max(e_out[1], e_out[3]) + 0.02, e_out  # the barrier, above chi = 0.5
     assert e_in[1] < min(e_in[0], e_in[2]) - 0.02, e_in      # the minimum near chi = 0.6
+
+
+def test_cli_landscape_says_which_windows_stalled(tmp_path, capsys, monkeypatch):
+    from jaxvesicle import dynamics as D
+    from jaxvesicle.cli import main
+
+    monkeypatch.setattr(D, "FIRE_DEFAULTS", {**D.FIRE_DEFAULTS, "dt_max_factor": 1e-9, "f_dec": 1e-9})
+    assert main(["landscape", "--level", "2", "--targets", "0.1", "--start", "touching", "--block-steps", "11",
+                 "--max-steps", "110", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "stalled" in out.splitlines()[1]                       # the window's row
+    assert "1 of 1 windows stalled: FIRE's step collapsed" in out
+    rows = list(csv.DictReader(open(tmp_path / "landscape.csv")))
+    assert rows[0]["status"] == "stalled" and rows[0]["converged"] == "False"
