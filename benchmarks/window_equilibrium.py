@@ -46,14 +46,16 @@ import numpy as np
 import jaxvesicle  # noqa: F401  (float64)
 from jaxvesicle import driver
 from jaxvesicle import dynamics as D
+from jaxvesicle import forces as Fo
 from jaxvesicle import umbrella as U
 from jaxvesicle.geometry import compute_geometry
 
 RADIUS, SIDE, TARGET = 0.3, "outside", 0.5
 
 
-def batch(level, dt):
-    return U.single_particle_windows([TARGET], radius=RADIUS, side=SIDE, level=level, dt=dt, start="wrapped")
+def batch(level, dt, targets=(TARGET,)):
+    """The wrapped-start windows of this study (`umbrella.single_particle_windows`)."""
+    return U.single_particle_windows(list(targets), radius=RADIUS, side=SIDE, level=level, dt=dt, start="wrapped")
 
 
 def _dt_leaf(b):
@@ -69,8 +71,7 @@ def _dt_leaf(b):
 def fire_windows(level, max_steps, targets=(TARGET,)):
     """FIRE on windows at ``targets``; per window the result, the smallest step, the step at the
     end and the last block's fictitious time / an Euler block's."""
-    b = U.single_particle_windows(list(targets), radius=RADIUS, side=SIDE, level=level, dt=0.01,
-                                  start="wrapped")
+    b = batch(level, 0.01, targets)
     k = _dt_leaf(b)
     W = len(targets)
     dts, times = [], []
@@ -120,7 +121,6 @@ def landscape_steps(level, max_steps):
 def projected_h(level, max_steps):
     """Part 6: patch H = K.n / 2 into compute_geometry (this process only) and rerun FIRE."""
     import jaxvesicle.energies as En
-    import jaxvesicle.forces as Fo
     import jaxvesicle.geometry as G
 
     orig = G.compute_geometry
@@ -157,7 +157,7 @@ def reversing_vertices(b, r, hs=(1e-6, 1e-4)):
     x, f, c = jnp.asarray(r["x"]), jnp.asarray(r["faces"]), jnp.asarray(r["centers"])
     fx, _ = D.compute_forces(x, c, f, p, t)
     g = compute_geometry(x, f)
-    d = np.linalg.norm(np.asarray(x) - np.asarray(c)[0], axis=1) - RADIUS
+    d = np.asarray(Fo.unit_vectors(x, c[0])[1]) - RADIUS   # the package's distance to the centre
     K, n = np.asarray(g.K), np.asarray(g.vertex_normal)
     cos = np.sum(K * n, 1) / np.linalg.norm(K, axis=1)
     dens = np.linalg.norm(np.asarray(fx), axis=1) / np.asarray(g.vertex_area)

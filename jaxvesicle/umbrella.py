@@ -445,6 +445,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     place = _window_placer(devices, W)
     carry = place(carry)
     radii = np.asarray(params.radius)
+    dts = np.asarray(params.dt, np.float64)   # (W,): each window's nominal step, for the FIRE stall test
     status = ["running"] * W
     streak = np.zeros(W, int)
     e_prev = np.full(W, np.nan)
@@ -515,8 +516,8 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
             if streak[w] >= patience:
                 # FIRE's step can collapse at a discontinuity of the force field, and the energy
                 # then stops changing without the window being at equilibrium (driver.fire_stalled)
-                status[w] = ("stalled" if route == "fire" and fire_stalled(
-                    block_time, block_steps, float(np.asarray(params.dt)[w])) else "converged")
+                status[w] = ("stalled" if route == "fire" and fire_stalled(block_time, block_steps, dts[w])
+                             else "converged")
             elif int(np.asarray(new_state.step)[w]) >= max_steps:
                 status[w] = "step budget"
             eff[w] = ramped_targets(batch.targets[w], chi[w], ramp)

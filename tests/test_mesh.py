@@ -244,7 +244,8 @@ def test_wrapped_vesicle_has_the_icosphere_vertex_count_and_its_chi(side):
     # vertices on the particle (d = 0) or in the well's bottom (the contact ring on the rim, d < rho/3)
     # hold the cap's share of the vertices: measured 0.95 of it at level 3, 1.05 at level 4
     in_well = (d < 0.01 / 3).sum() / m.n_vertices
-    assert d.min() > -1e-12 and (np.abs(d) < 1e-12).sum() > 0 and abs(in_well / cap - 1) < 0.15, (in_well, cap)
+    assert d.min() > -1e-12 and (np.abs(d) < 1e-12).sum() > 10       # a cap of vertices at d = 0 (19)
+    assert abs(in_well / cap - 1) < 0.15, (in_well, cap)
     assert check_particles(m.vertices, m.faces, c[None], [0.3], 0.01)[0]["side"] == side
     chi = float(energies.wrapping_fraction(jnp.asarray(m.vertices), jnp.asarray(m.faces), jnp.asarray(c), 0.3,
                                            0.01))
