@@ -13,7 +13,7 @@ with Table 1 moduli (kappa_b = 0.01, kappa_a = 1, gamma = 1):
 
 * **membrane**: a sphere with random radial jitter of 5% of the mean edge
   (every mode excited), bending + area terms. All trial dts run as one
-  vmapped batch of `dynamics.run_block` (dt is a traced per-window value);
+  vmapped batch of `integrators.run_block` (dt is a traced per-window value);
   a dt is *stable* when, over ``--steps`` steps in blocks of 100, no position
   becomes NaN/inf, no triangle inverts and the total energy never rises
   from one block to the next (forward Euler on a gradient flow decreases
@@ -51,6 +51,7 @@ import numpy as np
 import jaxvesicle as jv
 from jaxvesicle import dynamics as D
 from jaxvesicle import energies as E
+from jaxvesicle import integrators as I
 from jaxvesicle import umbrella as U
 
 
@@ -69,7 +70,7 @@ def jittered_sphere(level, frac=0.05, seed=0):
 
 @partial(jax.jit, static_argnames=("n_steps", "terms"))
 def _batched_run_block(state, faces, params, *, n_steps, terms):
-    return jax.vmap(lambda s, p: D.run_block(s, faces, p, n_steps=n_steps, terms=terms))(state, params)
+    return jax.vmap(lambda s, p: I.run_block(s, faces, p, integrator=I.EULER, n_steps=n_steps, terms=terms))(state, params)
 
 
 def membrane_stability(level, dts, *, steps=2000, block=100, frac=0.05, **param_kw):

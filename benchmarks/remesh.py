@@ -24,6 +24,7 @@ import numpy as np
 
 import jaxvesicle as jv
 from jaxvesicle import dynamics as D
+from jaxvesicle import integrators as I
 from jaxvesicle import remesh as R
 
 
@@ -55,13 +56,13 @@ def main(argv=None):
         s = D.init_state(m.vertices * np.array([1.0, 1.0, 1.3]))
         f = jnp.asarray(m.faces)
         t0 = time.perf_counter()
-        s, _ = D.run_block(s, f, p, n_steps=a.block_steps, terms=t)
+        s, _ = I.run_block(s, f, p, integrator=I.EULER, n_steps=a.block_steps, terms=t)
         jax.block_until_ready(s.x)
         compile_s = time.perf_counter() - t0
         blocks, rem = [], []
         for _ in range(a.repeats):
             t0 = time.perf_counter()
-            s, _ = D.run_block(s, f, p, n_steps=a.block_steps, terms=t)
+            s, _ = I.run_block(s, f, p, integrator=I.EULER, n_steps=a.block_steps, terms=t)
             jax.block_until_ready(s.x)
             blocks.append(time.perf_counter() - t0)
             t0 = time.perf_counter()

@@ -3,8 +3,8 @@
 Relaxes particle-free vesicles (H0 = 0, kappa_b = 0.01) at reduced volumes
 v on three branches — prolate (prolate spheroid start), oblate/discocyte
 (oblate spheroid start) and stomatocyte (two nested spheres joined by a resolved
-neck, `jaxvesicle.mesh.stomatocyte`; ``--stomatocyte-start cup`` gives the bent
-oblate of `jaxvesicle.mesh.cup` instead, which relaxes to a cup-shaped discocyte) —
+neck, `jaxvesicle.shapes.stomatocyte`; ``--stomatocyte-start cup`` gives the bent
+oblate of `jaxvesicle.shapes.cup` instead, which relaxes to a cup-shaped discocyte) —
 with FIRE (or ``--route precond``, the smoothed heavy-ball flow, or Euler), and compares
 E_b/(8 pi kappa_b) with the axisymmetric reference
 minimisers of ``shared/reference/shapes_h0.csv``.
@@ -116,7 +116,7 @@ wide after 30,000 steps, the lowest E_total at step 29,800)."""
 
 
 def inner_mask(start):
-    """Vertices of a `mesh.stomatocyte` start beyond its neck waist (the inner sphere).
+    """Vertices of a `shapes.stomatocyte` start beyond its neck waist (the inner sphere).
 
     Its vertex ids run along the generating curve ring by ring, so the waist is
     the first ring after the outer equator whose radius is a local minimum.
@@ -141,7 +141,7 @@ def neck_radius(x, faces, inner):
 
 
 def run_stomatocyte(v, level, kappa, max_steps, route, dt):
-    """Relax a `mesh.stomatocyte` start and report its lowest-E_total state.
+    """Relax a `shapes.stomatocyte` start and report its lowest-E_total state.
 
     The continuous minimisers' necks are nearly closed; on the mesh the neck
     pinches to a loop of about one edge within ~500 steps, then the remesh keeps
@@ -149,10 +149,10 @@ def run_stomatocyte(v, level, kappa, max_steps, route, dt):
     lowest E_total seen (an upper bound: a narrower neck is below the mesh
     resolution) with the neck radius in mean edge lengths, and how the run ended.
     """
-    from jaxvesicle import mesh as M
+    from jaxvesicle import shapes
     from jaxvesicle.remesh import mesh_quality
 
-    start = M.stomatocyte(level, v)
+    start = shapes.stomatocyte(level, v)
     inner = inner_mask(start)
     best = {}
 

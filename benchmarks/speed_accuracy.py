@@ -11,7 +11,7 @@ Parts (``--parts``; all by default), each printed as a markdown table:
     processes hits both sides alike. Target: <= 6x at level 5, float64; cost
     linear in V (the fitted exponent of time vs V is printed).
 ``step``
-    Time per step of a jitted step block (``dynamics.run_block`` /
+    Time per step of a jitted step block (``integrators.run_block`` /
     ``run_block_fire`` / ``run_block_precond``, 50 steps per call) for level x dtype x force mode x
     route (quick mode: float64/analytic with both routes, and float32 and
     autodiff with Euler), for the two scenes: ``membrane`` (bending + area +
@@ -66,7 +66,7 @@ dt = 0.01, gamma = 1: it follows the paper's dynamics in physical time.
 ``fire`` (FIRE 2.0, starting at dt = 0.01, dt_max = 0.1) only reaches the
 equilibria of the same forces; its time is fictitious and its trajectory is
 not the paper's. ``precond`` (the smoothed gradient flow
-``dynamics.run_block_precond``, at ``PRECOND_DT`` per level) also reaches the same
+``integrators.SmoothedHeavyBall``, at ``PRECOND_DT`` per level) also reaches the same
 equilibria in fictitious time, for particle-free membranes only: it is run for
 the sphere and the biconcave vesicle, not for the window (``WINDOW_ROUTES``), nor
 in the batch part. Where Euler at dt = 0.01 diverges (measured: the level-4
@@ -118,7 +118,9 @@ import numpy as np
 import jaxvesicle as jv  # noqa: F401  (enables float64)
 from jaxvesicle import driver, dynamics as D, energies as E, remesh as R, umbrella as U
 from jaxvesicle import io as jio
+from jaxvesicle import engine, integrators as I
 from jaxvesicle import mesh as M
+from jaxvesicle import shapes
 
 HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -172,10 +174,10 @@ def membrane_problem(level, dtype, force_mode, *, v=BICONCAVE_V, kappa=BICONCAVE
     """
     A0 = 4.0 * np.pi
     if v >= 0.999:
-        mesh = M.spheroid(level, 1.0, area=A0)
+        mesh = shapes.spheroid(level, 1.0, area=A0)
         ka, kv = 1.0, 2.0
     else:
-        mesh = M.spheroid_with_reduced_volume(level, v, "oblate", area=A0)
+        mesh = shapes.spheroid_with_reduced_volume(level, v, "oblate", area=A0)
         ka, kv = kappa, kappa
     terms = D.Terms(bending=True, area=True, volume=True, force_mode=force_mode)
     params = D.make_params(kappa_a=ka, kappa_v=kv, A0=A0, V0=driver.volume_for_reduced_volume(v, A0),
@@ -364,14 +366,9 @@ def _block_fn(scene, level, dtype, mode, route, n_steps):
     else:
         s, f, p, t = membrane_problem(level, dtype, mode)
     f = jnp.asarray(f, jnp.int32)
-    if route == "fire":
-        carry = D.init_fire(s, p)
-        run = lambda: _ready(D.run_block_fire(carry, f, p, n_steps=n_steps, terms=t)[1].energies)  # noqa: E731
-    elif route == "precond":
-        pc = D.init_precond(s)
-        run = lambda: _ready(D.run_block_precond(pc, f, p, n_steps=n_steps, terms=t)[1].energies)  # noqa: E731
-    else:
-        run = lambda: _ready(D.run_block(s, f, p, n_steps=n_steps, terms=t)[1].energies)  # noqa: E731
+    integ = I.route(route)
+    carry = integ.init(s, p)
+    run = lambda: _ready(I.run_block(carry, f, p, integrator=integ, n_steps=n_steps, terms=t)[1].energies)  # noqa: E731
     t0, c0 = time.perf_counter(), time.process_time()
     run()
     return run, time.perf_counter() - t0, time.process_time() - c0
@@ -521,8 +518,8 @@ def part_compile(rep, level, modes, routes):
 def _remeshed_batch(level, W, dtype="float64", route="euler"):
     """W windows (targets 0.1..0.9) whose faces differ: one FIRE block, then a remesh each."""
     b = window_batch(level, dtype, "analytic", targets=[0.1 + 0.8 * i / max(W - 1, 1) for i in range(W)])
-    blk = U._batched_block("fire", 100, b.terms)
-    fs, _ = blk(jax.vmap(D.init_fire)(b.state, b.params), jnp.asarray(b.faces), b.params)
+    blk = engine.batched_block(I.FIRE, 100, b.terms)
+    fs, _ = blk(jax.vmap(I.FIRE.init)(b.state, b.params), jnp.asarray(b.faces), b.params)
     xs, fcs, _ = R.regularize_batch(np.asarray(fs.state.x), b.faces)
     state = dataclasses.replace(fs.state, x=jnp.asarray(xs, fs.state.x.dtype))
     return dataclasses.replace(b, state=state, faces=np.asarray(fcs, np.int32))
@@ -535,21 +532,18 @@ def batch_measure(level, W, steps, repeats, devices=None):
     distinct = int(sum(not np.array_equal(b.faces[0], b.faces[w]) for w in range(1, W)))
     for route in WINDOW_ROUTES:
         s1, f1, p1 = _take(b.state, 0), jnp.asarray(b.faces[0]), _take(b.params, 0)
-        if route == "fire":
-            c1 = D.init_fire(s1, p1)
-            lone = lambda: _ready(D.run_block_fire(c1, f1, p1, n_steps=steps, terms=b.terms)[1].energies)  # noqa: E731
-            cW = jax.vmap(D.init_fire)(b.state, b.params)
-        else:
-            lone = lambda: _ready(D.run_block(s1, f1, p1, n_steps=steps, terms=b.terms)[1].energies)  # noqa: E731
-            cW = b.state
+        integ = I.route(route)
+        c1 = integ.init(s1, p1)
+        lone = lambda: _ready(I.run_block(c1, f1, p1, integrator=integ, n_steps=steps, terms=b.terms)[1].energies)  # noqa: E731
+        cW = jax.vmap(integ.init)(b.state, b.params)
         fW, pW = jnp.asarray(b.faces), b.params
         if devices is not None:
-            place = U._window_placer(devices, W)
+            place = engine.window_placer(devices, W)
             cW, fW, pW = place(cW), place(fW), place(pW)
         devs = None if devices is None else tuple(devices)
-        variants = [("vmap (batching='vmap')", U._batched_block(route, steps, b.terms, batching="vmap")),
+        variants = [("vmap (batching='vmap')", engine.batched_block(integ, steps, b.terms, batching="vmap")),
                     ("map (batching='map', lax.map per device)",
-                     U._batched_block(route, steps, b.terms, batching="map", devices=devs))]
+                     engine.batched_block(integ, steps, b.terms, batching="map", devices=devs))]
         for name, blk in variants:
             batched = lambda: _ready(blk(cW, fW, pW)[1].energies)  # noqa: E731
             ratio, t_b, t_1 = paired_ratio(batched, lone, repeats)

@@ -37,7 +37,7 @@ def main(argv=None):
     import jax  # the CPU backend reads XLA_FLAGS when it starts, at the first device query below
     import jax.numpy as jnp
 
-    from jaxvesicle import dynamics as D
+    from jaxvesicle import engine, integrators as I
     from jaxvesicle import umbrella as U
 
     if a.host_devices is not None:
@@ -49,17 +49,18 @@ def main(argv=None):
     print("| route | batching | W | compile_s | block_ms | ms per window-step | ratio to W=1 |")
     print("|---|---|---:|---:|---:|---:|---:|")
     devs = tuple(jax.devices())
-    for route, batching in [(r, bt) for r in ("euler", "fire") for bt in U.BATCHINGS]:
+    for route, batching in [(r, bt) for r in ("euler", "fire") for bt in ("map", "vmap")]:
         base = None
         for W in a.batches:
             b = U.single_particle_windows([0.1 + 0.8 * i / max(W - 1, 1) for i in range(W)], level=a.level,
                                               start="touching")
             shard = len(devs) > 1 and W % len(devs) == 0
-            block = U._batched_block(route, a.steps, b.terms, batching=batching, devices=devs if shard else None)
-            carry = jax.vmap(D.init_fire)(b.state, b.params) if route == "fire" else b.state
+            integ = I.route(route)
+            block = engine.batched_block(integ, a.steps, b.terms, batching=batching, devices=devs if shard else None)
+            carry = jax.vmap(integ.init)(b.state, b.params)
             faces, params = jnp.asarray(b.faces), b.params
             if shard:
-                place = U._window_placer(devs, W)
+                place = engine.window_placer(devs, W)
                 carry, faces, params = place(carry), place(faces), place(params)
             t0 = time.perf_counter()
             carry, st = block(carry, faces, params)

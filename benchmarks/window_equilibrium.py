@@ -6,7 +6,7 @@ The window: R_p = 0.3 outside, chi* = 0.5, level 4, Table 1 parameters, the wrap
 1. **FIRE's step collapses.** FIRE with the default settings, its step ``dt`` read every
    block from the checkpoint arrays: the smallest step, the step and the fictitious time of the
    last block, and the status (``"stalled"`` when the energy test passed in a block that
-   advanced less than `driver.FIRE_STALL_FRACTION` of an Euler block).
+   advanced less than `integrators.Fire.stall_fraction` of an Euler block).
 2. **Where: the force field is discontinuous at the contact line.** At FIRE's last state, the
    vertices whose force reverses (``f(x + h f) . f(x) < 0``) for steps ``h`` far too small for any
    smooth force to reverse, with their distance to the particle, ``cos(K_i, n_i)`` and ``|K_i|``.
@@ -44,8 +44,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxvesicle  # noqa: F401  (float64)
-from jaxvesicle import driver
 from jaxvesicle import dynamics as D
+from jaxvesicle import engine, integrators as I
 from jaxvesicle import forces as Fo
 from jaxvesicle import umbrella as U
 from jaxvesicle.geometry import compute_geometry
@@ -58,27 +58,16 @@ def batch(level, dt, targets=(TARGET,)):
     return U.single_particle_windows(list(targets), radius=RADIUS, side=SIDE, level=level, dt=dt, start="wrapped")
 
 
-def _dt_leaf(b):
-    """Index of FIRE's ``dt`` among the checkpointed carry leaves."""
-    fs = jax.vmap(D.init_fire)(b.state, b.params)
-    leaves = jax.tree_util.tree_leaves(fs)
-    marked = jax.tree_util.tree_leaves(D.FireState(state=jax.tree_util.tree_map(lambda a: 0, fs.state),
-                                                   v=0, vc=0, dt=1, alpha=0, n_pos=0))
-    assert len(leaves) == len(marked)
-    return marked.index(1)
-
-
 def fire_windows(level, max_steps, targets=(TARGET,)):
     """FIRE on windows at ``targets``; per window the result, the smallest step, the step at the
     end and the last block's fictitious time / an Euler block's."""
     b = batch(level, 0.01, targets)
-    k = _dt_leaf(b)
     W = len(targets)
     dts, times = [], []
     t0 = time.perf_counter()
 
     def ck(a):   # the step of a window that has stopped stays frozen, so the last rows are its own
-        dts.append(np.asarray(a[f"carry_{k}"], float).copy())
+        dts.append(np.asarray(a["fire_dt"], float).copy())
         times.append(np.asarray(a["t_prev"], float).copy())
 
     rs = U.run_windows(b, route="fire", max_steps=max_steps, checkpoint=ck)
@@ -133,7 +122,7 @@ def projected_h(level, max_steps):
     for m in mods:
         m.compute_geometry = cg
     jax.clear_caches()
-    U._batched_block.cache_clear()
+    engine.batched_block.cache_clear()
     try:
         b = batch(level, 0.01)
         rows = []
@@ -145,7 +134,7 @@ def projected_h(level, max_steps):
         for m in mods:
             m.compute_geometry = orig
         jax.clear_caches()
-        U._batched_block.cache_clear()
+        engine.batched_block.cache_clear()
     print("\n## 6. FIRE with H = K.n/2 (not the SPEC's convention)\n")
     print(f"status {r['status']} after {r['steps']} steps ({wall:.1f} s); E_total {rows[0][1]:.5f} (block 1) -> "
           f"{rows[-1][1]:.5f}; median energy rate over the last 20 blocks "
@@ -153,7 +142,7 @@ def projected_h(level, max_steps):
 
 
 def reversing_vertices(b, r, hs=(1e-6, 1e-4)):
-    p, t = U._take(b.params, 0), b.terms
+    p, t = engine.window(b.params, 0), b.terms
     x, f, c = jnp.asarray(r["x"]), jnp.asarray(r["faces"]), jnp.asarray(r["centers"])
     fx, _ = D.compute_forces(x, c, f, p, t)
     g = compute_geometry(x, f)
@@ -228,7 +217,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     print(f"# window_equilibrium: level {a.level}, R_p = {RADIUS} {SIDE}, chi* = {TARGET}, wrapped start; "
           f"jax {jax.__version__}, {platform.processor() or platform.machine()}, "
-          f"stall threshold {driver.FIRE_STALL_FRACTION} of an Euler block")
+          f"stall threshold {I.FIRE.stall_fraction} of an Euler block")
     if not a.only_optional:
         b, r = fire_collapse(a.level, a.fire_steps)
         reversing_vertices(b, r)

@@ -22,7 +22,10 @@ This module never imports jax and is never called from jitted code: the
 scene loader, `umbrella.single_particle_windows` and `driver.relax` call it
 on concrete arrays before the first block is traced.
 
-Lengths are in the units of the vertices (R_v = 1 in the paper's scenes).
+The geometry these checks measure with (winding numbers, point-surface
+distances, array checks) is `host_geometry`'s; this module holds the
+thresholds and the messages. Lengths are in the units of the vertices
+(R_v = 1 in the paper's scenes).
 """
 
 from __future__ import annotations
@@ -31,10 +34,11 @@ import warnings
 
 import numpy as np
 
+from .host_geometry import check_faces, check_vertices, point_surface_distance, winding_number
+
 __all__ = ["ParticleWarning", "MeshWarning", "check_particles", "check_mesh_defects", "mesh_defects",
            "check_run_options",
-           "OVERLAP_TOL_RHO", "FAR_RHO", "STRADDLE_FRACTION", "SLIVER_DEG", "point_surface_distance",
-           "winding_number"]
+           "OVERLAP_TOL_RHO", "FAR_RHO", "STRADDLE_FRACTION", "SLIVER_DEG"]
 
 OVERLAP_TOL_RHO = 2.0
 """Default overlap tolerance in units of rho: membrane vertices may start up
@@ -63,66 +67,6 @@ class ParticleWarning(UserWarning):
 
 class MeshWarning(UserWarning):
     """A mesh that is valid but so badly shaped that the first step may diverge."""
-
-
-def winding_number(vertices, faces, point) -> float:
-    """Generalised winding number of a closed mesh around ``point`` (float).
-
-    Sum of the signed solid angles of the triangles (van Oosterom and
-    Strackee 1983) over 4 pi: ~1 inside an outward-oriented closed mesh,
-    ~0 outside.
-
-    Args:
-      vertices: ``(V, 3)``; faces: ``(F, 3)`` int; point: ``(3,)``.
-    """
-    v = np.asarray(vertices, dtype=np.float64) - np.asarray(point, dtype=np.float64)[None, :]
-    f = np.asarray(faces)
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    la, lb, lc = (np.linalg.norm(u, axis=1) for u in (a, b, c))
-    num = np.einsum("ij,ij->i", a, np.cross(b, c))
-    den = (la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", a, c) * lb
-           + np.einsum("ij,ij->i", b, c) * la)
-    return float(np.sum(2.0 * np.arctan2(num, den)) / (4.0 * np.pi))
-
-
-def point_surface_distance(vertices, faces, point) -> float:
-    """Euclidean distance from ``point (3,)`` to the closest point of the
-    triangles ``(vertices (V, 3), faces (F, 3))``; exact, vectorised over faces
-    (closest point on a triangle by Voronoi regions, Ericson 2005, §5.1.5).
-    Degenerate (zero-area) triangles fall back to their vertices' distance."""
-    p = np.asarray(point, dtype=np.float64)
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces)
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    ab, ac, ap = b - a, c - a, p - a
-    dot = lambda x, y: np.einsum("ij,ij->i", x, y)  # noqa: E731
-    d1, d2 = dot(ab, ap), dot(ac, ap)
-    bp, cp = p - b, p - c
-    d3, d4 = dot(ab, bp), dot(ac, bp)
-    d5, d6 = dot(ab, cp), dot(ac, cp)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        # interior by default, then the Voronoi regions of edges and vertices
-        denom = va + vb + vc
-        q = a + ab * (vb / denom)[:, None] + ac * (vc / denom)[:, None]
-        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        on_bc = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
-        q = np.where(on_bc[:, None], b + t_bc[:, None] * (c - b), q)
-        t_ac = d2 / (d2 - d6)
-        on_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
-        q = np.where(on_ac[:, None], a + t_ac[:, None] * ac, q)
-        t_ab = d1 / (d1 - d3)
-        on_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
-        q = np.where(on_ab[:, None], a + t_ab[:, None] * ab, q)
-    q = np.where(((d6 >= 0) & (d5 <= d6))[:, None], c, q)
-    q = np.where(((d3 >= 0) & (d4 <= d3))[:, None], b, q)
-    q = np.where(((d1 <= 0) & (d2 <= 0))[:, None], a, q)
-    dist = np.linalg.norm(q - p, axis=1)
-    corner = np.min(np.stack([np.linalg.norm(x - p, axis=1) for x in (a, b, c)]), axis=0)
-    dist = np.where(np.isfinite(dist), np.minimum(dist, corner), corner)
-    return float(dist.min())
 
 
 def _as_particles(centers, radii, rho):
@@ -185,12 +129,8 @@ def check_particles(vertices, faces, centers, radii, rho=0.01, *, where: str = "
     Warns:
       ParticleWarning: a particle farther than ``far_tol`` from the membrane.
     """
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise ValueError(f"membrane vertices must have shape (V, 3), got {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3:
-        raise ValueError(f"membrane faces must have shape (F, 3), got {f.shape}")
+    v = check_vertices(np.asarray(vertices, dtype=np.float64))
+    f = check_faces(faces, v.shape[0])
     c, r, rh = _as_particles(centers, radii, rho)
     out = []
     for i in range(c.shape[0]):

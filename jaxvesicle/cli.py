@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 
@@ -66,10 +67,12 @@ def _postfix(row: dict) -> dict:
     return post
 
 
-RELAX_DEFAULT_DT = {"euler": 0.01, "fire": 0.01, "precond": 0.05}
-"""``jaxvesicle relax --dt`` when it is not given: Table 1's 0.01, and for the
-smoothed flow 0.05 (measured stable on the v = 0.65 vesicle at levels 3 and 4,
-where Euler's limit is 0.024 and 0.0048; README: Speed and accuracy)."""
+def _relax_config(args):
+    """The `config.RelaxConfig` of the command line (options not given take its defaults)."""
+    from .config import RelaxConfig
+
+    names = [f.name for f in dataclasses.fields(RelaxConfig)]
+    return RelaxConfig(**{k: getattr(args, k) for k in names if getattr(args, k, None) is not None})
 
 
 def _cmd_relax(args) -> int:
@@ -79,24 +82,16 @@ def _cmd_relax(args) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from . import driver, energies
+    from . import driver, energies, io
+    from .config import RELAX_STARTS
     from .mesh import Mesh, load, save
 
-    dtype = {"float64": jnp.float64, "float32": jnp.float32}[args.dtype]
-    v = args.reduced_volume
-    if not 0.0 < v <= 1.0:
-        raise ValueError(f"--reduced-volume must lie in (0, 1], got {v}")
-    start = args.start
-    if start not in ("sphere", "prolate", "oblate"):
-        if not os.path.exists(start):
-            raise ValueError(f"--from {start!r}: not 'sphere', 'prolate', 'oblate' or an existing mesh file")
-        start = load(start)
-    kappa_v = args.kappa_v if args.kappa_v is not None else (2.0 if v < 1.0 else 0.0)
-    if args.dt is None:
-        args.dt = RELAX_DEFAULT_DT[args.route]
+    cfg = _relax_config(args)
+    dtype = {"float64": jnp.float64, "float32": jnp.float32}[cfg.dtype]
+    start = cfg.start if cfg.start in RELAX_STARTS else load(cfg.start)
     os.makedirs(args.out, exist_ok=True)
-    bar, cb = _progress(args.quiet, args.max_steps, "relax")
-    kb = args.kappa_b
+    bar, cb = _progress(args.quiet, cfg.max_steps, "relax")
+    kb = cfg.kappa_b
 
     def callback(row):
         row["E_bending_norm"] = row["E_bending"] / float(energies.energy_norm(kb))
@@ -105,9 +100,9 @@ def _cmd_relax(args) -> int:
     t0 = time.perf_counter()
     try:
         res = driver.reduced_volume_vesicle(
-            v, level=args.level, start=start, kappa_b=kb, kappa_a=args.kappa_a, kappa_v=kappa_v,
-            route=args.route, force_mode=args.force_mode, dt=args.dt, max_steps=args.max_steps,
-            dtype=dtype, callback=callback)
+            cfg.reduced_volume, level=cfg.level, start=start, kappa_b=kb, kappa_a=cfg.kappa_a,
+            kappa_v=cfg.kappa_v, route=cfg.route, force_mode=cfg.force_mode, dt=cfg.dt,
+            max_steps=cfg.max_steps, dtype=dtype, callback=callback)
     finally:
         if bar is not None:
             bar.close()
@@ -115,23 +110,20 @@ def _cmd_relax(args) -> int:
     last = res.last
     x = np.asarray(res.state.x, dtype=np.float64)
     summary = {
-        "reduced_volume": last["reduced_volume"], "reduced_volume_target": v,
+        "reduced_volume": last["reduced_volume"], "reduced_volume_target": cfg.reduced_volume,
         "E_bending_norm": last["E_bending"] / float(energies.energy_norm(kb)),
         "E_total": last["E_total"], "E_bending": last["E_bending"], "E_area": last["E_area"],
         "E_volume": last["E_volume"], "area": last["area"], "volume": last["volume"],
         "steps": last["step"], "time": last["time"], "converged": res.converged,
         "wall_time_s": wall, "compile_s": res.compile_s, "min_angle_deg": last["min_angle_deg"],
-        "max_edge_ratio": last["max_edge_ratio"], "level": args.level,
-        "start": args.start, "route": args.route, "force_mode": args.force_mode, "dtype": args.dtype,
-        "kappa_b": kb, "kappa_a": args.kappa_a, "kappa_v": kappa_v, "dt": args.dt,
+        "max_edge_ratio": last["max_edge_ratio"], "level": cfg.level,
+        "start": cfg.start, "route": cfg.route, "force_mode": cfg.force_mode, "dtype": cfg.dtype,
+        "kappa_b": kb, "kappa_a": cfg.kappa_a, "kappa_v": cfg.kappa_v, "dt": cfg.dt,
         "max_normal_force_density": last["max_normal_force_density"],
         "energy_rate": last["energy_rate"],
     }
     save(Mesh(x, res.faces), os.path.join(args.out, "final.vtu"))
-    tmp = os.path.join(args.out, "summary.json.partial")
-    with open(tmp, "w") as fh:
-        json.dump(summary, fh, indent=2)
-    os.replace(tmp, os.path.join(args.out, "summary.json"))
+    io.write_json(os.path.join(args.out, "summary.json"), summary)
     if not args.quiet:
         print(json.dumps({k: summary[k] for k in ("reduced_volume", "E_bending_norm", "steps",
                                                   "converged", "wall_time_s")}, indent=2))
@@ -139,13 +131,19 @@ def _cmd_relax(args) -> int:
 
 
 def _cmd_landscape(args) -> int:
+    import os
+
     import jax
 
-    from . import landscape, umbrella
+    from . import io, landscape, umbrella
+    from .config import LandscapeConfig
 
     opts = {k: getattr(args, k) for k in landscape.DEFAULTS if getattr(args, k, None) is not None}
-    if not args.resume:
-        landscape.parse_targets(opts.get("targets", landscape.DEFAULTS["targets"]))  # fail early
+    if args.resume:  # options given with --resume must be the stored ones
+        io.check_resume(os.path.join(args.out, "run.h5"), "landscape", opts)
+        config = None
+    else:
+        config = LandscapeConfig(**opts)  # every option checked before anything is built
     devices = umbrella.cpu_core_devices() if args.devices == "cores" else (
         jax.devices() if args.devices == "all" else None)
     bar = None
@@ -166,8 +164,7 @@ def _cmd_landscape(args) -> int:
                          "chi": " ".join(f"{c:.2f}" for c in info["chi"])}, refresh=False)
 
     try:
-        rows = landscape.run_landscape(args.out, resume=args.resume, devices=devices, progress=progress,
-                                       **opts)
+        rows = landscape.run_landscape(args.out, config, resume=args.resume, devices=devices, progress=progress)
     finally:
         if bar is not None:
             bar.close()
@@ -242,25 +239,30 @@ def build_parser() -> argparse.ArgumentParser:
     pi.add_argument("--json", action="store_true", help="print JSON")
     pi.set_defaults(func=_cmd_info)
 
+    from .config import DTYPES, RelaxConfig
+    from .forces import FORCE_MODES
+    from .integrators import PARTICLE_ROUTES, ROUTES
+
+    RD = {f.name: f.default for f in dataclasses.fields(RelaxConfig)}  # option not given: RelaxConfig's default
     pr = sub.add_parser("relax", help="relax a particle-free vesicle at a reduced volume")
     pr.add_argument("--reduced-volume", type=float, required=True,
                     help="target reduced volume v = 6 sqrt(pi) V / A^1.5 in (0, 1]")
-    pr.add_argument("--level", type=int, default=3, help="icosphere level (default 3)")
-    pr.add_argument("--from", dest="start", default="oblate",
+    pr.add_argument("--level", type=int, help=f"icosphere level (default {RD['level']})")
+    pr.add_argument("--from", dest="start",
                     help="start shape: sphere, prolate, oblate (default) or a mesh file")
     pr.add_argument("--out", default="runs/relax", help="output folder (default runs/relax)")
-    pr.add_argument("--route", choices=["fire", "precond", "euler"], default="fire",
+    pr.add_argument("--route", choices=list(ROUTES),
                     help="fire (fast equilibrium, default), precond (smoothed gradient flow: the same "
                          "equilibrium at a larger dt) or euler (the paper's dynamics)")
-    pr.add_argument("--force-mode", choices=["analytic", "autodiff"], default="analytic")
-    pr.add_argument("--dtype", choices=["float64", "float32"], default="float64")
-    pr.add_argument("--kappa-b", type=float, default=0.01)
-    pr.add_argument("--kappa-a", type=float, default=1.0, help="area modulus (Table 1: 1.0)")
-    pr.add_argument("--kappa-v", type=float, default=None,
+    pr.add_argument("--force-mode", choices=list(FORCE_MODES))
+    pr.add_argument("--dtype", choices=list(DTYPES))
+    pr.add_argument("--kappa-b", type=float)
+    pr.add_argument("--kappa-a", type=float, help="area modulus (Table 1: 1.0)")
+    pr.add_argument("--kappa-v", type=float,
                     help="volume modulus (default 2.0 when v < 1, as in the paper)")
-    pr.add_argument("--dt", type=float, default=None,
+    pr.add_argument("--dt", type=float,
                     help="time step (default: 0.01 for euler and fire, Table 1; 0.05 for precond)")
-    pr.add_argument("--max-steps", type=int, default=20000)
+    pr.add_argument("--max-steps", type=int)
     pr.add_argument("--quiet", action="store_true", help="no progress bar")
     pr.set_defaults(func=_cmd_relax)
 
@@ -277,7 +279,7 @@ def build_parser() -> argparse.ArgumentParser:
                                       f"(default {LD['targets']})")
     pl.add_argument("--dtype", choices=["float64", "float32"])
     pl.add_argument("--force-mode", choices=["analytic", "autodiff"])
-    pl.add_argument("--route", choices=["fire", "euler"], help="fire (default) or euler (paper)")
+    pl.add_argument("--route", choices=list(PARTICLE_ROUTES), help="fire (default) or euler (paper)")
     pl.add_argument("--max-steps", type=int, help=f"step budget per window (default {LD['max_steps']})")
     pl.add_argument("--block-steps", type=int, help="steps per jitted block (default 100)")
     pl.add_argument("--remesh-every", type=int, help="blocks between remeshes (default 5)")

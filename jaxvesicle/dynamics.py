@@ -10,10 +10,12 @@ The model is split the way jit wants it:
 * `State` — the evolving pytree: membrane positions, particle centres, step
   count and time.
 
-`run_block` advances a `State` by ``n_steps`` forward-Euler steps in one
-``lax.scan`` and returns end-of-block diagnostics (`BlockStats`). It never
-calls the host. Remeshing happens between blocks (see `jaxvesicle.remesh`
-and the driver in `jaxvesicle.driver`).
+`euler_step` is one step of the paper's dynamics; the routes in time (Euler,
+FIRE, the smoothed heavy ball) are objects in `jaxvesicle.integrators`, whose
+`integrators.run_block` advances any of them by ``n_steps`` in one ``lax.scan``
+(`frozen_scan`) and returns end-of-block diagnostics (`block_stats`). Nothing
+here calls the host. Remeshing happens between blocks (the host loop of
+`jaxvesicle.engine`).
 
 Euler (eq. 18): ``x += dt f / gamma``; particles, in the space frame,
 ``c += dt mu_p (f_p + f_ev)`` (mobility ``mu_p = 1 / gamma_p``, per particle;
@@ -30,26 +32,16 @@ is ``-k_chi (chi - chi*) dchi/dx = s f_ad`` with the scalar
 from __future__ import annotations
 
 import dataclasses
-from functools import partial
-
 import jax
 import jax.numpy as jnp
 
 from . import energies as E
 from . import forces as Fo
-from .geometry import Geometry, _face_soa, compute_geometry, dot_last
+from .geometry import Geometry, compute_geometry
 
 __all__ = ["Terms", "Params", "State", "BlockStats", "make_params", "init_state",
-           "energy_terms", "total_energy", "compute_forces", "euler_step", "run_block",
-           "block_stats", "count_inverted", "FireState", "init_fire", "fire_step", "run_block_fire", "ENERGY_NAMES",
-           "ROUTES", "PARTICLE_ROUTES", "PRECOND_DEFAULTS", "graph_smoother", "PrecondState", "init_precond",
-           "precond_step", "run_block_precond"]
-
-ROUTES = ("euler", "fire", "precond")
-"""Routes in time: ``"euler"`` is the paper's forward Euler (eq. 18, physical
-time); ``"fire"`` is the FIRE minimiser and ``"precond"`` the smoothed
-(preconditioned) heavy-ball flow of `run_block_precond` (same forces, same
-equilibria, fictitious time)."""
+           "energy_terms", "total_energy", "compute_forces", "euler_step", "block_stats", "count_inverted",
+           "frozen_scan", "pytree", "ENERGY_NAMES", "DEFAULT_K_CHI", "DEFAULT_K_EV"]
 
 DEFAULT_K_CHI = 10.0
 """Default umbrella stiffness k_chi (energy). 8 pi kappa_b = 0.25 with Table 1,
@@ -60,8 +52,8 @@ DEFAULT_K_EV = 10.0
 """Default particle–particle excluded-volume stiffness k_ev (energy / length^2)."""
 
 
-def _pytree(cls):
-    """Register a frozen dataclass whose fields are all pytree children."""
+def pytree(cls):
+    """Register a frozen dataclass whose fields are all pytree children (a class decorator)."""
     names = [f.name for f in dataclasses.fields(cls)]
 
     def flatten(obj):
@@ -124,7 +116,7 @@ class Terms:
         return tuple(out)
 
 
-@_pytree
+@pytree
 @dataclasses.dataclass(frozen=True)
 class Params:
     """Traced parameters (scalars are 0-d arrays; per-particle arrays are (P,)).
@@ -212,7 +204,7 @@ def make_params(*, kappa_b=0.01, H0=0.0, kappa_G=0.0, kappa_a=1.0, A0=4.0 * jnp.
                   k_chi=c(k_chi), k_ev=c(k_ev))
 
 
-@_pytree
+@pytree
 @dataclasses.dataclass(frozen=True)
 class State:
     """Evolving state: ``x (V, 3)``, ``centers (P, 3)``, ``step ()`` int, ``time ()``."""
@@ -232,7 +224,7 @@ def init_state(vertices, centers=None, *, dtype=None) -> State:
                  time=jnp.asarray(0.0, dtype))
 
 
-@_pytree
+@pytree
 @dataclasses.dataclass(frozen=True)
 class BlockStats:
     """End-of-block diagnostics (all traced; per window under vmap).
@@ -391,24 +383,7 @@ def block_stats(state: State, faces, p: Params, t: Terms, first_bad=None) -> Blo
                       n_inverted=_n_inverted(g, faces), area=g.area, volume=g.volume)
 
 
-@partial(jax.jit, static_argnames=("n_steps", "terms"))
-def run_block(state: State, faces, params: Params, *, n_steps: int, terms: Terms):
-    """Advance ``n_steps`` Euler steps in one ``lax.scan``; no host calls.
-
-    Args:
-      state: the `State`; faces: ``(F, 3)`` int32 (traced: a remesh does not
-        recompile); params: traced `Params`; n_steps, terms: static.
-
-    Returns:
-      ``(state, BlockStats)``. If positions become non-finite, the state
-      stops at the last finite step of the block and
-      ``stats.first_bad_step`` names the failing global step.
-    """
-    state, bad = _frozen_scan(lambda s: euler_step(s, faces, params, terms), state, lambda s: s, n_steps)
-    return state, block_stats(state, faces, params, terms, bad)
-
-
-def _frozen_scan(step, carry, state_of, n_steps):
+def frozen_scan(step, carry, state_of, n_steps):
     """``n_steps`` of ``carry = step(carry)`` in a ``lax.scan`` that freezes at the first non-finite state.
 
     ``state_of(carry)`` is its `State`. Returns ``(carry, first_bad_step)``
@@ -426,230 +401,3 @@ def _frozen_scan(step, carry, state_of, n_steps):
     bad0 = jnp.asarray(-1, state_of(carry).step.dtype)
     (carry, bad), _ = jax.lax.scan(body, (carry, bad0), None, length=n_steps)
     return carry, bad
-
-
-# --------------------------------------------------------------------------
-# FIRE: a fast route to equilibrium (not the paper's dynamics)
-
-
-@_pytree
-@dataclasses.dataclass(frozen=True)
-class FireState:
-    """State of the FIRE minimiser (Bitzek et al. 2006, with the FIRE 2.0
-    backtracking of Guénolé et al. 2020).
-
-    Attributes:
-      state: the `State` (its ``time`` accumulates the fictitious FIRE time).
-      v ``(V, 3)``, vc ``(P, 3)``: fictitious velocities of vertices and particles.
-      dt, alpha: the adaptive step and mixing; n_pos: steps since the last
-        uphill (F . v <= 0) event.
-    """
-
-    state: State
-    v: jax.Array
-    vc: jax.Array
-    dt: jax.Array
-    alpha: jax.Array
-    n_pos: jax.Array
-
-
-FIRE_DEFAULTS = dict(dt_max_factor=10.0, n_min=5, f_inc=1.1, f_dec=0.5, alpha0=0.1, f_alpha=0.99)
-"""FIRE settings: dt_max = dt_max_factor * params.dt, the usual constants otherwise."""
-
-
-def init_fire(state: State, params: Params) -> FireState:
-    """A `FireState` at rest, starting with ``dt = params.dt``."""
-    return FireState(state=state, v=jnp.zeros_like(state.x), vc=jnp.zeros_like(state.centers),
-                     dt=jnp.asarray(params.dt, state.x.dtype),
-                     alpha=jnp.asarray(FIRE_DEFAULTS["alpha0"], state.x.dtype),
-                     n_pos=jnp.asarray(0, jnp.int32))
-
-
-def fire_step(fs: FireState, faces, p: Params, t: Terms) -> FireState:
-    """One FIRE step on the same forces as `euler_step` (drag as mass)."""
-    c = FIRE_DEFAULTS
-    s = fs.state
-    fx, fc = compute_forces(s.x, s.centers, faces, p, t)
-    fx = fx / p.gamma
-    move_c = t.frame == "space" and t.n_particles > 0
-    fc = p.mobility[:, None] * fc if move_c else jnp.zeros_like(fc)
-    power = jnp.sum(fx * fs.v) + jnp.sum(fc * fs.vc)
-    up = power > 0
-    n_pos = jnp.where(up, fs.n_pos + 1, 0)
-    grow = up & (n_pos > c["n_min"])
-    dt_max = c["dt_max_factor"] * p.dt
-    dt = jnp.where(grow, jnp.minimum(fs.dt * c["f_inc"], dt_max),
-                   jnp.where(up, fs.dt, fs.dt * c["f_dec"]))
-    alpha = jnp.where(grow, fs.alpha * c["f_alpha"], jnp.where(up, fs.alpha, c["alpha0"]))
-    # uphill: step half back and stop
-    x = jnp.where(up, s.x, s.x - 0.5 * fs.dt * fs.v)
-    xc = jnp.where(up, s.centers, s.centers - 0.5 * fs.dt * fs.vc)
-    v = jnp.where(up, fs.v, 0.0) + dt * fx
-    vc = jnp.where(up, fs.vc, 0.0) + dt * fc
-    vnorm = jnp.sqrt(jnp.sum(v * v) + jnp.sum(vc * vc))
-    fnorm = jnp.sqrt(jnp.sum(fx * fx) + jnp.sum(fc * fc))
-    mix = vnorm / jnp.maximum(fnorm, 1e-300)
-    v = (1.0 - alpha) * v + alpha * mix * fx
-    vc = (1.0 - alpha) * vc + alpha * mix * fc
-    x = x + dt * v
-    xc = xc + dt * vc
-    new = State(x=x, centers=xc, step=s.step + 1, time=s.time + dt)
-    return FireState(state=new, v=v, vc=vc, dt=dt, alpha=alpha, n_pos=n_pos)
-
-
-@partial(jax.jit, static_argnames=("n_steps", "terms"))
-def run_block_fire(fs: FireState, faces, params: Params, *, n_steps: int, terms: Terms):
-    """``n_steps`` FIRE steps in one ``lax.scan``; returns ``(FireState, BlockStats)``.
-
-    FIRE reaches the equilibrium of the same forces, not the paper's dynamics:
-    its ``time`` is fictitious. Non-finite positions freeze the state as in
-    `run_block`.
-    """
-    fs, bad = _frozen_scan(lambda f: fire_step(f, faces, params, terms), fs, lambda f: f.state, n_steps)
-    return fs, block_stats(fs.state, faces, params, terms, bad)
-
-
-# --------------------------------------------------------------------------
-# smoothed (preconditioned) gradient flow: a fast route to the same equilibria
-
-
-PRECOND_DEFAULTS = dict(sweeps=4, omega=0.4, max_move=0.1, beta=0.8)
-"""The ``"precond"`` route: smoother ``M = (I - omega S)^sweeps``; a step of
-``M f`` is shortened so that it moves no vertex more than ``max_move`` mean
-edge lengths; heavy-ball momentum ``beta`` (see `precond_step`).
-
-Measured on the biconcave vesicle (v = 0.65, kappa_a = kappa_v = 100, level
-4): with these values the flow is stable at dt = 0.05, ten times the largest
-stable Euler dt (0.00475), and reaches Euler's equilibrium (README: Speed and
-accuracy)."""
-
-
-def graph_smoother(faces, n_vertices: int, *, sweeps: int = PRECOND_DEFAULTS["sweeps"],
-                   omega: float = PRECOND_DEFAULTS["omega"], dtype=jnp.float64):
-    """The linear smoother ``M = (I - omega S)^sweeps`` of a mesh, as a function.
-
-    ``S = D^-1/2 (D - A) D^-1/2`` is the normalised graph Laplacian of the
-    edges of ``faces`` (D: vertex degrees, A: adjacency); it depends on the
-    connectivity only, so it is fixed within a step block. Its eigenvalues lie
-    in [0, 2), so for ``0 < omega < 1/2`` M is symmetric positive definite with
-    eigenvalues in ``((1 - 2 omega)^sweeps, 1]``: ``M f = 0`` only where
-    ``f = 0``, and the flow ``x += dt M f`` has exactly the equilibria of the
-    forces f. Smooth (long-wave) fields pass almost unchanged; the mesh-scale
-    modes, whose bending stiffness limits the Euler dt, are damped.
-
-    Args:
-      faces: ``(F, 3)`` int32 (closed mesh: every edge is in two faces).
-      n_vertices: V (static).
-      sweeps, omega: the smoother (static Python numbers).
-
-    Returns:
-      ``apply(z)`` mapping ``(V, k)`` to ``(V, k)``, one graph-Laplacian
-      product (a gather and a ``segment_sum``) per sweep.
-    """
-    if not 0.0 < omega < 0.5:
-        raise ValueError(f"omega must lie in (0, 1/2) for a positive definite smoother, got {omega!r}")
-    if int(sweeps) != sweeps or sweeps < 1:
-        raise ValueError(f"sweeps must be a positive integer, got {sweeps!r}")
-    # each directed edge (a -> b) of a face appears once; its reverse is in the neighbour face
-    src = jnp.concatenate([faces[:, 0], faces[:, 1], faces[:, 2]])
-    dst = jnp.concatenate([faces[:, 1], faces[:, 2], faces[:, 0]])
-    deg = jax.ops.segment_sum(jnp.ones(src.shape, dtype), src, num_segments=n_vertices)
-    isd = (1.0 / jnp.sqrt(deg))[:, None]
-
-    def apply(z):
-        for _ in range(int(sweeps)):
-            y = z * isd
-            ly = deg[:, None] * y - jax.ops.segment_sum(y[dst], src, num_segments=n_vertices)
-            z = z - omega * (ly * isd)
-        return z
-
-    return apply
-
-
-PARTICLE_ROUTES = ("euler", "fire")
-"""The routes that take particles. The smoothed flow does not: measured on the
-R_p = 0.3 outside window at chi* = 0.5 (level 4), it lost contact again and
-again at dt = 0.05, 0.02 and 0.01 (chi fell to 0 and rewrapped) where Euler and
-FIRE keep it; with the contact-line vertices left unsmoothed (still an SPD
-operator) it ran into NaN within 2,000-7,000 steps."""
-
-
-def _check_precond_terms(t: Terms):
-    if t.adhesion:
-        raise ValueError("route 'precond' (the smoothed gradient flow) is for particle-free membranes: "
-                         "with particles it loses the contact (measured; see dynamics.PARTICLE_ROUTES). "
-                         f"Use one of {PARTICLE_ROUTES}.")
-
-
-@_pytree
-@dataclasses.dataclass(frozen=True)
-class PrecondState:
-    """State of the smoothed flow: the `State` and the heavy-ball velocity ``v (V, 3)``."""
-
-    state: State
-    v: jax.Array
-
-
-def init_precond(state: State) -> PrecondState:
-    """A `PrecondState` at rest."""
-    return PrecondState(state=state, v=jnp.zeros_like(state.x))
-
-
-def precond_step(ps: PrecondState, faces, p: Params, t: Terms, smooth, max_len=None,
-                 beta: float = PRECOND_DEFAULTS["beta"]) -> PrecondState:
-    """One step of the smoothed heavy-ball flow ``v = beta v + h M f / gamma``, ``x += v``.
-
-    ``smooth`` is `graph_smoother` of ``faces``. The step is ``h = dt``
-    unless ``h M f / gamma`` would move a vertex farther than ``max_len`` (a
-    length; None: no limit), then ``h = max_len gamma / max_i |(M f)_i|``.
-    Both h and the momentum (Polyak's heavy ball, ``0 <= beta < 1``) leave the
-    fixed points at f = 0 (with v = 0). (Far from equilibrium, e.g. a long
-    prolate start at v = 0.6, dt = 0.05 without the limit diverged within 20
-    steps at level 4.) Particle-free terms only (`PARTICLE_ROUTES`). Not the
-    paper's dynamics: ``time`` (the sum of the steps h) is fictitious.
-    """
-    _check_precond_terms(t)
-    s = ps.state
-    fx, _ = compute_forces(s.x, s.centers, faces, p, t)
-    z = smooth(fx) / p.gamma
-    h = p.dt
-    if max_len is not None:
-        zmax = jnp.sqrt(jnp.max(dot_last(z, z)))
-        h = jnp.minimum(p.dt, max_len / jnp.maximum(zmax, 1e-300))
-    v = beta * ps.v + h * z
-    return PrecondState(state=State(x=s.x + v, centers=s.centers, step=s.step + 1, time=s.time + h), v=v)
-
-
-@partial(jax.jit, static_argnames=("n_steps", "terms", "sweeps", "omega", "max_move", "beta"))
-def run_block_precond(ps: PrecondState, faces, params: Params, *, n_steps: int, terms: Terms,
-                      sweeps: int = PRECOND_DEFAULTS["sweeps"], omega: float = PRECOND_DEFAULTS["omega"],
-                      max_move: float | None = PRECOND_DEFAULTS["max_move"],
-                      beta: float = PRECOND_DEFAULTS["beta"]):
-    """``n_steps`` of the smoothed flow in one ``lax.scan``; ``(PrecondState, BlockStats)``.
-
-    ``v = beta v + dt M f / gamma``, ``x += v`` with the SPD smoother ``M`` of `graph_smoother`
-    (built once per block: the faces do not change inside it). Its fixed
-    points are those of Euler (f = 0), but the mesh-scale bending modes are
-    damped, so a much larger dt is stable (README: Speed and accuracy). Use
-    it for equilibria; its path and time are not the paper's dynamics.
-    ``max_move``: the largest move of a vertex by ``dt M f`` in one step, in
-    mean edge lengths of the block's start (None: no limit); ``beta``: the
-    momentum (0: plain smoothed gradient flow); see `precond_step`.
-    Non-finite positions freeze the state as in `run_block`.
-
-    Raises:
-      ValueError: ``terms`` has particles (use a route of `PARTICLE_ROUTES`).
-    """
-    _check_precond_terms(terms)
-    if not 0.0 <= beta < 1.0:
-        raise ValueError(f"beta (momentum) must lie in [0, 1), got {beta!r}")
-    x0 = ps.state.x
-    smooth = graph_smoother(faces, x0.shape[0], sweeps=sweeps, omega=omega, dtype=x0.dtype)
-    max_len = None
-    if max_move is not None:   # the mean edge length, from the kernel's squared edge lengths
-        l2 = _face_soa(x0, faces).l2
-        max_len = max_move * jnp.mean(jnp.sqrt(jnp.stack(l2)))
-
-    ps, bad = _frozen_scan(lambda c: precond_step(c, faces, params, terms, smooth, max_len, beta), ps,
-                           lambda c: c.state, n_steps)
-    return ps, block_stats(ps.state, faces, params, terms, bad)

@@ -33,8 +33,9 @@ import jax
 import jax.numpy as jnp
 
 from . import energies as _E
-from .geometry import (Geometry, _cot_edge_terms, dot_last, _face_soa, _scatter_soa, _weighted_area_gradient_soa,
-                       compute_geometry, laplace_beltrami, volume_gradient, weighted_area_gradient)
+from .geometry import (Geometry, compute_geometry, cot_edge_terms, dot_last, face_data, laplace_beltrami,
+                       scatter_face_columns, volume_gradient, weighted_area_gradient,
+                       weighted_area_gradient_from_face_data)
 
 __all__ = [
     "FORCE_MODES", "bending", "area", "volume", "adhesion", "adhesion_on_particle",
@@ -140,12 +141,12 @@ def membrane_from_geometry(geom: Geometry, vertices, faces, *, kappa_b=None, H0=
     reaches the vertices in one scatter, instead of one scatter per term.
     """
     nv = vertices.shape[0]
-    fc = _face_soa(vertices, faces)
+    fc = face_data(vertices, faces)
     cot = fc.cot
     cols = []
     if kappa_b is not None:
         Hc = tuple(geom.H[faces[:, k]] for k in range(3))
-        cols.append(list(_cot_edge_terms(cot, Hc)))   # sum_j (cot a+cot b)(H_i - H_j) per corner
+        cols.append(list(cot_edge_terms(cot, Hc)))   # sum_j (cot a+cot b)(H_i - H_j) per corner
     corner = None
     if kappa_v is not None:
         coef = -(2.0 * kappa_v * (geom.volume - V0) / V0)
@@ -153,12 +154,12 @@ def membrane_from_geometry(geom: Geometry, vertices, faces, *, kappa_b=None, H0=
         corner = [[coef * an[c]] * 3 for c in range(3)]
     if area_weights is not None:
         wc = tuple(area_weights[faces[:, k]] for k in range(3))
-        wag = _weighted_area_gradient_soa(fc, wc)
+        wag = weighted_area_gradient_from_face_data(fc, wc)
         corner = ([[-g for g in col] for col in wag] if corner is None
                   else [[corner[c][k] - wag[c][k] for k in range(3)] for c in range(3)])
     if corner is not None:
         cols.extend(corner)
-    vs = _scatter_soa(cols, faces, nv) if cols else None
+    vs = scatter_face_columns(cols, faces, nv) if cols else None
     fx = jnp.zeros_like(vertices)
     if kappa_b is not None:
         H, G, A = geom.H, geom.G, geom.vertex_area

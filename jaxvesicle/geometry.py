@@ -45,7 +45,9 @@ __all__ = [
     "corner_angles", "vertex_areas", "vertex_normals", "mean_curvature_vector",
     "mean_curvature", "gaussian_curvature", "laplace_beltrami", "total_area",
     "enclosed_volume", "cot_laplacian_apply", "area_gradient", "volume_gradient",
-    "safe_norm", "weighted_area_gradient",
+    "safe_norm", "weighted_area_gradient", "dot_last", "atan2_nonnegative",
+    "FaceData", "face_data", "scatter_face_columns", "cot_edge_terms",
+    "weighted_area_gradient_from_face_data",
 ]
 
 
@@ -95,8 +97,11 @@ _ATAN_TERMS = tuple((-1.0) ** k / (2 * k + 1) for k in range(22))
 _TAN_PI_8 = 0.41421356237309503   # tan(pi/8); only the switch point, not a constant of the result
 
 
-def _corner_angle(y, x):
-    """``atan2(y, x)`` for ``y >= 0`` (a corner angle in [0, pi]), ``(F,)``.
+def atan2_nonnegative(y, x):
+    """``atan2(y, x)`` for ``y >= 0``: an angle in [0, pi] (radians), jit-able.
+
+    ``y``, ``x``: float arrays of one shape (``y = |u x v|``, ``x = u . v``
+    for the angle between u and v); the result has that shape.
 
     The same value as ``jnp.arctan2`` to round-off (measured: at most 2 ulp,
     4.4e-16 rad, from libm's ``atan2`` over 61,440 random (y, x) spanning
@@ -123,18 +128,30 @@ def _corner_angle(y, x):
 
 
 @dataclasses.dataclass(frozen=True)
-class _Faces:
-    """Per-face primitives in structure-of-arrays form (every leaf is ``(F,)``).
+class FaceData:
+    """Per-face primitives of a mesh in structure-of-arrays form (`face_data`).
 
-    ``P[k][c]``: coordinate c of corner k; ``E[k][c]``: edge opposite corner k,
-    ``e_k = x_{k+2} - x_{k+1}``; ``n[c]``: unnormalised normal
-    ``(x1 - x0) x (x2 - x0)``; ``dbl = |n| = 2 A_t``; ``dots[k] = u_k . v_k``
-    with ``u_k = x_{k+1} - x_k``, ``v_k = x_{k+2} - x_k``; ``cot[k]``,
-    ``ang[k]`` (radians) and ``l2[k] = |e_k|^2``.
+    Every leaf is an ``(F,)`` array; k indexes the three corners of a face
+    (counter-clockwise from outside), c the three coordinates. Lengths are in
+    the units of the vertices, angles in radians.
 
-    Lists of ``(F,)`` arrays instead of ``(F, 3, 3)`` blocks: XLA on CPU then
+    Attributes:
+      P: ``P[k][c]``, coordinate c of corner k (3 x 3 tuples of ``(F,)``).
+      E: ``E[k][c]``, edge vector opposite corner k, ``e_k = x_{k+2} - x_{k+1}``
+        (3 x 3 tuples of ``(F,)``).
+      n: ``n[c]``, the unnormalised outward normal ``(x1 - x0) x (x2 - x0)``
+        (3-tuple of ``(F,)``; |n| = 2 A_t).
+      dbl: ``(F,)`` doubled face area ``|n| = 2 A_t`` (0 for a degenerate face).
+      dots: ``dots[k] = u_k . v_k`` with ``u_k = x_{k+1} - x_k``,
+        ``v_k = x_{k+2} - x_k`` (3-tuple of ``(F,)``).
+      cot: ``cot[k]``, cotangent of the corner angle at k (3-tuple of ``(F,)``).
+      ang: ``ang[k]``, corner angle at k in (0, pi) (3-tuple of ``(F,)``).
+      l2: ``l2[k] = |e_k|^2``, squared length of the edge opposite k
+        (3-tuple of ``(F,)``).
+
+    Tuples of ``(F,)`` arrays instead of ``(F, 3, 3)`` blocks: XLA on CPU then
     works on contiguous per-face arrays, with no ``roll`` copies and no
-    strided size-3 axes (with `_corner_angle`, `compute_geometry` went from
+    strided size-3 axes (with `atan2_nonnegative`, `compute_geometry` went from
     5.5 to 3.9 ms at icosphere level 5 on the shared 2-core CPU, paired).
     """
 
@@ -148,8 +165,13 @@ class _Faces:
     l2: tuple
 
 
-def _face_soa(vertices, faces) -> _Faces:
-    """`_Faces` of a mesh: ``vertices (V, 3)``, ``faces (F, 3)``."""
+def face_data(vertices, faces) -> FaceData:
+    """The per-face primitives `FaceData` of a mesh (jit-able).
+
+    Args:
+      vertices: ``(V, 3)`` float positions.
+      faces: ``(F, 3)`` int, counter-clockwise seen from outside.
+    """
     xt = vertices.T                                        # (3, V)
     P = tuple(tuple(xt[c][faces[:, k]] for c in range(3)) for k in range(3))
 
@@ -165,7 +187,7 @@ def _face_soa(vertices, faces) -> _Faces:
     dots = tuple(_dot3(sub(P[(k + 1) % 3], P[k]), sub(P[(k + 2) % 3], P[k])) for k in range(3))
     cot = tuple(d / dbl for d in dots)
     # corner angle in (0, pi): atan2(|u x v|, u.v)
-    ang = tuple(_corner_angle(dbl, d) for d in dots)
+    ang = tuple(atan2_nonnegative(dbl, d) for d in dots)
     l2 = tuple(_dot3(e, e) for e in E)
     # XLA on CPU fuses cheap producers (the angle series is only multiplies and
     # adds) into every consumer and recomputes them there: 4x per corner in the
@@ -175,10 +197,10 @@ def _face_soa(vertices, faces) -> _Faces:
     # optimization_barrier does not survive XLA's CPU pipeline; measured.)
     one = jnp.where(pos, dbl / jnp.where(pos, dbl, 1.0), 1.0)
     ang = tuple(a / one for a in ang)
-    return _Faces(P=P, E=E, n=n, dbl=dbl, dots=dots, cot=cot, ang=ang, l2=l2)
+    return FaceData(P=P, E=E, n=n, dbl=dbl, dots=dots, cot=cot, ang=ang, l2=l2)
 
 
-def _volume_soa(fc: _Faces):
+def _volume_soa(fc: FaceData):
     """Enclosed volume ``sum_t x_a . n_t / 6`` with the unnormalised normal n_t.
 
     Equal to ``sum_t x_a . (x_b x x_c) / 6`` (the other terms of
@@ -189,7 +211,7 @@ def _volume_soa(fc: _Faces):
     return jnp.sum(_dot3(fc.P[0], fc.n)) / 6.0
 
 
-def _mixed_corner_soa(fc: _Faces):
+def _mixed_corner_soa(fc: FaceData):
     """Meyer et al. (2003) mixed area of each face corner, a 3-tuple of ``(F,)``.
 
     Non-obtuse face: Voronoi share ``(|e_j|^2 cot_j + |e_k|^2 cot_k) / 8`` for
@@ -208,8 +230,13 @@ def _mixed_corner_soa(fc: _Faces):
     return tuple(out)
 
 
-def _scatter_soa(cols, faces, n_vertices):
+def scatter_face_columns(cols, faces, n_vertices):
     """Sum per-corner columns onto vertices: ``cols[j][k]`` is ``(F,)`` (column j, corner k).
+
+    Args:
+      cols: a sequence of columns, each a 3-tuple (one per corner) of ``(F,)``
+        arrays, as `FaceData` holds them.
+      faces: ``(F, 3)`` int; n_vertices: V.
 
     Returns ``(V, len(cols))``: one ``segment_sum`` per column over its three
     corners laid end to end, a contiguous ``(3F,)`` array. (One scatter of an
@@ -224,8 +251,8 @@ def _scatter_soa(cols, faces, n_vertices):
 
 
 def _face_parts(vertices, faces):
-    """Per-face primitives shared by every quantity (stacked form of `_face_soa`)."""
-    fc = _face_soa(vertices, faces)
+    """Per-face primitives shared by every quantity (stacked form of `face_data`)."""
+    fc = face_data(vertices, faces)
     stk = lambda t: jnp.stack(t, axis=-1)  # noqa: E731
     p = jnp.stack([stk(pk) for pk in fc.P], axis=1)
     e = jnp.stack([stk(ek) for ek in fc.E], axis=1)
@@ -259,13 +286,14 @@ def _scatter(values, faces, n_vertices):
     return jax.ops.segment_sum(flat, faces.reshape(-1), num_segments=n_vertices)
 
 
-def _cot_edge_terms(cot, g):
-    """Per-corner terms of ``sum_j (cot a_ij + cot b_ij)(g_i - g_j)``.
+def cot_edge_terms(cot, g):
+    """Per-corner terms of ``sum_j (cot a_ij + cot b_ij)(g_i - g_j)`` (jit-able).
 
     ``cot``: 3-tuple of ``(F,)`` corner cotangents; ``g``: 3-tuple of the
     corner values ``(F,)`` or ``(F, k)``. The edge from corner k to k+1 is
     opposite corner k+2 (weight cot_{k+2}), the edge to k+2 is opposite k+1.
-    Summing the result onto the corners' vertices gives the cotangent sum.
+    Summing the result onto the corners' vertices (`scatter_face_columns`)
+    gives the cotangent sum; returns a 3-tuple shaped like ``g``.
     """
     def w(c, ref):
         return c.reshape(c.shape + (1,) * (ref.ndim - 1))
@@ -319,19 +347,19 @@ def compute_geometry(vertices, faces) -> Geometry:
       faces: ``(F, 3)`` int32, counter-clockwise seen from outside.
     """
     nv = vertices.shape[0]
-    fc = _face_soa(vertices, faces)
+    fc = face_data(vertices, faces)
     P, cot, ang = fc.P, fc.cot, fc.ang
     corner_area = _mixed_corner_soa(fc)
     n_t = tuple(fc.n[c] / fc.dbl for c in range(3))
     # sum_j (cot a+cot b)(x_i-x_j) per corner: the edge to corner k+1 is opposite
     # corner k+2 (weight cot_{k+2}), the edge to k+2 is opposite k+1
-    lap = [_cot_edge_terms(cot, tuple(P[k][c] for k in range(3))) for c in range(3)]
+    lap = [cot_edge_terms(cot, tuple(P[k][c] for k in range(3))) for c in range(3)]
     # one scatter for every per-corner scalar and vector we need
     cols = [corner_area,                                          # 0: A_i
             ang,                                                  # 1: sum of angles
             *[[ang[k] * n_t[c] for k in range(3)] for c in range(3)],   # 2:5 angle-weighted normal
             *lap]                                                 # 5:8 cot-Laplacian of x
-    vs = _scatter_soa(cols, faces, nv)
+    vs = scatter_face_columns(cols, faces, nv)
     A_i = vs[:, 0]
     angle_sum = vs[:, 1]
     n_i = vs[:, 2:5]
@@ -352,7 +380,7 @@ def compute_geometry(vertices, faces) -> Geometry:
 
 def vertex_areas(vertices, faces):
     """Meyer mixed vertex areas ``(V,)``; ``sum(A_i) == total_area`` exactly."""
-    return _scatter_soa([_mixed_corner_soa(_face_soa(vertices, faces))], faces, vertices.shape[0])[:, 0]
+    return scatter_face_columns([_mixed_corner_soa(face_data(vertices, faces))], faces, vertices.shape[0])[:, 0]
 
 
 def vertex_normals(vertices, faces):
@@ -382,7 +410,7 @@ def total_area(vertices, faces):
 
 def enclosed_volume(vertices, faces):
     """Enclosed volume ``sum_t x_a . (x_b x x_c) / 6`` (positive for outward faces)."""
-    return _volume_soa(_face_soa(vertices, faces))
+    return _volume_soa(face_data(vertices, faces))
 
 
 def cot_laplacian_apply(field, faces, cot):
@@ -391,7 +419,7 @@ def cot_laplacian_apply(field, faces, cot):
     Unnormalised cotangent Laplacian (no division by the vertex area), with
     ``cot (F, 3)`` from the `Geometry`.
     """
-    terms = _cot_edge_terms(tuple(cot[:, k] for k in range(3)), tuple(field[faces[:, k]] for k in range(3)))
+    terms = cot_edge_terms(tuple(cot[:, k] for k in range(3)), tuple(field[faces[:, k]] for k in range(3)))
     return -_scatter(jnp.stack(terms, axis=1), faces, field.shape[0])
 
 
@@ -447,16 +475,22 @@ def weighted_area_gradient(weights, vertices, faces, geom: Geometry | None = Non
       (eq. 16) equal ``-grad E_ad`` to round-off.
     """
     del geom  # everything it would give is recomputed (and shared under jit by XLA's CSE)
-    fc = _face_soa(vertices, faces)
+    fc = face_data(vertices, faces)
     wc = tuple(weights[faces[:, k]] for k in range(3))
-    return _scatter_soa(_weighted_area_gradient_soa(fc, wc), faces, vertices.shape[0])
+    return scatter_face_columns(weighted_area_gradient_from_face_data(fc, wc), faces, vertices.shape[0])
 
 
-def _weighted_area_gradient_soa(fc: _Faces, w):
-    """Per-corner terms of `weighted_area_gradient`: ``out[c][k]`` ``(F,)``.
+def weighted_area_gradient_from_face_data(fc: FaceData, w):
+    """Per-corner terms of `weighted_area_gradient`: ``out[c][k]`` ``(F,)`` (jit-able).
 
-    ``w``: the weights at the three corners, a 3-tuple of ``(F,)``. Summing
-    ``out`` onto the vertices of the corners gives ``d/dx sum_i w_i A_i``.
+    Args:
+      fc: the mesh's `face_data`.
+      w: the weights at the three corners, a 3-tuple of ``(F,)``.
+
+    Returns:
+      3 columns (coordinate c) of 3 corners (k) of ``(F,)`` arrays; summing
+      them onto the corners' vertices (`scatter_face_columns`) gives
+      ``d/dx sum_i w_i A_i``, ``(V, 3)``.
     """
     E, cot, dbl = fc.E, fc.cot, fc.dbl
     # Non-obtuse face: the face term S = 1/8 sum_k cot_k |e_k|^2 W_k

@@ -7,6 +7,8 @@ import os
 
 import numpy as np
 
+from ._atomic import atomic_path
+
 __all__ = ["plot_landscape", "plot_mesh", "plot_timeseries"]
 
 
@@ -51,11 +53,10 @@ def plot_landscape(rows: list, path, *, title: str = "") -> None:
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    root, ext = os.path.splitext(os.fspath(path))
-    tmp = f"{root}.partial{ext}"
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        _save(fig, path)
+    finally:
+        plt.close(fig)
 
 
 # --------------------------------------------------------------------------
@@ -70,11 +71,9 @@ def _new_figure(**kw):
 
 
 def _save(fig, path) -> None:
-    """Write ``fig`` to ``path`` atomically (a partial file, then a rename)."""
-    root, ext = os.path.splitext(os.fspath(path))
-    tmp = f"{root}.partial{ext}"
-    fig.savefig(tmp, dpi=120)
-    os.replace(tmp, path)
+    """Write ``fig`` to ``path`` atomically (`io.atomic_path`)."""
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120)
 
 
 def _check_mesh_arrays(vertices, faces):

@@ -29,10 +29,13 @@ import dataclasses
 
 import numpy as np
 
+from .host_geometry import check_faces, check_vertices, enclosed_volume, total_area
+
 __all__ = [
     "EdgeTopology",
     "edge_topology",
     "flip_edges",
+    "corner_angles",
     "opposite_angle_sums",
     "non_delaunay_edges",
     "equiangulate",
@@ -94,27 +97,6 @@ class EdgeTopology:
         return np.bincount(self.edges.reshape(-1), minlength=self.n_vertices)
 
 
-def _check_faces(faces, n_vertices=None) -> np.ndarray:
-    f = np.asarray(faces)
-    if f.ndim != 2 or f.shape[1] != 3:
-        raise ValueError(f"faces must have shape (F, 3), got {f.shape}")
-    if not np.issubdtype(f.dtype, np.integer):
-        raise ValueError(f"faces must be an integer array, got dtype {f.dtype}")
-    if f.size and (f.min() < 0 or (n_vertices is not None and f.max() >= n_vertices)):
-        raise ValueError(f"faces index out of range [0, {n_vertices}): min {int(f.min())}, "
-                         f"max {int(f.max())}")
-    return f.astype(np.int64)
-
-
-def _check_vertices(vertices) -> np.ndarray:
-    v = np.asarray(vertices)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise ValueError(f"vertices must have shape (V, 3), got {v.shape}")
-    if not np.issubdtype(v.dtype, np.floating):
-        raise ValueError(f"vertices must be a float array, got dtype {v.dtype}")
-    return v
-
-
 def edge_topology(faces, n_vertices: int | None = None) -> EdgeTopology:
     """Edges of a closed oriented mesh with their opposite vertices and faces.
 
@@ -130,7 +112,7 @@ def edge_topology(faces, n_vertices: int | None = None) -> EdgeTopology:
         appears twice (non-manifold or inconsistently oriented); run
         `jaxvesicle.mesh.validate_mesh` for a full diagnosis.
     """
-    f = _check_faces(faces, n_vertices)
+    f = check_faces(faces, n_vertices)
     nv = int(f.max()) + 1 if n_vertices is None else int(n_vertices)
     nf = f.shape[0]
     src = f.reshape(-1)                       # half-edge h = 3*face + i: f[i] -> f[i+1]
@@ -189,7 +171,7 @@ def flip_edges(faces, edges, *, topology: EdgeTopology | None = None, strict: bo
       ``(new_faces, flipped)``: ``(F, 3)`` int32 faces and the ids of the
       edges that were flipped (ids refer to the old ``topology``).
     """
-    f = _check_faces(faces)
+    f = check_faces(faces)
     topo = edge_topology(f) if topology is None else topology
     ids = np.asarray(edges, dtype=np.int64).reshape(-1)
     if ids.size and (ids.min() < 0 or ids.max() >= topo.n_edges):
@@ -264,8 +246,13 @@ def _angle(u, w):
     return np.arctan2(np.linalg.norm(np.cross(u, w), axis=-1), np.einsum("ij,ij->i", u, w))
 
 
-def _corner_angles(v, f):
-    """``(F, 3)`` interior angle at each corner of each face, radians."""
+def corner_angles(vertices, faces) -> np.ndarray:
+    """``(F, 3)`` interior angle at each corner of each face, radians (float64 numpy).
+
+    ``vertices (V, 3)`` float, ``faces (F, 3)`` int; the host twin of
+    `geometry.corner_angles` (``atan2`` form, accurate near 0 and pi).
+    """
+    v, f = np.asarray(vertices, dtype=np.float64), np.asarray(faces)
     p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
     return np.stack([_angle(p1 - p0, p2 - p0), _angle(p2 - p1, p0 - p1),
                      _angle(p0 - p2, p1 - p2)], axis=1)
@@ -277,7 +264,7 @@ def opposite_angle_sums(vertices, faces, *, topology: EdgeTopology | None = None
     An edge is locally Delaunay when this sum is <= pi. Edge order is that of
     ``topology`` (default ``edge_topology(faces)``).
     """
-    v = np.asarray(_check_vertices(vertices), dtype=np.float64)
+    v = np.asarray(check_vertices(vertices), dtype=np.float64)
     topo = edge_topology(faces, v.shape[0]) if topology is None else topology
     a, b = v[topo.edges[:, 0]], v[topo.edges[:, 1]]
     c, d = v[topo.opposite[:, 0]], v[topo.opposite[:, 1]]
@@ -359,8 +346,8 @@ def equiangulate(vertices, faces, *, max_passes: int = 50, tol: float = DELAUNAY
       ``(new_faces, n_flipped)`` — ``(F, 3)`` int32 and the total number of
       flips — plus the info dict if ``return_info``.
     """
-    v = np.asarray(_check_vertices(vertices), dtype=np.float64)
-    f = _check_faces(faces, v.shape[0])
+    v = np.asarray(check_vertices(vertices), dtype=np.float64)
+    f = check_faces(faces, v.shape[0])
     if int(max_passes) != max_passes or max_passes < 0:
         raise ValueError(f"max_passes must be a non-negative integer, got {max_passes!r}")
     n_flipped = 0
@@ -428,13 +415,13 @@ def vertex_averaging(vertices, faces, *, mode: str = "tangential", relax: float 
     Returns:
       ``(V, 3)`` new positions, same dtype as ``vertices``.
     """
-    v_in = _check_vertices(vertices)
+    v_in = check_vertices(vertices)
     if mode not in ("tangential", "paper"):
         raise ValueError(f"vertex averaging mode must be 'tangential' or 'paper', got {mode!r}")
     if not (np.isfinite(relax) and 0.0 < relax <= 1.0):
         raise ValueError(f"relax must lie in (0, 1], got {relax!r}")
     v = np.asarray(v_in, dtype=np.float64)
-    f = _check_faces(faces, v.shape[0])
+    f = check_faces(faces, v.shape[0])
     nv = v.shape[0]
     p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
     cr = np.cross(p1 - p0, p2 - p0)                 # 2 A_t n_t
@@ -468,14 +455,12 @@ def mesh_quality(vertices, faces) -> dict:
       ``n_non_delaunay``: edges failing the Delaunay test (tol `DELAUNAY_TOL`);
       ``area``, ``volume``: total area and enclosed volume (positive outward).
     """
-    v = np.asarray(_check_vertices(vertices), dtype=np.float64)
-    f = _check_faces(faces, v.shape[0])
+    v = np.asarray(check_vertices(vertices), dtype=np.float64)
+    f = check_faces(faces, v.shape[0])
     topo = edge_topology(f, v.shape[0])
-    ang = np.degrees(_corner_angles(v, f))
+    ang = np.degrees(corner_angles(v, f))
     length = np.linalg.norm(v[topo.edges[:, 0]] - v[topo.edges[:, 1]], axis=1)
     deg = topo.degrees()
-    p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    cr = np.cross(p1 - p0, p2 - p0)
     return {
         "min_angle_deg": float(ang.min()),
         "max_angle_deg": float(ang.max()),
@@ -487,8 +472,8 @@ def mesh_quality(vertices, faces) -> dict:
         "max_degree": int(deg.max()),
         "n_obtuse": int((ang.max(axis=1) > 90.0).sum()),
         "n_non_delaunay": int(non_delaunay_edges(v, f, topology=topo).sum()),
-        "area": float(0.5 * np.linalg.norm(cr, axis=1).sum()),
-        "volume": float(np.einsum("ij,ij->i", p0, np.cross(p1, p2)).sum() / 6.0),
+        "area": total_area(v, f),
+        "volume": enclosed_volume(v, f),
     }
 
 
@@ -521,8 +506,8 @@ def regularize(vertices, faces, *, flips: bool = True, averaging: str | None = "
         raise ValueError(f"averaging must be 'tangential', 'paper' or None, got {averaging!r}")
     if int(averaging_passes) != averaging_passes or averaging_passes < 0:
         raise ValueError(f"averaging_passes must be a non-negative integer, got {averaging_passes!r}")
-    v = _check_vertices(vertices)
-    f = _check_faces(faces, v.shape[0])
+    v = check_vertices(vertices)
+    f = check_faces(faces, v.shape[0])
     q0 = mesh_quality(v, f)
     n_flipped, n_refused, converged = 0, 0, True
 

@@ -71,13 +71,12 @@ import numpy as np
 from . import dynamics as D
 from . import energies as E
 from .geometry import total_area, vertex_normals
+from .host_geometry import SITES, enclosed_volume
+from .host_geometry import site_center as host_site_center
 
 __all__ = ["SceneError", "Scene", "ParticleSpec", "StageSpec", "load_scene", "parse_scene",
            "shipped_scenes", "scene_path", "site_center", "stage_terms", "run_scene",
            "TIMESERIES_BASE_COLUMNS", "SITES"]
-
-SITES = ("top", "bottom", "waist", "outside", "inside")
-"""Named particle sites (module docstring)."""
 
 SCENE_DIR = pathlib.Path(__file__).resolve().parent / "scene_files"
 
@@ -241,24 +240,18 @@ def _vec3(val, where, key, source):
     return v
 
 
-def parse_scene(data: dict, source: str = "<scene>") -> Scene:
-    """Validate a scene dict (the parsed TOML) into a `Scene`.
+def _table(data, key, defaults, source):
+    """``defaults`` updated with the table ``[key]`` of ``data``, its keys checked."""
+    raw = data.get(key, {})
+    _unknown(raw, defaults, f"[{key}]", source)
+    return {**defaults, **raw}, raw
 
-    Raises:
-      SceneError: naming ``source``, the offending key and the fix.
-    """
-    _unknown(data, _TOP_KEYS, "the top level", source)
-    for k, typ in _TOP_KEYS.items():
-        if k in data and not isinstance(data[k], typ):
-            form = {dict: f"a table [{k}]", list: f"an array of tables [[{k}]]", str: "a string"}[typ]
-            raise SceneError(f"{source}: {k!r} must be {form}.")
-    name = data.get("name", pathlib.Path(source).stem)
-    desc = data.get("description", "")
 
-    ves = dict(_VESICLE)
-    raw = data.get("vesicle", {})
-    _unknown(raw, _VESICLE, "[vesicle]", source)
-    ves.update(raw)
+def _parse_vesicle(data, source) -> dict:
+    """The ``[vesicle]`` table: a level or a mesh file, the radius, a reduced volume to relax to first."""
+    from .integrators import ROUTES
+
+    ves, raw = _table(data, "vesicle", _VESICLE, source)
     if "mesh" in raw and "level" in raw:
         raise SceneError(f"{source}: [vesicle] has both level and mesh. Fix: keep one of them.")
     if ves["mesh"] is not None:
@@ -280,14 +273,15 @@ def parse_scene(data: dict, source: str = "<scene>") -> Scene:
         raise SceneError(f"{source}: [vesicle] reduced_volume = {v} must lie in (0, 1] (1: the sphere).")
     ves["reduced_volume"] = v
     _choice(ves["start"], ("oblate", "prolate", "cup", "sphere"), "[vesicle]", "start", source)
-    _choice(ves["prepare_route"], D.ROUTES, "[vesicle]", "prepare_route", source)
+    _choice(ves["prepare_route"], tuple(ROUTES), "[vesicle]", "prepare_route", source)
     ves["prepare_max_steps"] = _number(ves["prepare_max_steps"], "[vesicle]", "prepare_max_steps", source,
                                        positive=True, integer=True)
+    return ves
 
-    mem = dict(_MEMBRANE)
-    raw = data.get("membrane", {})
-    _unknown(raw, _MEMBRANE, "[membrane]", source)
-    mem.update(raw)
+
+def _parse_membrane(data, v, source) -> dict:
+    """The ``[membrane]`` table (moduli); a reduced volume ``v < 1`` needs a volume term."""
+    mem, _ = _table(data, "membrane", _MEMBRANE, source)
     for k in ("kappa_b", "kappa_a"):
         mem[k] = _number(mem[k], "[membrane]", k, source, positive=True)
     mem["kappa_v"] = _number(mem["kappa_v"], "[membrane]", "kappa_v", source, nonneg=True)
@@ -299,15 +293,17 @@ def parse_scene(data: dict, source: str = "<scene>") -> Scene:
     if v < 1.0 and mem["kappa_v"] == 0.0:
         raise SceneError(f"{source}: [vesicle] reduced_volume = {v} needs a volume term, but [membrane] "
                          f"kappa_v = 0. Fix: set kappa_v (the paper: 2.0).")
+    return mem
 
-    dyn = dict(_DYNAMICS)
-    raw = data.get("dynamics", {})
-    _unknown(raw, _DYNAMICS, "[dynamics]", source)
-    dyn.update(raw)
-    _choice(dyn["frame"], ("space", "body"), "[dynamics]", "frame", source)
-    _choice(dyn["route"], D.PARTICLE_ROUTES, "[dynamics]", "route", source)
+
+def _parse_dynamics(data, source) -> dict:
+    """The ``[dynamics]`` table: frame, route, dt and the loop options."""
     from .forces import FORCE_MODES
+    from .integrators import PARTICLE_ROUTES
 
+    dyn, _ = _table(data, "dynamics", _DYNAMICS, source)
+    _choice(dyn["frame"], ("space", "body"), "[dynamics]", "frame", source)
+    _choice(dyn["route"], PARTICLE_ROUTES, "[dynamics]", "route", source)
     _choice(dyn["force_mode"], FORCE_MODES, "[dynamics]", "force_mode", source)
     _choice(dyn["dtype"], ("float64", "float32"), "[dynamics]", "dtype", source)
     for k in ("dt", "gamma", "bias_ramp"):
@@ -321,6 +317,12 @@ def parse_scene(data: dict, source: str = "<scene>") -> Scene:
     dyn["e_tol"] = _number(dyn["e_tol"], "[dynamics]", "e_tol", source, positive=True)
     if dyn["f_tol"] is not None:
         dyn["f_tol"] = _number(dyn["f_tol"], "[dynamics]", "f_tol", source, positive=True)
+    return dyn
+
+
+def _parse_stages(data, dt, source) -> list:
+    """The ``[[stages]]`` as `StageSpec` (a budget in time is converted to steps of ``dt``)."""
+    from .integrators import PARTICLE_ROUTES
 
     raw_stages = data.get("stages", [{"name": "run", "max_time": 100.0}])
     if not raw_stages:
@@ -336,73 +338,78 @@ def parse_scene(data: dict, source: str = "<scene>") -> Scene:
                              f"Fix: e.g. max_time = 100.0")
         if "max_time" in st:
             mt = _number(st["max_time"], where, "max_time", source, positive=True)
-            steps = int(math.ceil(mt / dyn["dt"] - 1e-9))
+            steps = int(math.ceil(mt / dt - 1e-9))
         else:
             steps = _number(st["max_steps"], where, "max_steps", source, positive=True, integer=True)
         route = st.get("route")
         if route is not None:
-            _choice(route, D.PARTICLE_ROUTES, where, "route", source)
+            _choice(route, PARTICLE_ROUTES, where, "route", source)
         stages.append(StageSpec(name=str(st.get("name", f"stage {i}")), max_steps=steps, route=route))
+    return stages
 
-    particles = []
-    for i, pt in enumerate(data.get("particles", [])):
-        where = f"[[particles]] #{i + 1}"
-        if not isinstance(pt, dict):
-            raise SceneError(f"{source}: {where} must be a table.")
-        _unknown(pt, _PARTICLE_KEYS, where, source)
-        if "radius" not in pt:
-            raise SceneError(f"{source}: {where} has no radius. Fix: add radius = 0.3 (in units of R_v).")
-        kw: dict[str, Any] = {"radius": _number(pt["radius"], where, "radius", source, positive=True)}
-        for k in ("u", "mobility", "gap"):
-            if k in pt:
-                kw[k] = _number(pt[k], where, k, source, nonneg=True)
-        if "rho" in pt:
-            kw["rho"] = _number(pt["rho"], where, "rho", source, positive=True)
-        if "target" in pt:
-            kw["target"] = _number(pt["target"], where, "target", source, lo=0.0, hi=1.0)
-        kw["stage"] = _number(pt.get("stage", 1), where, "stage", source, positive=True, integer=True)
-        if kw["stage"] > len(stages):
-            raise SceneError(f"{source}: {where} stage = {kw['stage']} but there are {len(stages)} stages. "
-                             f"Fix: add a [[stages]] table or lower stage.")
-        if ("site" in pt) == ("position" in pt):
-            raise SceneError(f"{source}: {where} needs exactly one of site (one of {', '.join(SITES)}) or "
-                             f"position = [x, y, z].")
-        if "site" in pt:
-            kw["site"] = _choice(pt["site"], SITES, where, "site", source)
-        else:
-            kw["position"] = _vec3(pt["position"], where, "position", source)
-        if "side" in pt:
-            kw["side"] = _choice(pt["side"], ("outside", "inside"), where, "side", source)
-            if kw.get("site") in ("outside", "inside") and kw["side"] != kw["site"]:
-                raise SceneError(f"{source}: {where} site = {kw['site']!r} contradicts side = {kw['side']!r}. "
-                                 f"Fix: drop side.")
-        if "azimuth" in pt:
-            kw["azimuth"] = _number(pt["azimuth"], where, "azimuth", source)
-        if "direction" in pt:
-            d = _vec3(pt["direction"], where, "direction", source)
-            if np.linalg.norm(d) == 0:
-                raise SceneError(f"{source}: {where} direction = [0, 0, 0] has no direction.")
-            kw["direction"] = d
-        if kw.get("site") in ("outside", "inside") and "direction" not in kw:
-            raise SceneError(f"{source}: {where} site = {kw['site']!r} needs direction = [x, y, z] "
-                             f"(the ray from the vesicle's centre to the contact point).")
-        kw["name"] = str(pt.get("name", f"particle {i + 1}"))
-        particles.append(ParticleSpec(**kw))
-    if dyn["frame"] == "body" and any(p.mobility > 0 and "mobility" in pt
-                                      for p, pt in zip(particles, data.get("particles", []))):
+
+def _parse_particle(pt, i, n_stages, source) -> ParticleSpec:
+    """One ``[[particles]]`` table (``i``: 0-based) as a `ParticleSpec`."""
+    where = f"[[particles]] #{i + 1}"
+    if not isinstance(pt, dict):
+        raise SceneError(f"{source}: {where} must be a table.")
+    _unknown(pt, _PARTICLE_KEYS, where, source)
+    if "radius" not in pt:
+        raise SceneError(f"{source}: {where} has no radius. Fix: add radius = 0.3 (in units of R_v).")
+    kw: dict[str, Any] = {"radius": _number(pt["radius"], where, "radius", source, positive=True)}
+    for k in ("u", "mobility", "gap"):
+        if k in pt:
+            kw[k] = _number(pt[k], where, k, source, nonneg=True)
+    if "rho" in pt:
+        kw["rho"] = _number(pt["rho"], where, "rho", source, positive=True)
+    if "target" in pt:
+        kw["target"] = _number(pt["target"], where, "target", source, lo=0.0, hi=1.0)
+    kw["stage"] = _number(pt.get("stage", 1), where, "stage", source, positive=True, integer=True)
+    if kw["stage"] > n_stages:
+        raise SceneError(f"{source}: {where} stage = {kw['stage']} but there are {n_stages} stages. "
+                         f"Fix: add a [[stages]] table or lower stage.")
+    if ("site" in pt) == ("position" in pt):
+        raise SceneError(f"{source}: {where} needs exactly one of site (one of {', '.join(SITES)}) or "
+                         f"position = [x, y, z].")
+    if "site" in pt:
+        kw["site"] = _choice(pt["site"], SITES, where, "site", source)
+    else:
+        kw["position"] = _vec3(pt["position"], where, "position", source)
+    if "side" in pt:
+        kw["side"] = _choice(pt["side"], ("outside", "inside"), where, "side", source)
+        if kw.get("site") in ("outside", "inside") and kw["side"] != kw["site"]:
+            raise SceneError(f"{source}: {where} site = {kw['site']!r} contradicts side = {kw['side']!r}. "
+                             f"Fix: drop side.")
+    if "azimuth" in pt:
+        kw["azimuth"] = _number(pt["azimuth"], where, "azimuth", source)
+    if "direction" in pt:
+        d = _vec3(pt["direction"], where, "direction", source)
+        if np.linalg.norm(d) == 0:
+            raise SceneError(f"{source}: {where} direction = [0, 0, 0] has no direction.")
+        kw["direction"] = d
+    if kw.get("site") in ("outside", "inside") and "direction" not in kw:
+        raise SceneError(f"{source}: {where} site = {kw['site']!r} needs direction = [x, y, z] "
+                         f"(the ray from the vesicle's centre to the contact point).")
+    kw["name"] = str(pt.get("name", f"particle {i + 1}"))
+    return ParticleSpec(**kw)
+
+
+def _check_protocol(particles, raw_particles, frame, n_stages, source) -> None:
+    """The particles against the frame and the stages: no mobility in the body frame, and in
+    each stage a bias target on every active particle or on none."""
+    if frame == "body" and any(p.mobility > 0 and "mobility" in pt for p, pt in zip(particles, raw_particles)):
         raise SceneError(f"{source}: [dynamics] frame = 'body' holds every particle fixed, but a particle "
                          f"sets a mobility. Fix: use frame = 'space' or drop mobility.")
-    for k, st in enumerate(stages, 1):
-        active = [p for p in particles if p.stage <= k]
-        has = [p.target is not None for p in active]
+    for k in range(1, n_stages + 1):
+        has = [p.target is not None for p in particles if p.stage <= k]
         if any(has) and not all(has):
             raise SceneError(f"{source}: in stage {k} some particles have a bias target and some not. "
                              f"Fix: give every particle of the scene a target, or none.")
 
-    out = dict(_OUTPUT)
-    raw = data.get("output", {})
-    _unknown(raw, _OUTPUT, "[output]", source)
-    out.update(raw)
+
+def _parse_output(data, source) -> dict:
+    """The ``[output]`` table: snapshot times and PNG renderings."""
+    out, _ = _table(data, "output", _OUTPUT, source)
     if out["snapshot_every"] is not None:
         out["snapshot_every"] = _number(out["snapshot_every"], "[output]", "snapshot_every", source,
                                         positive=True)
@@ -412,8 +419,31 @@ def parse_scene(data: dict, source: str = "<scene>") -> Scene:
                              for t in out["snapshot_times"]]
     if not isinstance(out["png"], bool):
         raise SceneError(f"{source}: [output] png must be true or false.")
-    return Scene(name=str(name), description=str(desc), source=str(source), vesicle=ves, membrane=mem,
-                 dynamics=dyn, particles=tuple(particles), stages=tuple(stages), output=out)
+    return out
+
+
+def parse_scene(data: dict, source: str = "<scene>") -> Scene:
+    """Validate a scene dict (the parsed TOML) into a `Scene`, one table at a time.
+
+    Raises:
+      SceneError: naming ``source``, the offending key and the fix.
+    """
+    _unknown(data, _TOP_KEYS, "the top level", source)
+    for k, typ in _TOP_KEYS.items():
+        if k in data and not isinstance(data[k], typ):
+            form = {dict: f"a table [{k}]", list: f"an array of tables [[{k}]]", str: "a string"}[typ]
+            raise SceneError(f"{source}: {k!r} must be {form}.")
+    ves = _parse_vesicle(data, source)
+    mem = _parse_membrane(data, ves["reduced_volume"], source)
+    dyn = _parse_dynamics(data, source)
+    stages = _parse_stages(data, dyn["dt"], source)
+    raw_particles = data.get("particles", [])
+    particles = [_parse_particle(pt, i, len(stages), source) for i, pt in enumerate(raw_particles)]
+    _check_protocol(particles, raw_particles, dyn["frame"], len(stages), source)
+    out = _parse_output(data, source)
+    return Scene(name=str(data.get("name", pathlib.Path(source).stem)), description=str(data.get("description", "")),
+                 source=str(source), vesicle=ves, membrane=mem, dynamics=dyn, particles=tuple(particles),
+                 stages=tuple(stages), output=out)
 
 
 def shipped_scenes() -> dict:
@@ -455,81 +485,22 @@ def load_scene(name_or_path) -> Scene:
 # sites
 
 
-def _ray_hits(x, faces, origin, direction):
-    """Distances ``t > 0`` along the ray of every face it crosses, and the face ids."""
-    a, b, c = x[faces[:, 0]], x[faces[:, 1]], x[faces[:, 2]]
-    e1, e2 = b - a, c - a
-    pv = np.cross(direction, e2)
-    det = np.einsum("ij,ij->i", e1, pv)
-    ok = np.abs(det) > 1e-14
-    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-    tv = origin - a
-    u = np.einsum("ij,ij->i", tv, pv) * inv
-    qv = np.cross(tv, e1)
-    v = np.einsum("j,ij->i", direction, qv) * inv
-    t = np.einsum("ij,ij->i", e2, qv) * inv
-    hit = ok & (u >= -1e-12) & (v >= -1e-12) & (u + v <= 1 + 1e-12) & (t > 0)
-    return t[hit], np.nonzero(hit)[0], np.stack([1.0 - u - v, u, v], axis=1)[hit]
+def site_center(x, faces, spec: ParticleSpec, *, source="<scene>", where="") -> np.ndarray:
+    """The centre ``(3,)`` of the particle ``spec`` placed at its site on the membrane ``x (V, 3)``.
 
-
-def _min_gap(x, center, radius):
-    return float(np.min(np.linalg.norm(x - center, axis=1)) - radius)
-
-
-def site_center(x, faces, spec: ParticleSpec, *, others=(), source="<scene>", where="") -> np.ndarray:
-    """The centre ``(3,)`` of a particle placed at its site on the membrane ``x (V, 3)``.
-
-    The contact point is the outermost crossing of the membrane by the ray
-    from the centroid along the site's direction; the centre is moved along
-    the outward normal there (vertex normals interpolated over the crossed
-    face; inward for the inside) until the nearest
-    membrane vertex is at ``gap`` from the particle surface.
+    `host_geometry.site_center` with the spec's radius, side, gap, azimuth and
+    direction, and the membrane's `geometry.vertex_normals`.
 
     Raises:
       SceneError: the ray does not cross the membrane, or no such placement exists.
     """
     x = np.asarray(x, np.float64)
     faces = np.asarray(faces)
-    site = spec.site
-    side = "inside" if site == "inside" else (spec.side or "outside")
-    if site == "top":
-        d = np.array([0.0, 0.0, 1.0])
-    elif site == "bottom":
-        d = np.array([0.0, 0.0, -1.0])
-    elif site == "waist":
-        a = math.radians(spec.azimuth)
-        d = np.array([math.cos(a), math.sin(a), 0.0])
-    else:
-        d = np.asarray(spec.direction, np.float64)
-    d = d / np.linalg.norm(d)
-    origin = x.mean(axis=0)
-    t, ids, bary = _ray_hits(x, faces, origin, d)
-    if t.size == 0:
-        raise SceneError(f"{source}: {where} site = {site!r}: the ray from the vesicle centre along "
-                         f"{d.round(3).tolist()} does not cross the membrane. Fix: use position = [x, y, z].")
-    k = int(np.argmax(t))
-    p = origin + t[k] * d
-    # the smooth normal at the contact point: vertex normals interpolated over the hit face
-    n = bary[k] @ np.asarray(vertex_normals(x, faces))[faces[ids[k]]]
-    n = n / np.linalg.norm(n)
-    s = 1.0 if side == "outside" else -1.0
-    R, gap = spec.radius, spec.gap
-
-    def g(off):
-        return _min_gap(x, p + s * off * n, R) - gap
-
-    # g(0) = -R - gap < 0 (the centre on the membrane); find the offset where the
-    # nearest vertex first reaches the gap: bracket, then bisect
-    lo, hi = 0.0, R + gap
-    while g(hi) < 0:  # the membrane curves towards the particle: it must sit farther off
-        lo, hi = hi, hi * 1.5
-        if hi > 10.0 * (R + 1.0):
-            raise SceneError(f"{source}: {where} site = {site!r}: no placement touching the membrane "
-                             f"from the {side} was found. Fix: use position = [x, y, z].")
-    for _ in range(80):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if g(mid) < 0 else (lo, mid)
-    return p + s * hi * n
+    try:
+        return host_site_center(x, faces, spec.site, spec.radius, normals=np.asarray(vertex_normals(x, faces)),
+                                side=spec.side, gap=spec.gap, azimuth=spec.azimuth, direction=spec.direction)
+    except ValueError as err:
+        raise SceneError(f"{source}: {where} {err}. Fix: use position = [x, y, z].") from None
 
 
 def _check_particle(x, faces, center, spec: ParticleSpec, source, where):
@@ -591,8 +562,6 @@ def _prepare_vesicle(scene: Scene, dtype, progress=None):
     else:
         m = icosphere(ves["level"], ves["radius"])
         x0, f0 = np.asarray(m.vertices, np.float64), np.asarray(m.faces)
-    from .mesh import _signed_volume
-
     area = float(total_area(x0, f0))
     A0 = mem["A0"] if mem["A0"] is not None else (4.0 * np.pi * ves["radius"] ** 2 if ves["mesh"] is None
                                                   else area)
@@ -611,7 +580,7 @@ def _prepare_vesicle(scene: Scene, dtype, progress=None):
                 res.last["E_bending"] / float(E.energy_norm(mem["kappa_b"]))}
         V0 = mem["V0"] if mem["V0"] is not None else driver.volume_for_reduced_volume(v, A0)
     else:
-        V0 = mem["V0"] if mem["V0"] is not None else float(_signed_volume(x0, f0))
+        V0 = mem["V0"] if mem["V0"] is not None else float(enclosed_volume(x0, f0))
     return x0, f0, float(A0), float(V0), info
 
 
@@ -868,10 +837,7 @@ def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int 
         "prepared_vesicle": prep, "snapshots": n_frames,
         "wall_time_s": _time.perf_counter() - t_wall,
     }
-    tmp = os.path.join(out, "summary.json.partial")
-    with open(tmp, "w") as fh:
-        json.dump(summary, fh, indent=2)
-    os.replace(tmp, os.path.join(out, "summary.json"))
+    io.write_json(os.path.join(out, "summary.json"), summary)
     return summary
 
 

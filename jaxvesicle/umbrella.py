@@ -23,7 +23,6 @@ import dataclasses
 import math
 import os
 import re
-from functools import lru_cache
 
 import jax
 import jax.numpy as jnp
@@ -31,9 +30,10 @@ import numpy as np
 
 from . import dynamics as D
 from . import energies as E
-from . import remesh as R
-from .checks import check_particles, check_run_options
-from .driver import fire_stalled, push_out_of_particles, ramped_targets
+from . import engine
+from . import integrators as I
+from .checks import check_particles
+from .engine import BATCHINGS, default_batching
 from .geometry import total_area
 from .mesh import icosphere
 
@@ -115,7 +115,7 @@ def _window_batch(mesh, centers, p1: D.Params, terms: D.Terms, targets, dtype) -
 STARTS = ("touching", "wrapped")
 """Window starts: ``"touching"`` (the unit sphere touching the particle, every
 window the same) or ``"wrapped"`` (each window already wrapped to its chi*,
-`mesh.wrapped_vesicle`)."""
+`shapes.wrapped_vesicle`)."""
 
 def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2.0, rho=0.01,
                             k_chi=D.DEFAULT_K_CHI, force_mode="analytic", dtype=jnp.float64,
@@ -133,15 +133,15 @@ def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2
         (centre at (0, 0, 1 + R_p) outside, (0, 0, 1 - R_p) inside); the bias
         has to drive the contact line all the way to chi*, and at levels 4
         and 5 the mesh pins it first (README). ``"wrapped"``:
-        window w starts from `mesh.wrapped_vesicle` at chi = targets[w] (the
+        window w starts from `shapes.wrapped_vesicle` at chi = targets[w] (the
         membrane on the particle over a cap, joined to the vesicle by a rim of
-        radius ``fillet``, default R_p (`mesh.wrapped_profile`); the particle
+        radius ``fillet``, default R_p (`shapes.wrapped_profile`); the particle
         centre on the z axis), so the bias
         only has to hold it there while the shape relaxes. Raises ValueError
         where the mesh is too coarse for a window's neck (the particle ends
         up on the wrong side, or straddles the membrane).
     """
-    from .mesh import wrapped_vesicle
+    from .shapes import wrapped_vesicle
 
     targets = _check_window_args(targets, side, radius)
     if start not in STARTS:
@@ -186,19 +186,20 @@ def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separa
         (the particles move, paper §2.5) with excluded volume ``k_ev``.
       Other keywords go to `dynamics.make_params`.
 
-    The centres are placed by `scenes.site_center` so that each particle's
+    The centres are placed by `host_geometry.site_center` so that each particle's
     nearest vertex sits at the Morse minimum.
     """
-    from .scenes import ParticleSpec, site_center
+    from .geometry import vertex_normals
+    from .host_geometry import site_center
 
     targets = _check_window_args(targets, side, radius)
     if not 0.0 < separation_deg <= 180.0:
         raise ValueError(f"separation_deg must lie in (0, 180], got {separation_deg!r}")
     mesh = icosphere(level)
     h = np.radians(separation_deg) / 2.0
-    centers = np.stack([site_center(mesh.vertices, mesh.faces,
-                                    ParticleSpec(radius=radius, site=side, direction=(sx * np.sin(h), 0.0,
-                                                                                      np.cos(h))))
+    normals = np.asarray(vertex_normals(mesh.vertices, mesh.faces))
+    centers = np.stack([site_center(mesh.vertices, mesh.faces, side, radius, normals=normals,
+                                    direction=(sx * np.sin(h), 0.0, np.cos(h)))
                         for sx in (1.0, -1.0)])
     if np.linalg.norm(centers[0] - centers[1]) < 2 * radius:
         raise ValueError(f"separation_deg = {separation_deg} puts the two particles of radius {radius} into "
@@ -211,49 +212,6 @@ def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separa
                     frame="space", force_mode=force_mode)
     return _window_batch(mesh, centers, p1, terms, targets, dtype)
 
-
-BATCHINGS = ("map", "vmap")
-
-
-def default_batching() -> str:
-    """``"map"`` on the CPU, ``"vmap"`` on accelerators (see `run_windows`)."""
-    return "map" if jax.default_backend() == "cpu" else "vmap"
-
-
-@lru_cache(maxsize=None)
-def _batched_block(route: str, n_steps: int, terms: D.Terms, batching: str = "vmap", devices=None):
-    """One jitted block for a batch of windows (leading window axis).
-
-    ``batching="vmap"``: one vectorised program over the window axis (with
-    ``devices``, the caller shards its inputs and XLA partitions it).
-    ``"map"``: ``lax.map``, the windows one after another; with more than one
-    device (``devices``: a tuple, the cache key), each device maps over its own
-    share (``jax.shard_map``), so the devices run side by side. Each window's
-    arithmetic is that of a lone window. Cached: one jitted block per arguments.
-    """
-    if batching not in BATCHINGS:
-        raise ValueError(f"batching must be one of {BATCHINGS}, got {batching!r}")
-    if route == "fire":
-        fn = lambda fs, f, p: D.run_block_fire(fs, f, p, n_steps=n_steps, terms=terms)  # noqa: E731
-    else:
-        fn = lambda s, f, p: D.run_block(s, f, p, n_steps=n_steps, terms=terms)  # noqa: E731
-    if batching == "vmap":
-        return jax.jit(jax.vmap(fn))
-    body = lambda c, f, p: jax.lax.map(lambda a: fn(*a), (c, f, p))  # noqa: E731
-    devices = list(devices) if devices is not None else []
-    if len(devices) <= 1:
-        return jax.jit(body)
-    from jax.sharding import Mesh, PartitionSpec
-
-    mesh = Mesh(np.array(devices), ("window",))
-    # check_vma=False: the scan carries of the step blocks start as unvarying constants
-    return jax.jit(jax.shard_map(body, mesh=mesh, in_specs=PartitionSpec("window"),
-                                 out_specs=PartitionSpec("window"), check_vma=False))
-
-
-def _min_angle_deg(x, faces):
-    """Smallest corner angle of a mesh in degrees (the remesher's corner angles)."""
-    return float(np.degrees(np.min(R._corner_angles(np.asarray(x, np.float64), np.asarray(faces)))))
 
 def cpu_core_count() -> int:
     """Cores this process may run on (its CPU affinity where the OS reports it)."""
@@ -286,39 +244,6 @@ def cpu_core_devices():
     return devs
 
 
-def _window_placer(devices, W):
-    """A function placing a pytree with a leading window axis on the devices."""
-    if devices is None:
-        return lambda tree: tree
-    devices = list(devices)
-    if not devices:
-        raise ValueError("devices must be a non-empty sequence of JAX devices")
-    if W % len(devices):
-        raise ValueError(f"{W} windows cannot be split evenly over {len(devices)} devices: use a "
-                         f"multiple of {len(devices)} windows")
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-    sharding = NamedSharding(Mesh(np.array(devices), ("window",)), PartitionSpec("window"))
-    return lambda tree: jax.device_put(tree, sharding)
-
-
-def _stats_template(W, terms, dtype):
-    """A `BlockStats` of the right structure (for rebuilding a checkpoint)."""
-    z = jnp.zeros((W,), dtype)
-    return D.BlockStats(energies=jnp.zeros((W, 7), dtype), chi=jnp.zeros((W, terms.n_particles), dtype),
-                        max_force=z, max_force_density=z, max_normal_force_density=z,
-                        first_bad_step=jnp.zeros((W,), jnp.int64), n_inverted=jnp.zeros((W,), jnp.int64),
-                        area=z, volume=z)
-
-
-def _take(tree, i):
-    return jax.tree_util.tree_map(lambda a: a[i], tree)
-
-
-_energy_terms_jit = jax.jit(D.energy_terms, static_argnames=("t",))
-"""One compiled energy evaluation shared by every run (not one jit per call)."""
-
-
 def _frozen_window_numbers(stats, final, faces, params, eff, terms, status):
     """Energies ``(W, 7)`` and chi ``(W, P)`` describing each window's returned mesh.
 
@@ -333,15 +258,12 @@ def _frozen_window_numbers(stats, final, faces, params, eff, terms, status):
     """
     en = np.array(stats.energies)
     chi = np.array(stats.chi)
-    idx = [w for w, s in enumerate(status) if s.startswith("diverged")]
-    if idx:
-        fn = _energy_terms_jit
-        for w in idx:
-            s_w = _take(final, w)
-            p_w = dataclasses.replace(_take(params, w),
-                                      chi_target=jnp.asarray(eff[w], params.chi_target.dtype).reshape(-1))
-            e_w, c_w = fn(s_w.x, s_w.centers, jnp.asarray(faces[w]), p_w, t=terms)
-            en[w], chi[w] = np.asarray(e_w), np.asarray(c_w)
+    for w in [w for w, s in enumerate(status) if s.failed]:
+        s_w = engine.window(final, w)
+        p_w = dataclasses.replace(engine.window(params, w),
+                                  chi_target=jnp.asarray(eff[w], params.chi_target.dtype).reshape(-1))
+        e_w, c_w = engine.energy_terms_jit(s_w.x, s_w.centers, jnp.asarray(faces[w]), p_w, t=terms)
+        en[w], chi[w] = np.asarray(e_w), np.asarray(c_w)
     return en, chi
 
 
@@ -419,196 +341,48 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
       ``chi_0, chi_1, ...`` each one's; with two, ``distance`` is the distance
       between their centres.
     """
-    if route not in D.PARTICLE_ROUTES:
-        raise ValueError(f"route must be one of {D.PARTICLE_ROUTES} for umbrella windows, got {route!r}"
-                         + (" (the smoothed flow loses the contact: dynamics.PARTICLE_ROUTES)"
-                            if route == "precond" else ""))
-    ramp = DEFAULT_RAMP[route] if ramp is None else float(ramp)
+    integrator = I.route(route, particles=True, where="for umbrella windows")
+    ramp = DEFAULT_RAMP.get(integrator.name, DEFAULT_RAMP["euler"]) if ramp is None else float(ramp)
     if not ramp > 0:
         raise ValueError(f"ramp must be positive, got {ramp!r}")
-    check_run_options(block_steps=block_steps, max_steps=max_steps, remesh_every=remesh_every,
-                      remesh_min_angle=remesh_min_angle, f_tol=f_tol, e_tol=e_tol, chi_tol=chi_tol,
-                      patience=patience)  # before anything compiles
-    W = batch.targets.shape[0]
-    state, faces, params, terms = batch.state, np.asarray(batch.faces), batch.params, batch.terms
-    kb = float(np.asarray(params.kappa_b)[0])
-    norm = float(E.energy_norm(kb))
-    if route == "fire":
-        carry = jax.vmap(D.init_fire)(state, params)
-    elif route == "euler":
-        carry = state
-    else:
-        raise ValueError(f"route must be one of {D.ROUTES}, got {route!r}")
-    batching = default_batching() if batching is None else batching
-    block = _batched_block(route, int(block_steps), terms, batching=batching,
-                           devices=None if devices is None else tuple(devices))
-    place = _window_placer(devices, W)
-    carry = place(carry)
-    radii = np.asarray(params.radius)
-    dts = np.asarray(params.dt, np.float64)   # (W,): each window's nominal step, for the FIRE stall test
-    status = ["running"] * W
-    streak = np.zeros(W, int)
-    e_prev = np.full(W, np.nan)
-    t_prev = np.zeros(W)
+    opts = engine.LoopOptions(block_steps=block_steps, max_steps=max_steps, remesh_every=remesh_every,
+                              remesh_min_angle=remesh_min_angle, averaging=averaging, flips=flips,
+                              repair_inverted=repair_inverted, f_tol=f_tol, e_tol=e_tol, chi_tol=chi_tol,
+                              patience=patience, ramp=ramp, rate_from_start=False)  # before anything compiles
+    terms, params = batch.terms, batch.params
+    norm = float(E.energy_norm(float(np.asarray(params.kappa_b).reshape(-1)[0])))
+
+    def on_block(rep: engine.BlockReport):
+        callback({"block": rep.block, "status": [str(s) for s in rep.status], "chi": rep.chi.mean(axis=1),
+                  "chi_particles": rep.chi.copy(), "targets_eff": rep.eff.copy(),
+                  "energy_rate": rep.energy_rate.copy(),
+                  "max_normal_force_density": np.asarray(rep.stats.max_normal_force_density).copy(),
+                  "energies": np.asarray(rep.stats.energies).copy(), "step": np.asarray(rep.state.step).copy()})
+
+    res = engine.run_loop(integrator, batch.state, np.asarray(batch.faces), params, terms, batch.targets, opts,
+                          batching=batching, devices=devices, on_block=None if callback is None else on_block,
+                          checkpoint=checkpoint, resume=resume)
+    final, faces, status = res.state, res.faces, res.status
     P = batch.targets.shape[1]
-    chi = np.zeros((W, P))
-    rates = np.full(W, np.inf)
-    repairs = np.zeros(W, int)
-    if resume is None:
-        # the ramp starts from each window's own chi: near 0 for a touching start, near chi* for a
-        # wrapped one (ramping a wrapped window from 0 would pull it off the particle at first)
-        chi = np.stack([np.asarray(_energy_terms_jit(state.x[w], state.centers[w], jnp.asarray(faces[w]),
-                                                     _take(params, w), t=terms)[1], np.float64)
-                        for w in range(W)])
-    eff = ramped_targets(batch.targets, chi, ramp)  # (W, P)
-    stats = None
-    n_blocks = 0
-    if resume is not None:
-        leaves, tdef = jax.tree_util.tree_flatten(carry)
-        carry = place(jax.tree_util.tree_unflatten(
-            tdef, [jnp.asarray(resume[f"carry_{i}"], a.dtype) for i, a in enumerate(leaves)]))
-        sleaves, sdef = jax.tree_util.tree_flatten(_stats_template(W, terms, state.x.dtype))
-        stats = jax.tree_util.tree_unflatten(sdef, [jnp.asarray(resume[f"stats_{i}"], a.dtype)
-                                                    for i, a in enumerate(sleaves)])
-        faces = np.asarray(resume["faces"]).copy()
-        status = [str(x) for x in resume["status"]]
-        streak, e_prev, t_prev = resume["streak"].copy(), resume["e_prev"].copy(), resume["t_prev"].copy()
-        chi, rates, eff = resume["chi"].copy(), resume["rates"].copy(), resume["eff"].copy()
-        n_blocks = int(resume["n_blocks"])
-        repairs = np.asarray(resume.get("repairs", repairs)).copy()
-    while any(s == "running" for s in status):
-        p_eff = dataclasses.replace(params, chi_target=jnp.asarray(eff, params.chi_target.dtype))
-        new_carry, st = block(carry, place(jnp.asarray(faces)), place(p_eff))
-        new_state = new_carry.state if route == "fire" else new_carry
-        n_blocks += 1
-        bad = np.asarray(st.first_bad_step)
-        inv = np.asarray(st.n_inverted)
-        en = np.asarray(st.energies)
-        tnow = np.asarray(new_state.time)
-        chi_new = np.asarray(st.chi)  # (W, P)
-        keep_old = np.zeros(W, bool)
-        repair = np.zeros(W, bool)
-        old_carry, old_stats = carry, stats
-        old_faces = faces.copy() if repair_inverted else None  # only a repair can need them
-        for w in range(W):
-            if status[w] != "running":
-                keep_old[w] = True
-                continue
-            finite = bad[w] < 0 and np.all(np.isfinite(en[w]))
-            if finite and inv[w] > 0 and repair_inverted:
-                repair[w] = True  # kept; remeshed below, diverges there if flips cannot repair it
-            elif not finite or inv[w] > 0:
-                why = (f"NaN/inf at step {bad[w]}" if bad[w] >= 0 else
-                       f"{inv[w]} triangles inverted" if inv[w] > 0 else "non-finite energy")
-                status[w] = f"diverged: {why} (block {n_blocks})"
-                keep_old[w] = True
-                continue
-            etot = en[w, 6] + en[w, 4]
-            block_time = tnow[w] - t_prev[w]
-            rate = abs(etot - e_prev[w]) / max(abs(etot), 1e-300) / max(block_time, 1e-300)
-            dchi = float(np.max(np.abs(chi_new[w] - chi[w])))
-            e_prev[w], t_prev[w], chi[w] = etot, tnow[w], chi_new[w]
-            rates[w] = rate
-            at_target = bool(np.all(eff[w] == batch.targets[w]))
-            ok = (at_target and rate < e_tol and dchi < chi_tol and not repair[w]
-                  and float(np.asarray(st.max_normal_force_density)[w]) < f_tol)
-            streak[w] = streak[w] + 1 if ok else 0
-            if streak[w] >= patience:
-                # FIRE's step can collapse at a discontinuity of the force field, and the energy
-                # then stops changing without the window being at equilibrium (driver.fire_stalled)
-                status[w] = ("stalled" if route == "fire" and fire_stalled(block_time, block_steps, dts[w])
-                             else "converged")
-            elif int(np.asarray(new_state.step)[w]) >= max_steps:
-                status[w] = "step budget"
-            eff[w] = ramped_targets(batch.targets[w], chi[w], ramp)
-        if keep_old.any():
-            m = jnp.asarray(keep_old)
-            new_carry = jax.tree_util.tree_map(
-                lambda a, b: jnp.where(m.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), new_carry, carry)
-            st = jax.tree_util.tree_map(
-                lambda a, b: jnp.where(m.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), st, stats) \
-                if stats is not None else st
-        carry, stats = new_carry, st
-        if callback is not None:
-            callback({"block": n_blocks, "status": list(status), "chi": chi.mean(axis=1),
-                      "chi_particles": chi.copy(),
-                      "targets_eff": eff.copy(), "energy_rate": rates.copy(),
-                      "max_normal_force_density": np.asarray(st.max_normal_force_density).copy(),
-                      "energies": np.asarray(st.energies).copy(),
-                      "step": np.asarray(new_state.step).copy()})
-        scheduled = bool(remesh_every) and n_blocks % remesh_every == 0
-        cur = carry.state if route == "fire" else carry
-        need = np.zeros(W, bool)
-        if scheduled or remesh_min_angle > 0 or repair.any():  # positions reach the host only for a remesh
-            xs = np.asarray(cur.x)
-            need = np.array([(status[w] == "running" or repair[w]) and (
-                scheduled or repair[w] or (remesh_min_angle > 0 and
-                                           _min_angle_deg(xs[w], faces[w]) < remesh_min_angle))
-                for w in range(W)])
-        if need.any():
-            new_x, new_f = xs.copy(), faces.copy()
-            for w in range(W):
-                if need[w]:
-                    new_x[w], new_f[w], _ = R.regularize(xs[w], faces[w], flips=flips,
-                                                         averaging=averaging)
-                    # averaging at the kinked contact line pushes vertices into the
-                    # particle (measured: NaN at step ~2100 at level 4): put any
-                    # vertex that ended inside back on the particle surface
-                    new_x[w] = push_out_of_particles(new_x[w], np.asarray(cur.centers)[w], radii[w])
-                    if repair[w]:
-                        left = D.count_inverted(new_x[w], new_f[w])
-                        if left:
-                            status[w] = (f"diverged: {inv[w]} triangles inverted, {left} left after a "
-                                         f"remesh (block {n_blocks})")
-                            need[w] = False
-                            new_x[w], new_f[w] = np.asarray(old_carry.state.x if route == "fire"
-                                                            else old_carry.x)[w], old_faces[w]
-                        else:
-                            repairs[w] += 1
-            faces = new_f
-            cur = dataclasses.replace(cur, x=jnp.asarray(new_x, cur.x.dtype))
-            if route == "fire":  # a remesh moves vertices: restart FIRE's inertia (remeshed windows)
-                mk = jnp.asarray(need)
-                carry = dataclasses.replace(
-                    carry, state=cur, v=jnp.where(mk[:, None, None], 0.0, carry.v),
-                    alpha=jnp.where(mk, D.FIRE_DEFAULTS["alpha0"], carry.alpha))
-            else:
-                carry = cur
-            failed = repair & np.array([s.startswith("diverged") for s in status])
-            if failed.any():  # the remesh could not repair them: back to the block's start
-                m = jnp.asarray(failed)
-                sel = lambda a, b: jnp.where(m.reshape((-1,) + (1,) * (a.ndim - 1)), b, a)  # noqa: E731
-                carry = jax.tree_util.tree_map(sel, carry, old_carry)
-                stats = jax.tree_util.tree_map(sel, stats, old_stats) if old_stats is not None else stats
-        if checkpoint is not None:
-            arrays = {f"carry_{i}": np.asarray(a) for i, a in enumerate(jax.tree_util.tree_leaves(carry))}
-            arrays.update({f"stats_{i}": np.asarray(a) for i, a in enumerate(jax.tree_util.tree_leaves(stats))})
-            arrays.update(faces=faces, status=np.asarray(status, dtype=object).astype(str),
-                          streak=streak, e_prev=e_prev, t_prev=t_prev, chi=chi, rates=rates, eff=eff,
-                          n_blocks=np.asarray(n_blocks), repairs=repairs)
-            checkpoint(arrays)
-    final = carry.state if route == "fire" else carry
     out = []
-    en, chi_all = _frozen_window_numbers(stats, final, faces, params, eff, terms, status)
-    for w in range(W):
+    en, chi_all = _frozen_window_numbers(res.stats, final, faces, params, res.eff, terms, status)
+    x_all, c_all, steps = np.asarray(final.x), np.asarray(final.centers), np.asarray(final.step)
+    for w in range(batch.targets.shape[0]):
         e = dict(zip(D.ENERGY_NAMES, map(float, en[w])))
         out.append({
             "chi_target": float(batch.targets[w, 0]), "chi": float(chi_all[w, 0]),
             "E_total": e["E_total"], "E_bending": e["E_bending"], "E_area": e["E_area"],
             "E_volume": e["E_volume"], "E_adhesion": e["E_adhesion"], "E_bias": e["E_bias"],
             "E_total_norm": e["E_total"] / norm, "E_bending_norm": e["E_bending"] / norm,
-            "steps": int(np.asarray(final.step)[w]), "converged": status[w] == "converged",
-            "status": status[w], "repairs": int(repairs[w]),
-            "area_strain": float(total_area(np.asarray(final.x)[w], faces[w])
-                                 / float(np.asarray(params.A0)[w]) - 1.0),
-            "x": np.asarray(final.x)[w], "faces": faces[w],
-            "centers": np.asarray(final.centers)[w],
+            "steps": int(steps[w]), "converged": status[w].converged,
+            "status": str(status[w]), "repairs": int(res.repairs[w]),
+            "area_strain": float(total_area(x_all[w], faces[w]) / float(np.asarray(params.A0)[w]) - 1.0),
+            "x": x_all[w], "faces": faces[w], "centers": c_all[w],
         })
         if P > 1:
             chis = chi_all[w]
             out[-1]["chi"] = float(np.mean(chis))
             out[-1].update({f"chi_{i}": float(c) for i, c in enumerate(chis)})
             if P == 2:
-                c = np.asarray(final.centers)[w]
-                out[-1]["distance"] = float(np.linalg.norm(c[0] - c[1]))
+                out[-1]["distance"] = float(np.linalg.norm(c_all[w][0] - c_all[w][1]))
     return out

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import jaxvesicle as jv
-from jaxvesicle import driver, dynamics as D, energies, remesh, umbrella as U
+from jaxvesicle import driver, dynamics as D, energies, integrators as I, remesh, umbrella as U
 
 
 def _ellipsoid_state(level, aspect=1.3):
@@ -20,7 +20,7 @@ def test_euler_block_is_eq18():
     t = D.Terms()
     p = D.make_params(dt=0.005)
     fx, _ = D.compute_forces(s.x, s.centers, jnp.asarray(f), p, t)
-    s1, _ = D.run_block(s, f, p, n_steps=1, terms=t)
+    s1, _ = I.run_block(s, f, p, integrator=I.EULER, n_steps=1, terms=t)
     np.testing.assert_allclose(s1.x, s.x + 0.005 * fx / 1.0, rtol=1e-14, atol=1e-16)
     assert int(s1.step) == 1 and float(s1.time) == pytest.approx(0.005)
 
@@ -50,23 +50,22 @@ def test_fire_and_euler_reach_the_same_sphere():
     np.testing.assert_allclose(fire.last["E_total"], eul.last["E_total"], rtol=2e-3)
 
 
-def _collapsed_fire(monkeypatch):
-    """FIRE whose step falls to 1e-11 at once and stays there: a stall, as at a discontinuity of
-    the force field (the first step has zero power, which FIRE treats as uphill: dt * f_dec).
-
-    (In umbrella windows the step collapses by itself, measured down to 5e-9; README: "FIRE stalls
-    at the contact line".) Tests using it pass a block_steps no other test uses, so the jitted
-    blocks are traced afresh with these settings."""
-    monkeypatch.setattr(D, "FIRE_DEFAULTS", {**D.FIRE_DEFAULTS, "dt_max_factor": 1e-9, "f_dec": 1e-9})
+COLLAPSED_FIRE = I.Fire(dt_max_factor=1e-9, f_dec=1e-9)
+"""FIRE whose step falls to 1e-11 at once and stays there: a stall, as at a discontinuity of
+the force field (the first step has zero power, which FIRE treats as uphill: dt * f_dec).
+(In umbrella windows the step collapses by itself, measured down to 5e-9; README: "FIRE stalls
+at the contact line".)"""
 
 
-def test_fire_that_stalls_is_not_converged(monkeypatch):
+def test_fire_that_stalls_is_not_converged():
     s, f = _ellipsoid_state(2, 1.15)
     t = D.Terms(bending=True, area=True)
     p = D.make_params()
-    assert driver.fire_stalled(0.099, 10, 0.1) and not driver.fire_stalled(0.1, 10, 0.1)
-    _collapsed_fire(monkeypatch)
-    r = driver.relax(s, f, p, t, route="fire", block_steps=7, max_steps=700, remesh_every=0, f_tol=np.inf)
+    assert I.FIRE.stalled(0.099, 10, 0.1) and not I.FIRE.stalled(0.1, 10, 0.1)
+    assert driver.FIRE_STALL_FRACTION == I.FIRE.stall_fraction == 0.1
+    assert I.Fire(stall_fraction=0.5).stalled(0.4, 10, 0.1)        # the threshold is the object's
+    r = driver.relax(s, f, p, t, route=COLLAPSED_FIRE, block_steps=7, max_steps=700, remesh_every=0,
+                     f_tol=np.inf)
     assert r.history[-1]["time"] <= 1.01e-11 * 7 * len(r.history)   # the step stayed at 1e-9 dt
     assert r.history[-1]["energy_rate"] < driver.DEFAULT_E_TOL  # the energy test alone would pass
     assert r.reason == "stalled" and not r.converged
@@ -79,13 +78,13 @@ def test_remesh_does_not_retrace():
     s, f = _ellipsoid_state(2, 1.5)
     t = D.Terms(bending=True, area=True)
     p = D.make_params()
-    D.run_block(s, f, p, n_steps=3, terms=t)
-    before = D.run_block._cache_size()
+    I.run_block(s, f, p, integrator=I.EULER, n_steps=3, terms=t)
+    before = I.run_block._cache_size()
     x, f2, info = remesh.regularize(np.asarray(s.x), f)
     s2 = D.State(x=jnp.asarray(x), centers=s.centers, step=s.step, time=s.time)
     p2 = D.make_params(kappa_b=0.02, dt=0.005)  # new parameter values, same shapes
-    D.run_block(s2, f2, p2, n_steps=3, terms=t)
-    assert D.run_block._cache_size() == before
+    I.run_block(s2, f2, p2, integrator=I.EULER, n_steps=3, terms=t)
+    assert I.run_block._cache_size() == before
 
 
 def test_divergence_is_reported_with_last_good_state():
@@ -103,7 +102,7 @@ def test_nan_step_is_named():
     s, f = _ellipsoid_state(2)
     t = D.Terms(bending=True, area=True)
     p = D.make_params(dt=1e6)
-    s1, st = D.run_block(s, f, p, n_steps=20, terms=t)
+    s1, st = I.run_block(s, f, p, integrator=I.EULER, n_steps=20, terms=t)
     assert int(st.first_bad_step) > 0
     assert bool(jnp.all(jnp.isfinite(s1.x)))
 
@@ -115,7 +114,7 @@ def test_body_frame_particle_is_fixed_space_frame_moves():
         t = D.Terms(n_particles=1, frame=frame)
         p = D.make_params(radius=[0.3])
         s = D.init_state(m.vertices, c0)
-        s1, st = D.run_block(s, m.faces, p, n_steps=20, terms=t)
+        s1, st = I.run_block(s, m.faces, p, integrator=I.EULER, n_steps=20, terms=t)
         moved = float(jnp.max(jnp.abs(s1.centers - c0)))
         assert (moved > 0) == moves
         assert float(st.chi[0]) > 0
@@ -128,8 +127,8 @@ def test_bias_pulls_chi_towards_target():
     t_bias = D.Terms(n_particles=1, bias=True)
     p = D.make_params(radius=[0.3], chi_target=0.3, k_chi=1.0)
     s = D.init_state(m.vertices, c0)
-    s_free, st_free = D.run_block(s, m.faces, p, n_steps=300, terms=t_free)
-    s_bias, st_bias = D.run_block(s, m.faces, p, n_steps=300, terms=t_bias)
+    s_free, st_free = I.run_block(s, m.faces, p, integrator=I.EULER, n_steps=300, terms=t_free)
+    s_bias, st_bias = I.run_block(s, m.faces, p, integrator=I.EULER, n_steps=300, terms=t_bias)
     assert float(st_bias.chi[0]) > float(st_free.chi[0])
 
 
@@ -281,7 +280,7 @@ def _dense(apply, n):
 def test_graph_smoother_is_symmetric_positive_definite(sweeps, omega):
     m = jv.icosphere(1)
     nv = m.vertices.shape[0]
-    M = _dense(D.graph_smoother(jnp.asarray(m.faces), nv, sweeps=sweeps, omega=omega), nv)
+    M = _dense(I.graph_smoother(jnp.asarray(m.faces), nv, sweeps=sweeps, omega=omega), nv)
     np.testing.assert_allclose(M, M.T, atol=1e-15)
     lam = np.linalg.eigvalsh(M)
     assert lam.min() > (1 - 2 * omega) ** sweeps - 1e-12 and lam.max() <= 1 + 1e-12
@@ -301,9 +300,9 @@ def test_graph_smoother_rejects_a_non_definite_omega():
     f = jnp.asarray(jv.icosphere(0).faces)
     for bad in (0.0, 0.5, 0.7):
         with pytest.raises(ValueError, match="omega must lie in"):
-            D.graph_smoother(f, 12, omega=bad)
+            I.graph_smoother(f, 12, omega=bad)
     with pytest.raises(ValueError, match="sweeps"):
-        D.graph_smoother(f, 12, sweeps=0)
+        I.graph_smoother(f, 12, sweeps=0)
 
 
 def test_precond_block_is_x_plus_dt_M_f():
@@ -312,19 +311,19 @@ def test_precond_block_is_x_plus_dt_M_f():
     p = D.make_params(dt=0.02)
     fj = jnp.asarray(f)
     fx, _ = D.compute_forces(s.x, s.centers, fj, p, t)
-    M = D.graph_smoother(fj, s.x.shape[0])
-    pc, st = D.run_block_precond(D.init_precond(s), f, p, n_steps=1, terms=t)
+    M = I.graph_smoother(fj, s.x.shape[0])
+    pc, st = I.run_block(I.PRECOND.init(s, p), f, p, integrator=I.PRECOND, n_steps=1, terms=t)
     s1 = pc.state
     np.testing.assert_allclose(s1.x, s.x + 0.02 * M(fx), rtol=1e-14, atol=1e-16)
     np.testing.assert_allclose(pc.v, 0.02 * M(fx), rtol=1e-14, atol=1e-16)
     assert int(s1.step) == 1 and float(s1.time) == pytest.approx(0.02)
     assert int(st.first_bad_step) == -1
     # the second step adds the heavy-ball momentum beta v (default 0.8) to dt M f
-    pc2, _ = D.run_block_precond(pc, f, p, n_steps=1, terms=t)
+    pc2, _ = I.run_block(pc, f, p, integrator=I.PRECOND, n_steps=1, terms=t)
     fx1, _ = D.compute_forces(s1.x, s.centers, fj, p, t)
     np.testing.assert_allclose(pc2.state.x, s1.x + 0.8 * pc.v + 0.02 * M(fx1), rtol=1e-13, atol=1e-16)
     with pytest.raises(ValueError, match="beta"):
-        D.run_block_precond(pc, f, p, n_steps=1, terms=t, beta=1.0)
+        I.SmoothedHeavyBall(beta=1.0)
 
 
 def test_precond_step_moves_no_vertex_more_than_max_move_edge_lengths():
@@ -333,14 +332,14 @@ def test_precond_step_moves_no_vertex_more_than_max_move_edge_lengths():
     p = D.make_params(dt=100.0)
     x0 = np.asarray(s.x)
     h = remesh.mesh_quality(x0, f)["mean_edge"]                     # every edge once
-    s1 = D.run_block_precond(D.init_precond(s), f, p, n_steps=1, terms=t)[0].state
+    s1 = I.run_block(I.PRECOND.init(s, p), f, p, integrator=I.PRECOND, n_steps=1, terms=t)[0].state
     move = np.linalg.norm(np.asarray(s1.x) - x0, axis=1)
     assert move.max() == pytest.approx(0.1 * h, rel=1e-12)          # the limit is active
     assert 0 < float(s1.time) < 100.0                                # and the step h < dt
     fx, _ = D.compute_forces(s.x, s.centers, jnp.asarray(f), p, t)
-    z = np.asarray(D.graph_smoother(jnp.asarray(f), x0.shape[0])(fx))
+    z = np.asarray(I.graph_smoother(jnp.asarray(f), x0.shape[0])(fx))
     np.testing.assert_allclose(np.asarray(s1.x), x0 + float(s1.time) * z, rtol=1e-13, atol=1e-15)
-    free = D.run_block_precond(D.init_precond(s), f, p, n_steps=1, terms=t, max_move=None)[0].state
+    free = I.run_block(I.PRECOND.init(s, p), f, p, integrator=I.SmoothedHeavyBall(max_move=None), n_steps=1, terms=t)[0].state
     np.testing.assert_allclose(np.asarray(free.x), x0 + 100.0 * z, rtol=1e-13, atol=1e-13)   # the full dt
 
 
@@ -386,7 +385,7 @@ def test_precond_refuses_particles_before_compiling():
     with pytest.raises(ValueError, match="particle-free membranes"):
         driver.relax(s, b.faces[0], p, b.terms, route="precond", max_steps=10)
     with pytest.raises(ValueError, match="particle-free membranes"):
-        D.run_block_precond(D.init_precond(s), b.faces[0], p, n_steps=1, terms=b.terms)
+        I.run_block(I.PRECOND.init(s, p), b.faces[0], p, integrator=I.PRECOND, n_steps=1, terms=b.terms)
     with pytest.raises(ValueError, match="for umbrella windows.*loses the contact"):
         U.run_windows(b, route="precond", max_steps=10)
 

@@ -16,14 +16,14 @@ def test_corner_angle_matches_atan2_to_round_off():
     y[:8] = [1.0, 1.0, 1.0, 1.0, 1.0, 1e-300, 1.0, 3.0]
     x[:8] = [1.0, -1.0, 0.0, 0.41421356237309503, -0.41421356237309503, 1.0, -1e-20, -3.0 + 1e-15]
     ref = np.arctan2(y, x)
-    got = np.asarray(jax.jit(geometry._corner_angle)(jnp.asarray(y), jnp.asarray(x)))
+    got = np.asarray(jax.jit(geometry.atan2_nonnegative)(jnp.asarray(y), jnp.asarray(x)))
     assert np.all(np.abs(got - ref) <= 4 * np.spacing(ref)), np.max(np.abs(got - ref) / np.spacing(ref))
 
 
 def test_corner_angle_keeps_float32():
     y = jnp.asarray([1.0, 2.0], jnp.float32)
     x = jnp.asarray([-1.0, 0.5], jnp.float32)
-    got = geometry._corner_angle(y, x)
+    got = geometry.atan2_nonnegative(y, x)
     assert got.dtype == jnp.float32
     np.testing.assert_allclose(got, np.arctan2(np.asarray(y), np.asarray(x)), rtol=1e-6)
 
@@ -52,7 +52,7 @@ def test_fused_membrane_forces_equal_the_sum_of_the_terms():
 def test_corner_angle_of_a_collapsed_corner_is_atan2s_zero():
     y = jnp.asarray([0.0, 0.0, 0.0])
     x = jnp.asarray([0.0, 2.0, -2.0])
-    np.testing.assert_array_equal(np.asarray(geometry._corner_angle(y, x)), np.arctan2([0.0] * 3, [0.0, 2.0, -2.0]))
+    np.testing.assert_array_equal(np.asarray(geometry.atan2_nonnegative(y, x)), np.arctan2([0.0] * 3, [0.0, 2.0, -2.0]))
 
 
 def test_fast_corner_angle_equals_atan2():
@@ -62,12 +62,12 @@ def test_fast_corner_angle_equals_atan2():
     x = r.standard_normal(20000) * 10.0 ** r.uniform(-8, 2, 20000)
     y = np.concatenate([y, [0.0, 0.0, 1.0, 0.0, 1e-300, 1.0, 1.0]])
     x = np.concatenate([x, [0.0, 1.0, 0.0, -1.0, -1.0, 1.0, -1.0]])
-    got = np.asarray(geometry._corner_angle(jnp.asarray(y), jnp.asarray(x)))
+    got = np.asarray(geometry.atan2_nonnegative(jnp.asarray(y), jnp.asarray(x)))
     np.testing.assert_allclose(got, np.arctan2(y, x), rtol=1e-15, atol=5e-16)
-    g = jax.grad(geometry._corner_angle, argnums=(0, 1))
+    g = jax.grad(geometry.atan2_nonnegative, argnums=(0, 1))
     for yy, xx in ((0.3, 0.7), (0.3, -0.7), (2.0, 0.1), (0.01, -3.0)):
         np.testing.assert_allclose(g(yy, xx), jax.grad(jnp.arctan2, argnums=(0, 1))(yy, xx), rtol=1e-13)
-    f32 = geometry._corner_angle(jnp.asarray(y[:-7], jnp.float32), jnp.asarray(x[:-7], jnp.float32))
+    f32 = geometry.atan2_nonnegative(jnp.asarray(y[:-7], jnp.float32), jnp.asarray(x[:-7], jnp.float32))
     assert f32.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(f32, np.float64), np.arctan2(y[:-7], x[:-7]), atol=1e-6)
 

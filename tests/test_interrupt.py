@@ -17,8 +17,9 @@ import numpy as np
 import pytest
 
 from jaxvesicle import io, landscape, umbrella
+from jaxvesicle.config import LandscapeConfig
 
-OPTS = dict(level=2, targets="0.3,0.6", max_steps=600, block_steps=20, remesh_every=5)
+OPTS = LandscapeConfig(level=2, targets="0.3,0.6", max_steps=600, block_steps=20, remesh_every=5)
 CLI = ["landscape", "--level", "2", "--targets", "0.3,0.6", "--max-steps", "600", "--block-steps", "20",
        "--remesh-every", "5", "--quiet"]
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -27,7 +28,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     out = tmp_path_factory.mktemp("full")
-    rows = landscape.run_landscape(str(out), **OPTS)
+    rows = landscape.run_landscape(str(out), OPTS)
     return out, rows
 
 
@@ -109,7 +110,7 @@ def test_crash_in_a_block_and_in_a_checkpoint_write_lose_nothing(tmp_path, unint
 
     monkeypatch.setattr(umbrella, "_batched_block", crashing)
     with pytest.raises(RuntimeError, match="simulated crash"):
-        landscape.run_landscape(str(out), **OPTS)
+        landscape.run_landscape(str(out), OPTS)
     monkeypatch.setattr(umbrella, "_batched_block", real)
     assert _n_blocks(h5) == 6
 

@@ -6,8 +6,9 @@ import pytest
 import jaxvesicle as jv
 from jaxvesicle import io, landscape
 from jaxvesicle.cli import main
+from jaxvesicle.config import LandscapeConfig
 
-SMALL = dict(level=2, targets="0.1,0.2", max_steps=120, block_steps=20, remesh_every=2)
+SMALL = LandscapeConfig(level=2, targets="0.1,0.2", max_steps=120, block_steps=20, remesh_every=2)
 
 
 def test_parse_targets():
@@ -46,7 +47,7 @@ def test_cli_landscape_writes_every_output(tmp_path):
 
 
 def test_interrupted_landscape_resumes_to_the_same_result(tmp_path):
-    full = landscape.run_landscape(str(tmp_path / "full"), **SMALL)
+    full = landscape.run_landscape(str(tmp_path / "full"), SMALL)
 
     class Stop(Exception):
         pass
@@ -56,7 +57,7 @@ def test_interrupted_landscape_resumes_to_the_same_result(tmp_path):
             raise Stop
 
     with pytest.raises(Stop):
-        landscape.run_landscape(str(tmp_path / "cut"), progress=stop_after_4, **SMALL)
+        landscape.run_landscape(str(tmp_path / "cut"), SMALL, progress=stop_after_4)
     assert not (tmp_path / "cut" / "landscape.csv").exists()
     _, arrays, hist, _ = io.read_run(tmp_path / "cut" / "run.h5")
     assert int(arrays["n_blocks"]) == 3 and len(hist) == 3  # every completed block is on disk
@@ -108,7 +109,8 @@ def test_two_particle_landscape_adds_distance_and_keeps_particles_apart(tmp_path
 
 def test_two_particle_landscape_refuses_the_wrapped_start(tmp_path):
     with pytest.raises(ValueError, match="wrapped is for one particle"):
-        landscape.run_landscape(str(tmp_path), particles=2, start="wrapped", level=2, targets="0.3")
+        LandscapeConfig(particles=2, start="wrapped", level=2, targets="0.3")
+    assert LandscapeConfig(particles=2).start == "touching" and LandscapeConfig().start == "wrapped"
 
 
 def test_two_particle_windows_start_touching_the_membrane():
@@ -149,9 +151,9 @@ PAD_SCRIPT = r"""
 import csv, sys, jax
 from jaxvesicle import landscape
 assert len(jax.devices()) == 2
-kw = dict(level=2, targets="0.1,0.2,0.3", max_steps=60, block_steps=20, remesh_every=2)
-sharded = landscape.run_landscape(sys.argv[1], devices=jax.devices(), **kw)
-one = landscape.run_landscape(sys.argv[2], **kw)
+kw = landscape.LandscapeConfig(level=2, targets="0.1,0.2,0.3", max_steps=60, block_steps=20, remesh_every=2)
+sharded = landscape.run_landscape(sys.argv[1], kw, devices=jax.devices())
+one = landscape.run_landscape(sys.argv[2], kw)
 assert len(sharded) == 3 and len(list(csv.DictReader(open(sys.argv[1] + "/landscape.csv")))) == 3
 for a, b in zip(sharded, one):
     assert abs(a["chi"] - b["chi"]) < 1e-12 and abs(a["E_total"] - b["E_total"]) < 1e-12, (a, b)
@@ -223,10 +225,11 @@ def test_level4_wrapped_windows_have_the_papers_barrier_outside_and_minimum_insi
 
 
 def test_cli_landscape_says_which_windows_stalled(tmp_path, capsys, monkeypatch):
-    from jaxvesicle import dynamics as D
+    from jaxvesicle import integrators as I
     from jaxvesicle.cli import main
 
-    monkeypatch.setattr(D, "FIRE_DEFAULTS", {**D.FIRE_DEFAULTS, "dt_max_factor": 1e-9, "f_dec": 1e-9})
+    # the CLI maps --route names through the one table: a collapsing FIRE registered under "fire"
+    monkeypatch.setitem(I.ROUTES, "fire", I.Fire(dt_max_factor=1e-9, f_dec=1e-9))
     assert main(["landscape", "--level", "2", "--targets", "0.1", "--start", "touching", "--block-steps", "11",
                  "--max-steps", "110", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 import jaxvesicle as jv
-from jaxvesicle import mesh, remesh
+from jaxvesicle import host_geometry, mesh, remesh, shapes
 from jaxvesicle.mesh import euler_characteristic
 
 
@@ -145,8 +145,8 @@ def test_load_reports_path(tmp_path):
 
 def test_surface_of_revolution_of_a_circle_is_a_good_sphere():
     t = np.linspace(np.pi, 0.0, 2001)
-    h = mesh.level_edge_length(3)
-    m = mesh.surface_of_revolution(np.sin(t), np.cos(t), h)   # south to north pole
+    h = shapes.level_edge_length(3)
+    m = shapes.surface_of_revolution(np.sin(t), np.cos(t), h)   # south to north pole
     x = np.asarray(m.vertices)
     # rings lie on the 2000-segment polyline: off the circle by at most its sagitta (pi/2000)^2/8
     np.testing.assert_allclose(np.linalg.norm(x, axis=1), 1.0, atol=(np.pi / 2000) ** 2 / 8 + 1e-12)
@@ -156,26 +156,26 @@ def test_surface_of_revolution_of_a_circle_is_a_good_sphere():
     assert q["min_angle_deg"] > 25.0 and abs(q["mean_edge"] - h) < 0.1 * h
     assert abs(q["area"] - 4 * np.pi) < 0.02 * 4 * np.pi
     assert q["volume"] > 0                                         # turned outward
-    m2 = mesh.surface_of_revolution(np.sin(t)[::-1], np.cos(t)[::-1], h)   # either direction
+    m2 = shapes.surface_of_revolution(np.sin(t)[::-1], np.cos(t)[::-1], h)   # either direction
     assert remesh.mesh_quality(np.asarray(m2.vertices), m2.faces)["volume"] > 0
 
 
 def test_surface_of_revolution_rejects_bad_curves():
     t = np.linspace(np.pi, 0.0, 101)
     with pytest.raises(ValueError, match="axis"):
-        mesh.surface_of_revolution(np.sin(t) + 0.1, np.cos(t), 0.1)
+        shapes.surface_of_revolution(np.sin(t) + 0.1, np.cos(t), 0.1)
     with pytest.raises(ValueError, match="same length|one length"):
-        mesh.surface_of_revolution(np.sin(t), np.cos(t)[:-1], 0.1)
+        shapes.surface_of_revolution(np.sin(t), np.cos(t)[:-1], 0.1)
     with pytest.raises(ValueError, match="edge"):
-        mesh.surface_of_revolution(np.sin(t), np.cos(t), 0.0)
+        shapes.surface_of_revolution(np.sin(t), np.cos(t), 0.0)
 
 
 @pytest.mark.parametrize("level,v", [(3, 0.55), (4, 0.6)])
 def test_stomatocyte_start(level, v):
-    m = mesh.stomatocyte(level, v)
+    m = shapes.stomatocyte(level, v)
     x = np.asarray(m.vertices)
     q = remesh.mesh_quality(x, m.faces)
-    assert abs(mesh._reduced_volume_np(x, m.faces) - v) < 0.005
+    assert abs(host_geometry.reduced_volume(x, m.faces) - v) < 0.005
     assert abs(q["area"] - 4 * np.pi) < 1e-9
     assert abs(m.n_faces - 20 * 4 ** level) < 0.05 * 20 * 4 ** level
     assert q["min_angle_deg"] > 25.0
@@ -189,20 +189,20 @@ def test_stomatocyte_start(level, v):
 
 def test_stomatocyte_rejects_bad_arguments():
     with pytest.raises(ValueError, match="reduced volume"):
-        mesh.stomatocyte(3, 1.2)
+        shapes.stomatocyte(3, 1.2)
     with pytest.raises(ValueError, match="neck"):
-        mesh.stomatocyte(3, 0.55, neck=0.3, tube=0.3)
+        shapes.stomatocyte(3, 0.55, neck=0.3, tube=0.3)
     with pytest.raises(ValueError, match="no stomatocyte"):
-        mesh.stomatocyte(3, 0.95)
+        shapes.stomatocyte(3, 0.95)
 
 
 @pytest.mark.parametrize("side", ["outside", "inside"])
 @pytest.mark.parametrize("chi", [0.2, 0.8])
 def test_wrapped_profile_reaches_its_chi_and_area_with_a_smooth_curve(side, chi):
-    arcs, zc, angle, rv = mesh.wrapped_profile(0.3, side, chi)
-    p = mesh._arc_points(arcs, 20000)
-    assert abs(mesh._profile_chi(p, zc, 0.3, 0.01) - chi) < 1e-3
-    assert abs(mesh._profile_reduced_volume(*p.T)[1] - 4 * np.pi) < 1e-4
+    arcs, zc, angle, rv = shapes.wrapped_profile(0.3, side, chi)
+    p = shapes._arc_points(arcs, 20000)
+    assert abs(shapes._profile_chi(p, zc, 0.3, 0.01) - chi) < 1e-3
+    assert abs(shapes._profile_reduced_volume(*p.T)[1] - 4 * np.pi) < 1e-4
     ends = [(c + r * np.array([np.cos(a0), np.sin(a0)]), c + r * np.array([np.cos(a1), np.sin(a1)]))
             for c, r, a0, a1 in arcs]
     np.testing.assert_allclose(ends[0][0], [0.0, -rv], atol=1e-12)           # the vesicle's south pole
@@ -216,14 +216,14 @@ def test_wrapped_profile_reaches_its_chi_and_area_with_a_smooth_curve(side, chi)
 
 
 def test_wrapped_profile_shrinks_its_default_rim_only_where_it_must():
-    assert mesh.wrapped_profile(0.4, "outside", 0.3)[0][1][1] < 0.4    # the rim R_p leaves a gap
-    assert mesh.wrapped_profile(0.4, "inside", 0.9)[0][1][1] == pytest.approx(0.4)
+    assert shapes.wrapped_profile(0.4, "outside", 0.3)[0][1][1] < 0.4    # the rim R_p leaves a gap
+    assert shapes.wrapped_profile(0.4, "inside", 0.9)[0][1][1] == pytest.approx(0.4)
     with pytest.raises(ValueError, match="use a smaller fillet"):
-        mesh.wrapped_profile(0.4, "outside", 0.5, fillet=0.4)
+        shapes.wrapped_profile(0.4, "outside", 0.5, fillet=0.4)
     with pytest.raises(ValueError, match="side"):
-        mesh.wrapped_profile(0.3, "above", 0.5)
+        shapes.wrapped_profile(0.3, "above", 0.5)
     with pytest.raises(ValueError, match=r"chi must lie in \(0, 1\)"):
-        mesh.wrapped_profile(0.3, "outside", 1.0)
+        shapes.wrapped_profile(0.3, "outside", 1.0)
 
 
 @pytest.mark.parametrize("side", ["outside", "inside"])
@@ -233,13 +233,13 @@ def test_wrapped_vesicle_has_the_icosphere_vertex_count_and_its_chi(side):
     from jaxvesicle import energies
     from jaxvesicle.checks import check_particles
 
-    m, c = mesh.wrapped_vesicle(3, 0.3, side, 0.6)
+    m, c = shapes.wrapped_vesicle(3, 0.3, side, 0.6)
     mesh.validate_mesh(m.vertices, m.faces)
     assert m.n_vertices == mesh.icosphere(3).n_vertices
     q = remesh.mesh_quality(m.vertices, m.faces)
     assert q["min_angle_deg"] > 25.0 and abs(q["area"] / (4 * np.pi) - 1) < 5e-4
     d = np.linalg.norm(m.vertices - c, axis=1) - 0.3
-    _, _, angle, _ = mesh.wrapped_profile(0.3, side, 0.6)
+    _, _, angle, _ = shapes.wrapped_profile(0.3, side, 0.6)
     cap = 2 * np.pi * 0.3 ** 2 * (1 - np.cos(angle)) / (4 * np.pi)    # the cap's share of the area
     # vertices on the particle (d = 0) or in the well's bottom (the contact ring on the rim, d < rho/3)
     # hold the cap's share of the vertices: measured 0.95 of it at level 3, 1.05 at level 4

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from jaxvesicle import dynamics as D
+from jaxvesicle import engine
 from jaxvesicle import umbrella as U
 from jaxvesicle.driver import push_out_of_particles
 
@@ -18,7 +19,7 @@ def test_windows_are_a_batch_with_own_faces_and_targets():
 
 @pytest.mark.parametrize("side", ["outside", "inside"])
 def test_wrapped_windows_start_at_their_targets(side):
-    from jaxvesicle.mesh import wrapped_vesicle
+    from jaxvesicle.shapes import wrapped_vesicle
 
     targets = [0.2, 0.5, 0.8]
     b = U.single_particle_windows(targets, radius=0.3, side=side, level=3)   # the default start: wrapped
@@ -28,8 +29,8 @@ def test_wrapped_windows_start_at_their_targets(side):
     np.testing.assert_array_equal(b.faces[1], m.faces)
     np.testing.assert_allclose(np.asarray(b.state.centers)[1, 0], c)
     assert len({float(z) for z in np.asarray(b.state.centers)[:, 0, 2]}) == 3   # one centre per window
-    e, chi = U._energy_terms_jit(b.state.x[2], b.state.centers[2], jnp.asarray(b.faces[2]),
-                                 U._take(b.params, 2), t=b.terms)
+    e, chi = engine.energy_terms_jit(b.state.x[2], b.state.centers[2], jnp.asarray(b.faces[2]),
+                                     engine.window(b.params, 2), t=b.terms)
     assert abs(float(chi[0]) - 0.8) < 0.03
 
 
@@ -51,15 +52,14 @@ def test_a_diverging_window_does_not_stop_the_others():
     assert np.isfinite(out[0]["E_total"]) and np.all(np.isfinite(out[1]["x"]))
 
 
-def test_a_window_whose_fire_step_collapsed_is_stalled_not_converged(monkeypatch):
-    from jaxvesicle import driver
+def test_a_window_whose_fire_step_collapsed_is_stalled_not_converged():
+    from jaxvesicle import integrators as I
 
-    monkeypatch.setattr(D, "FIRE_DEFAULTS", {**D.FIRE_DEFAULTS, "dt_max_factor": 1e-9, "f_dec": 1e-9})  # a stalled FIRE
+    collapsed = I.Fire(dt_max_factor=1e-9, f_dec=1e-9)   # a stalled FIRE: its step falls to 1e-11 dt
     b = U.single_particle_windows([0.1], radius=0.3, level=2, start="touching")
-    out = U.run_windows(b, route="fire", block_steps=9, max_steps=900, remesh_every=0)
+    out = U.run_windows(b, route=collapsed, block_steps=9, max_steps=900, remesh_every=0)
     assert out[0]["status"] == "stalled" and not out[0]["converged"]
     assert out[0]["steps"] < 900                       # it stopped where the energy test passed
-    assert driver.FIRE_STALL_FRACTION == 0.1
 
 
 def test_batch_equals_single_window_runs():
@@ -91,6 +91,7 @@ SHARD_SCRIPT = r"""
 import jax, numpy as np
 import jaxvesicle as jv
 from jaxvesicle import dynamics as D
+from jaxvesicle import engine
 from jaxvesicle import umbrella as U
 assert len(jax.devices()) == 2, jax.devices()
 batch = U.single_particle_windows([0.1, 0.2], level=2)   # built once: run_windows does not change it

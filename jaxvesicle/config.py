@@ -1,0 +1,256 @@
+"""Typed options of the jobs: frozen dataclasses, validated once when they are made.
+
+`LandscapeConfig` is what `landscape.run_landscape` (``jaxvesicle landscape``)
+runs, `RelaxConfig` what ``jaxvesicle relax`` runs. Each checks its values in
+``__post_init__`` (`validate`), before anything is built or compiled, and
+raises ValueError naming the option, the value and the fix. A config is
+stored in run.h5 as ``dataclasses.asdict(config)`` (``meta["options"]``) and
+rebuilt from it on resume with ``LandscapeConfig(**meta["options"])``.
+
+Units: lengths in units of the vesicle radius R_v = 1, energies in the units
+of the moduli (kappa_b = 0.01 in Table 1), time in the units of dt.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+
+import numpy as np
+
+from .checks import check_run_options
+from .dynamics import DEFAULT_K_CHI
+from .forces import FORCE_MODES
+from .integrators import PARTICLE_ROUTES, ROUTES
+
+__all__ = ["LandscapeConfig", "RelaxConfig", "parse_targets", "DTYPES", "RELAX_STARTS", "RELAX_DEFAULT_DT"]
+
+DTYPES = ("float64", "float32")
+"""The float dtypes a job runs in (by name)."""
+
+RELAX_STARTS = ("sphere", "prolate", "oblate")
+"""Named start shapes of ``jaxvesicle relax`` (or a mesh file)."""
+
+RELAX_DEFAULT_DT = {"euler": 0.01, "fire": 0.01, "precond": 0.05}
+"""``jaxvesicle relax --dt`` when it is not given: Table 1's 0.01, and for the
+smoothed flow 0.05 (measured stable on the v = 0.65 vesicle at levels 3 and 4,
+where Euler's limit is 0.024 and 0.0048; README: Speed and accuracy)."""
+
+
+def parse_targets(text) -> list:
+    """``"0.1,0.3,0.5"`` or a range ``"start:stop:step"`` (stop included) -> floats in (0, 1)."""
+    if isinstance(text, (list, tuple)):
+        vals = [float(t) for t in text]
+    elif ":" in str(text):
+        parts = str(text).split(":")
+        if len(parts) != 3:
+            raise ValueError(f"--targets range must be start:stop:step, got {text!r}")
+        a, b, s = map(float, parts)
+        if s <= 0:
+            raise ValueError(f"--targets step must be positive, got {s}")
+        vals = list(np.round(np.arange(a, b + 0.5 * s, s), 10))
+    else:
+        try:
+            vals = [float(t) for t in str(text).split(",") if t.strip()]
+        except ValueError:
+            raise ValueError(f"--targets must be numbers separated by commas or start:stop:step, "
+                             f"got {text!r}") from None
+    if not vals:
+        raise ValueError("--targets is empty")
+    bad = [v for v in vals if not 0.0 < v < 1.0]
+    if bad:
+        raise ValueError(f"target wrapping fractions chi* must lie in (0, 1), got {bad}")
+    return vals
+
+
+def _number(cfg, name: str, *, strict: bool = True, example=None) -> None:
+    """Refuse a field that is not a finite number > 0 (>= 0 unless strict); store it as float.
+
+    The wording is `dynamics.make_params`'; ``example``: the value the fix
+    suggests (default: the field's default)."""
+    v = getattr(cfg, name)
+    ok = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and math.isfinite(v)
+    if not ok or (v <= 0 if strict else v < 0):
+        if example is None:
+            example = next(f.default for f in dataclasses.fields(cfg) if f.name == name)
+        raise ValueError(f"{name} must be {'positive' if strict else 'non-negative'} and finite, got {v!r}. "
+                         f"Fix: e.g. {name}={example}")
+    object.__setattr__(cfg, name, float(v))
+
+
+def _choice(cfg, name: str, options) -> None:
+    v = getattr(cfg, name)
+    if v not in options:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, options))}, got {v!r}. Fix: pick one of them")
+
+
+def _level(cfg) -> None:
+    v = cfg.level
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v <= 8:
+        raise ValueError(f"icosphere level must be an integer in [0, 8], got {v!r}. Fix: e.g. level=4 "
+                         f"(the paper: 4 or 5)")
+    object.__setattr__(cfg, "level", int(v))
+
+
+@dataclasses.dataclass(frozen=True)
+class LandscapeConfig:
+    """The options of the landscape job (``jaxvesicle landscape``; the CLI flags are these names
+    with dashes). The defaults are the embedded default job: R_p = 0.3 outside, level 4,
+    chi* = 0.1 .. 0.9, one particle, FIRE in equilibrium mode."""
+
+    radius: float = 0.3
+    """Particle radius R_p (length; Table 1: 0.2-0.4)."""
+    side: str = "outside"
+    """``"outside"`` (C_r = +R_p) or ``"inside"`` (C_r = -R_p): where the particle sits."""
+    level: int = 4
+    """Icosphere level of the membrane mesh (4: 5,120 triangles, 5: 20,480)."""
+    targets: str | tuple = "0.1:0.9:0.1"
+    """Umbrella targets chi* (dimensionless, in (0, 1)): ``"0.1,0.5"``, ``"start:stop:step"``
+    (stop included) or a sequence of floats; one window each."""
+    particles: int = 1
+    """1, or 2: two particles 90 degrees apart, both biased to chi*, free to move (space frame,
+    excluded volume; Figs. 4-5); the CSV then adds ``chi_0, chi_1, distance``."""
+    dtype: str = "float64"
+    """Float dtype of the run: ``"float64"`` or ``"float32"``."""
+    force_mode: str = "analytic"
+    """``"analytic"`` (the paper's force formulas) or ``"autodiff"`` (-grad of the discrete energy)."""
+    route: str = "fire"
+    """Integrator route: ``"fire"`` (equilibrium, fictitious time) or ``"euler"`` (the paper's dynamics)."""
+    max_steps: int = 10000
+    """Step budget per window (steps)."""
+    block_steps: int = 100
+    """Steps per jitted block; the host checks, remeshes and checkpoints between blocks (steps)."""
+    remesh_every: int = 5
+    """Blocks between remeshes (blocks; 0: never)."""
+    k_chi: float = DEFAULT_K_CHI
+    """Umbrella stiffness k_chi of E_bias = k_chi/2 (chi - chi*)^2 (energy)."""
+    u: float = 2.0
+    """Reduced adhesion u; U = u kappa_b / R_p^2 (dimensionless; Table 1: 2)."""
+    rho: float = 0.01
+    """Range rho of the Morse adhesion (length; Table 1: 0.01)."""
+    e_tol: float = 1e-4
+    """Tolerance of the relative energy rate |dE|/(|E| T_block) of the convergence test (1/time)."""
+    ramp: float | None = None
+    """Largest change of a window's effective target per block (dimensionless; None:
+    `umbrella.DEFAULT_RAMP` of the route)."""
+    kappa_a: float = 1.0
+    """Area modulus kappa_a (energy; Table 1: 1; the windows stretch the membrane by up to
+    several per cent with it, see the README)."""
+    repair_inverted: bool = False
+    """Remesh a window whose block ended with inverted triangles and go on if that repairs them
+    (default: the window stops; see `umbrella.run_windows`)."""
+    start: str | None = None
+    """``"wrapped"`` (each window starts wrapped to its chi*; one particle only) or ``"touching"``
+    (the unit sphere touching the particle), see `umbrella.single_particle_windows`. None: wrapped
+    for one particle, touching for two."""
+    dt: float | None = None
+    """Time step (time; None: `dynamics.make_params`' Table 1 default 0.01; FIRE's starting step,
+    which it grows up to 10 dt)."""
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        """Check every option (run once, by ``__post_init__``); resolve ``start``; store numbers as int/float.
+
+        Raises:
+          ValueError: naming the option, its value and the fix.
+        """
+        _number(self, "radius")
+        _choice(self, "side", ("outside", "inside"))
+        _level(self)
+        if isinstance(self.targets, (list, tuple)):
+            object.__setattr__(self, "targets", tuple(float(t) for t in self.targets))
+        parse_targets(self.targets)
+        if self.particles not in (1, 2) or isinstance(self.particles, bool):
+            raise ValueError(f"particles must be 1 or 2, got {self.particles!r}. Fix: particles=1, or 2 for "
+                             f"two particles with the same target")
+        object.__setattr__(self, "particles", int(self.particles))
+        _choice(self, "dtype", DTYPES)
+        _choice(self, "force_mode", FORCE_MODES)
+        _choice(self, "route", PARTICLE_ROUTES)  # a name: run.h5 stores it
+        check_run_options(block_steps=self.block_steps, max_steps=self.max_steps,
+                          remesh_every=self.remesh_every, e_tol=self.e_tol)
+        for name in ("block_steps", "max_steps", "remesh_every"):
+            object.__setattr__(self, name, int(getattr(self, name)))
+        object.__setattr__(self, "e_tol", float(self.e_tol))
+        _number(self, "k_chi", strict=False)
+        _number(self, "u", strict=False)
+        _number(self, "rho")
+        _number(self, "kappa_a")
+        if self.ramp is not None:
+            _number(self, "ramp", example=0.1)
+        if self.dt is not None:
+            _number(self, "dt", example=0.01)
+        if not isinstance(self.repair_inverted, (bool, np.bool_)):
+            raise ValueError(f"repair_inverted must be True or False, got {self.repair_inverted!r}")
+        object.__setattr__(self, "repair_inverted", bool(self.repair_inverted))
+        from .umbrella import STARTS  # the host loop's module: imported when a config is made, not with this one
+
+        if self.start is None:
+            object.__setattr__(self, "start", "wrapped" if self.particles == 1 else "touching")
+        _choice(self, "start", STARTS)
+        if self.particles == 2 and self.start != "touching":
+            raise ValueError(f"--start {self.start} is for one particle; two-particle windows start touching. "
+                             f"Fix: drop --start")
+
+
+@dataclasses.dataclass(frozen=True)
+class RelaxConfig:
+    """The options of ``jaxvesicle relax``: a particle-free vesicle relaxed at a reduced volume
+    (`driver.reduced_volume_vesicle`)."""
+
+    reduced_volume: float
+    """Target reduced volume v = 6 sqrt(pi) V / A^1.5 (dimensionless, in (0, 1]; 1: the sphere)."""
+    level: int = 3
+    """Icosphere level of the mesh."""
+    start: str = "oblate"
+    """Start shape: ``"sphere"``, ``"prolate"``, ``"oblate"`` (the discocyte at v = 0.65) or a mesh file."""
+    route: str = "fire"
+    """``"fire"`` (fast equilibrium), ``"precond"`` (smoothed gradient flow: the same equilibrium at
+    a larger dt) or ``"euler"`` (the paper's dynamics)."""
+    force_mode: str = "analytic"
+    """``"analytic"`` or ``"autodiff"``."""
+    dtype: str = "float64"
+    """``"float64"`` or ``"float32"``."""
+    kappa_b: float = 0.01
+    """Bending modulus kappa_b (energy; Table 1: 0.01)."""
+    kappa_a: float = 1.0
+    """Area modulus kappa_a (energy; Table 1: 1.0)."""
+    kappa_v: float | None = None
+    """Volume modulus kappa_v (energy; None: 2.0 when v < 1, as in the paper, else 0)."""
+    dt: float | None = None
+    """Time step (time; None: `RELAX_DEFAULT_DT` of the route)."""
+    max_steps: int = 20000
+    """Step budget (steps)."""
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        """Check every option (run once, by ``__post_init__``); resolve ``kappa_v`` and ``dt``.
+
+        Raises:
+          ValueError: naming the option, its value and the fix.
+        """
+        v = self.reduced_volume
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not 0.0 < v <= 1.0:
+            raise ValueError(f"--reduced-volume must lie in (0, 1], got {v}")
+        object.__setattr__(self, "reduced_volume", float(v))
+        _level(self)
+        if self.start not in RELAX_STARTS and not os.path.exists(str(self.start)):
+            raise ValueError(f"--from {self.start!r}: not 'sphere', 'prolate', 'oblate' or an existing mesh file")
+        _choice(self, "route", tuple(ROUTES))
+        _choice(self, "force_mode", FORCE_MODES)
+        _choice(self, "dtype", DTYPES)
+        _number(self, "kappa_b")
+        _number(self, "kappa_a")
+        if self.kappa_v is None:
+            object.__setattr__(self, "kappa_v", 2.0 if self.reduced_volume < 1.0 else 0.0)
+        _number(self, "kappa_v", strict=False)
+        if self.dt is None:
+            object.__setattr__(self, "dt", RELAX_DEFAULT_DT[self.route])
+        _number(self, "dt")
+        check_run_options(max_steps=self.max_steps)
+        object.__setattr__(self, "max_steps", int(self.max_steps))

@@ -1,0 +1,544 @@
+"""The one host loop: jitted step blocks for a batch of W windows, and the host steps between them.
+
+Every job runs through `run_loop` — `driver.relax` (W = 1), `umbrella.run_windows` and the
+scene stages (through `relax`) — with what is its own (the umbrella target ramp, a stage's
+budget, its recorder); none of them repeats a step of the loop::
+
+    repeat while a window is running:
+        carry, stats = block(carry, faces, params)     # jitted lax.scan of W windows, no host calls
+        per window on the host:
+            divergence (NaN/inf positions, non-finite energy, inverted triangles, blow-up)
+              -> DIVERGED with its cause, frozen at the block's start (the others go on)
+            energy rate, change of chi, normal force density -> convergence streak
+              -> CONVERGED (or STALLED: the route's step had collapsed) / STEP_BUDGET
+            the umbrella ramp: the next block's effective targets
+        on_block(report)                               # history rows, progress
+        remesh (scheduled, on slivers, or to repair inverted triangles), push-out,
+        the route's inertia restarted where the mesh moved
+        checkpoint(named arrays)                       # resumable, bit-identical
+
+Convergence of a window (all on ``patience`` consecutive blocks, and the effective umbrella
+target equal to chi*):
+
+* ``energy_rate = |E(t) - E(t - T_block)| / (|E(t)| T_block) < e_tol`` (E with the bias);
+* ``max_i |f_i . n_i| / A_i < f_tol`` (the normal force density);
+* ``max_p |chi_p(t) - chi_p(t - T_block)| < chi_tol``.
+
+A window that passes with less fictitious time than the route allows
+(``integrator.stalled``: FIRE's step collapsed at a discontinuity of the force field) is
+``STALLED``, not converged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import time as _time
+from functools import lru_cache
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import dynamics as D
+from . import energies as E
+from . import remesh as R
+from .checks import check_run_options
+
+__all__ = ["Status", "WindowStatus", "LoopOptions", "BlockReport", "LoopResult", "run_loop", "batched_block",
+           "window_placer", "window", "default_batching", "BATCHINGS", "push_out_of_particles",
+           "ramped_targets", "energy_terms_jit", "STATS_NAMES"]
+
+
+class Status(enum.Enum):
+    """What became of a window. The value is the text written to CSV and JSON."""
+
+    RUNNING = "running"
+    CONVERGED = "converged"
+    STALLED = "stalled"
+    STEP_BUDGET = "step budget"
+    DIVERGED = "diverged"
+    STOPPED = "stopped"
+
+
+@dataclasses.dataclass(frozen=True)
+class WindowStatus:
+    """A `Status` and, for ``DIVERGED`` and ``STOPPED``, its cause.
+
+    ``str(status)`` is the text of the files: ``"converged"``, ``"stalled"``, ``"step budget"``,
+    ``"diverged: <cause>"``, ``"stopped: <cause>"``; `parse` reads it back.
+    """
+
+    kind: Status
+    cause: str = ""
+
+    def __str__(self) -> str:
+        return f"{self.kind.value}: {self.cause}" if self.cause else self.kind.value
+
+    @classmethod
+    def parse(cls, text: str) -> "WindowStatus":
+        head, sep, cause = str(text).partition(": ")
+        try:
+            return cls(Status(head), cause if sep else "")
+        except ValueError:
+            raise ValueError(f"not a window status: {text!r} (one of {[s.value for s in Status]}, "
+                             "with ': cause' after diverged/stopped)") from None
+
+    @property
+    def running(self) -> bool:
+        return self.kind is Status.RUNNING
+
+    @property
+    def converged(self) -> bool:
+        return self.kind is Status.CONVERGED
+
+    @property
+    def failed(self) -> bool:
+        """Diverged or stopped."""
+        return self.kind in (Status.DIVERGED, Status.STOPPED)
+
+
+RUNNING = WindowStatus(Status.RUNNING)
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopOptions:
+    """The loop's settings (validated once, before anything compiles).
+
+    Attributes:
+      block_steps: steps per jitted block (static: one compilation).
+      max_steps: the step budget of each window (its global step count).
+      remesh_every: remesh after every this many blocks (0: never).
+      remesh_min_angle: also remesh a window after a block that left a corner angle below this
+        many degrees (0: only on schedule).
+      averaging, flips: the host remesh (`remesh.regularize`).
+      repair_inverted: a block that ends with inverted triangles but finite positions is
+        remeshed at once; the window goes on if that repairs it, and diverges otherwise (False:
+        any inverted triangle is a divergence).
+      f_tol, e_tol, chi_tol, patience: the convergence test (module docstring); ``min_steps``:
+        no window stops converged before this many steps.
+      blowup: an energy above ``E0 + blowup * max(|E0|, 8 pi kappa_b)`` is a divergence.
+      ramp: with a bias, the effective target moves towards chi* by at most this much per block
+        (`ramped_targets`); None: the bias sees chi* from the start.
+      rate_from_start: the first block's energy rate is measured against the start's energy
+        (`driver.relax`); False: the first block has no rate and cannot count towards the
+        streak (the umbrella windows).
+    """
+
+    block_steps: int = 100
+    max_steps: int = 20_000
+    remesh_every: int = 5
+    remesh_min_angle: float = 0.0
+    averaging: str | None = "tangential"
+    flips: bool = True
+    repair_inverted: bool = False
+    f_tol: float = math.inf
+    e_tol: float = 1e-4
+    chi_tol: float = math.inf
+    patience: int = 2
+    min_steps: int = 0
+    blowup: float = 100.0
+    ramp: float | None = None
+    rate_from_start: bool = True
+
+    def __post_init__(self):
+        check_run_options(block_steps=self.block_steps, max_steps=self.max_steps, remesh_every=self.remesh_every,
+                          remesh_min_angle=self.remesh_min_angle, f_tol=self.f_tol, e_tol=self.e_tol,
+                          chi_tol=self.chi_tol, patience=self.patience)
+        if self.ramp is not None and not self.ramp > 0:
+            raise ValueError(f"ramp must be positive (or None), got {self.ramp!r}")
+        if not self.blowup > 0:
+            raise ValueError(f"blowup must be positive, got {self.blowup!r}")
+        if int(self.min_steps) != self.min_steps or self.min_steps < 0:
+            raise ValueError(f"min_steps must be an integer >= 0, got {self.min_steps!r}")
+
+
+# --------------------------------------------------------------------------
+# the jitted block of a batch
+
+
+BATCHINGS = ("map", "vmap", "single")
+
+
+def default_batching() -> str:
+    """``"map"`` on the CPU, ``"vmap"`` on accelerators (see `batched_block`)."""
+    return "map" if jax.default_backend() == "cpu" else "vmap"
+
+
+@lru_cache(maxsize=None)
+def batched_block(integrator, n_steps: int, terms: D.Terms, batching: str = "vmap", devices=None):
+    """One jitted block ``(carry, faces, params) -> (carry, stats)`` for a batch with a leading window axis.
+
+    ``batching="vmap"``: one vectorised program over the window axis (with ``devices``, the
+    caller shards its inputs and XLA partitions it). ``"map"``: ``lax.map``, the windows one
+    after another; with more than one device (``devices``: a tuple, the cache key), each device
+    maps over its own share (``jax.shard_map``), so the devices run side by side. Each window's
+    arithmetic is that of a lone window. ``"single"``: one window (W = 1), run as the unbatched
+    `integrators.run_block` (what `driver.relax` uses). Cached: one jitted block per arguments.
+    """
+    from .integrators import run_block
+
+    if batching not in BATCHINGS:
+        raise ValueError(f"batching must be one of {BATCHINGS}, got {batching!r}")
+
+    def fn(c, f, p):
+        return run_block(c, f, p, integrator=integrator, n_steps=n_steps, terms=terms)
+
+    if batching == "single":
+        if devices is not None and len(devices) > 1:
+            raise ValueError("batching 'single' runs one window on one device")
+        first = lambda tree: jax.tree_util.tree_map(lambda a: a[0], tree)  # noqa: E731
+        again = lambda tree: jax.tree_util.tree_map(lambda a: a[None], tree)  # noqa: E731
+        return lambda c, f, p: again(fn(first(c), first(f), first(p)))
+    if batching == "vmap":
+        return jax.jit(jax.vmap(fn))
+    body = lambda c, f, p: jax.lax.map(lambda a: fn(*a), (c, f, p))  # noqa: E731
+    devices = list(devices) if devices is not None else []
+    if len(devices) <= 1:
+        return jax.jit(body)
+    from jax.sharding import Mesh, PartitionSpec
+
+    mesh = Mesh(np.array(devices), ("window",))
+    # check_vma=False: the scan carries of the step blocks start as unvarying constants
+    return jax.jit(jax.shard_map(body, mesh=mesh, in_specs=PartitionSpec("window"),
+                                 out_specs=PartitionSpec("window"), check_vma=False))
+
+
+def window_placer(devices, W: int):
+    """A function placing a pytree with a leading window axis of length W on ``devices``
+    (sharded over ``jax.sharding.Mesh(devices, ("window",))``; None: left where it is)."""
+    if devices is None:
+        return lambda tree: tree
+    devices = list(devices)
+    if not devices:
+        raise ValueError("devices must be a non-empty sequence of JAX devices")
+    if W % len(devices):
+        raise ValueError(f"{W} windows cannot be split evenly over {len(devices)} devices: use a "
+                         f"multiple of {len(devices)} windows")
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    sharding = NamedSharding(Mesh(np.array(devices), ("window",)), PartitionSpec("window"))
+    return lambda tree: jax.device_put(tree, sharding)
+
+
+def window(tree, i: int):
+    """Window ``i`` of a pytree with a leading window axis."""
+    return jax.tree_util.tree_map(lambda a: a[i], tree)
+
+
+energy_terms_jit = jax.jit(D.energy_terms, static_argnames=("t",))
+"""One compiled `dynamics.energy_terms` shared by every run (not one jit per call)."""
+
+
+# --------------------------------------------------------------------------
+# host helpers shared by the jobs
+
+
+def ramped_targets(target, chi, ramp):
+    """Effective umbrella targets: ``clip(chi*, chi - ramp, chi + ramp)`` (host numpy).
+
+    Far from its target the harmonic bias makes the Morse well too stiff for the time step,
+    so the target the dynamics sees moves towards chi* by at most ``ramp`` per block.
+    """
+    chi = np.asarray(chi, np.float64)
+    return np.clip(np.asarray(target, np.float64), chi - ramp, chi + ramp)
+
+
+def push_out_of_particles(x, centers, radii):
+    """Project membrane vertices that lie inside a particle radially onto its surface.
+
+    Host side (numpy). ``x (V, 3)``, ``centers (P, 3)``, ``radii (P,)``; returns a copy.
+    Vertex averaging at the kinked contact line can move vertices inside a particle, where
+    the Morse repulsion is huge (measured: NaN at step ~2100 at level 4 without it); this
+    puts them back.
+    """
+    x = np.array(x, dtype=np.float64, copy=True)
+    for c, r in zip(np.asarray(centers, np.float64), np.asarray(radii, np.float64)):
+        v = x - c
+        n = np.linalg.norm(v, axis=1)
+        inside = n < r
+        x[inside] = c + v[inside] * (r / n[inside])[:, None]
+    return x
+
+
+STATS_NAMES = tuple(f.name for f in dataclasses.fields(D.BlockStats))
+"""The `dynamics.BlockStats` fields; a checkpoint stores them as ``stats_<name>``."""
+
+
+def _select(mask, new, old):
+    """Per window: ``old`` where ``mask`` (``(W,)`` bool), else ``new`` (pytrees alike)."""
+    m = jnp.asarray(mask)
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(m.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), new, old)
+
+
+@dataclasses.dataclass
+class BlockReport:
+    """What `run_loop` hands to ``on_block`` after each block (before its remesh).
+
+    Attributes:
+      block: blocks run so far (1 for the first). state: the batched `dynamics.State` after the
+        block (a window that failed in it is back at the block's start). stats: the batched
+        `dynamics.BlockStats` as numpy arrays. status: W `WindowStatus`. chi ``(W, P)``,
+        energy_rate ``(W,)``, block_time ``(W,)``. eff_used / eff ``(W, P)``: the effective
+        targets of this block and of the next. repaired ``(W,)``: windows remeshed after this
+        block to repair inverted triangles. active ``(W,)``: the windows this block advanced.
+        faces ``(W, F, 3)``: the connectivity the block ran on. n_flipped ``(W,)``: edge flips
+        of all remeshes so far. wall_s: seconds since the loop started.
+    """
+
+    block: int
+    state: D.State
+    stats: D.BlockStats
+    status: list
+    chi: np.ndarray
+    energy_rate: np.ndarray
+    block_time: np.ndarray
+    eff_used: np.ndarray
+    eff: np.ndarray
+    repaired: np.ndarray
+    active: np.ndarray
+    faces: np.ndarray
+    n_flipped: np.ndarray
+    wall_s: float
+
+
+@dataclasses.dataclass
+class LoopResult:
+    """What `run_loop` returns (host numpy, leading window axis W).
+
+    Attributes:
+      carry: the integrator's final carry (a failed window at its last good state); state: its
+        `dynamics.State`.
+      stats: the last `dynamics.BlockStats` of each window (numpy; None if no block ran).
+      faces ``(W, F, 3)``; status: W `WindowStatus`; eff ``(W, P)``; chi ``(W, P)``;
+      rates ``(W,)``; repairs, n_flipped ``(W,)``; fail_step ``(W,)``: the last good step of a
+      diverged window (-1 otherwise); n_blocks; compile_s: wall time of the first block
+      (compilation included); wall_s: of the whole loop.
+    """
+
+    carry: object
+    state: D.State
+    stats: D.BlockStats | None
+    faces: np.ndarray
+    status: list
+    eff: np.ndarray
+    chi: np.ndarray
+    rates: np.ndarray
+    repairs: np.ndarray
+    n_flipped: np.ndarray
+    fail_step: np.ndarray
+    n_blocks: int
+    compile_s: float
+    wall_s: float
+
+
+_LOOP_KEYS = ("streak", "e_prev", "t_prev", "chi", "rates", "eff", "repairs", "e0", "scale", "n_flipped",
+              "fail_step")
+
+
+def _start(state, faces, params, terms, W):
+    """Each window's start energy (bias included) and chi: ``(W,)``, ``(W, P)``."""
+    e0, chi0 = np.zeros(W), np.zeros((W, terms.n_particles))
+    for w in range(W):
+        e, c = energy_terms_jit(state.x[w], state.centers[w], jnp.asarray(faces[w]), window(params, w), t=terms)
+        e0[w], chi0[w] = float(e[6] + e[4]), np.asarray(c, np.float64)
+    return e0, chi0
+
+
+def _checkpoint_arrays(integrator, carry, stats, faces, status, n_blocks, loop) -> dict:
+    out = integrator.to_arrays(carry)
+    if stats is not None:
+        out.update({f"stats_{k}": np.asarray(getattr(stats, k)) for k in STATS_NAMES})
+    out.update(faces=np.asarray(faces), status=np.asarray([str(s) for s in status], dtype=object).astype(str),
+               n_blocks=np.asarray(n_blocks), integrator=np.asarray(integrator.name))
+    out.update({k: np.asarray(loop[k]).copy() for k in _LOOP_KEYS})
+    return out
+
+
+def _restore(integrator, carry, resume, W):
+    if "integrator" in resume and str(resume["integrator"]) != integrator.name:
+        raise ValueError(f"resume: the checkpoint was run with route {str(resume['integrator'])!r}, this call "
+                         f"asks {integrator.name!r}; resume with the route it was run with")
+    carry = integrator.from_arrays(resume, carry)
+    stats = None
+    if "stats_energies" in resume:
+        stats = D.BlockStats(**{k: np.asarray(resume[f"stats_{k}"]) for k in STATS_NAMES})
+    loop = {k: np.asarray(resume[k]).copy() for k in _LOOP_KEYS}
+    status = [WindowStatus.parse(s) for s in np.asarray(resume["status"]).astype(str).reshape(-1)]
+    if len(status) != W:
+        raise ValueError(f"resume: the checkpoint has {len(status)} windows, this run {W}")
+    return carry, stats, np.asarray(resume["faces"]).copy(), status, int(resume["n_blocks"]), loop
+
+
+def _judge(w, st, new_state, loop, status, opts, integrator, targets, dts, n_blocks):
+    """The host's verdict on window ``w`` after a block: updates ``loop`` and ``status`` in place.
+
+    Returns ``(keep_old, repair)``: whether the window falls back to the block's start, and
+    whether it is to be remeshed now to repair inverted triangles.
+    """
+    bad, inv = int(st.first_bad_step[w]), int(st.n_inverted[w])
+    en = np.asarray(st.energies[w])
+    finite = bad < 0 and bool(np.all(np.isfinite(en)))
+    etot = float(en[6] + en[4])
+    repair, cause = False, None
+    if finite and inv > 0 and opts.repair_inverted:
+        repair = True  # kept; remeshed below, diverges there if the remesh cannot repair it
+    elif not finite or inv > 0:
+        cause = (f"NaN/inf at step {bad}" if bad >= 0 else f"{inv} triangles inverted" if inv > 0
+                 else "non-finite energy")
+    elif etot > loop["e0"][w] + opts.blowup * loop["scale"][w]:
+        cause = f"energy blew up ({etot:.4g}, started at {loop['e0'][w]:.4g})"
+    if cause is not None:
+        status[w] = WindowStatus(Status.DIVERGED, f"{cause} (block {n_blocks})")
+        loop["fail_step"][w] = bad - 1 if bad >= 0 else int(np.asarray(new_state.step)[w])
+        return True, False
+    tnow = float(np.asarray(new_state.time)[w])
+    block_time = tnow - loop["t_prev"][w]
+    e_prev = loop["e_prev"][w]
+    rate = abs(etot - e_prev) / max(abs(etot), 1e-300) / max(block_time, 1e-300)
+    chi_new = np.asarray(st.chi[w], np.float64)
+    dchi = float(np.max(np.abs(chi_new - loop["chi"][w]), initial=0.0))
+    loop["e_prev"][w], loop["t_prev"][w], loop["chi"][w], loop["rates"][w] = etot, tnow, chi_new, rate
+    at_target = bool(np.all(loop["eff"][w] == targets[w]))
+    ok = (at_target and rate < opts.e_tol and dchi < opts.chi_tol and not repair
+          and float(st.max_normal_force_density[w]) < opts.f_tol)
+    loop["streak"][w] = loop["streak"][w] + 1 if ok else 0
+    step = int(np.asarray(new_state.step)[w])
+    if loop["streak"][w] >= opts.patience and step >= opts.min_steps:
+        stalled = integrator.stalled(block_time, opts.block_steps, dts[w])
+        status[w] = WindowStatus(Status.STALLED if stalled else Status.CONVERGED)
+    elif step >= opts.max_steps:
+        status[w] = WindowStatus(Status.STEP_BUDGET)
+    if opts.ramp is not None:
+        loop["eff"][w] = ramped_targets(targets[w], chi_new, opts.ramp)
+    return False, repair
+
+
+def _remesh(carry, faces, status, repair, n_inverted, integrator, params, opts, n_blocks, loop, old_carry):
+    """Remesh the windows that need it (schedule, slivers, repair); returns ``(carry, faces, failed)``."""
+    W = len(status)
+    scheduled = bool(opts.remesh_every) and n_blocks % opts.remesh_every == 0
+    if not (scheduled or opts.remesh_min_angle > 0 or repair.any()):
+        return carry, faces, np.zeros(W, bool)  # positions reach the host only for a remesh
+    cur = integrator.state_of(carry)
+    xs, centers, radii = np.asarray(cur.x), np.asarray(cur.centers), np.asarray(params.radius)
+    need = np.array([(status[w].running or repair[w]) and (
+        scheduled or repair[w] or (opts.remesh_min_angle > 0 and np.degrees(
+            np.min(R.corner_angles(xs[w], faces[w]))) < opts.remesh_min_angle)) for w in range(W)])
+    failed = np.zeros(W, bool)
+    if not need.any():
+        return carry, faces, failed
+    new_x, new_f = xs.copy(), faces.copy()
+    for w in np.flatnonzero(need):
+        new_x[w], new_f[w], info = R.regularize(xs[w], faces[w], flips=opts.flips, averaging=opts.averaging)
+        loop["n_flipped"][w] += info["n_flipped"]
+        # averaging at the kinked contact line can push vertices into a particle
+        new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w])
+        if repair[w]:
+            left = D.count_inverted(new_x[w], new_f[w])
+            if left:
+                status[w] = WindowStatus(Status.DIVERGED, f"{n_inverted[w]} triangles inverted, {left} left "
+                                                          f"after a remesh (block {n_blocks})")
+                loop["fail_step"][w] = int(np.asarray(integrator.state_of(old_carry).step)[w])
+                failed[w], need[w] = True, False
+                new_x[w], new_f[w] = np.asarray(integrator.state_of(old_carry).x)[w], faces[w]
+            else:
+                loop["repairs"][w] += 1
+    carry = integrator.with_state(carry, dataclasses.replace(cur, x=jnp.asarray(new_x, cur.x.dtype)))
+    carry = integrator.restart(carry, jnp.asarray(need))  # a remesh moves vertices: restart the inertia
+    return carry, new_f, failed
+
+
+def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms, targets, opts: LoopOptions, *,
+             batching: str | None = None, devices=None, on_block: Callable[[BlockReport], None] | None = None,
+             checkpoint: Callable[[dict], None] | None = None, resume: dict | None = None) -> LoopResult:
+    """Run W windows to convergence, divergence or the step budget (module docstring).
+
+    Args:
+      integrator: a route of `integrators` (``integrators.route(name)``).
+      state: `dynamics.State` with a leading window axis (x ``(W, V, 3)``, centers ``(W, P, 3)``,
+        step and time ``(W,)``); faces: ``(W, F, 3)`` int (host); params: `dynamics.Params` with
+        leaf shapes ``(W, ...)``; terms: the shared static `dynamics.Terms`.
+      targets: ``(W, P)`` chi* of each window (ignored without a bias; may be empty).
+      opts: the `LoopOptions`.
+      batching: ``"map"``, ``"vmap"`` or ``"single"`` (W = 1) of `batched_block`; None:
+        `default_batching`. devices: shard the window axis over these JAX devices.
+      on_block: called with a `BlockReport` after every block.
+      checkpoint: called after every block (after its remesh) with a dict of named numpy arrays
+        holding the whole loop state (the integrator's ``to_arrays``, ``faces``,
+        ``stats_<field>``, ``status``, ``n_blocks``, ``integrator`` and the per-window loop
+        numbers ``streak, e_prev, t_prev, chi, rates, eff, repairs, e0, scale, n_flipped,
+        fail_step``); ``resume=`` such a dict continues the run and gives the same result as an
+        uninterrupted one (bit-identical on the same machine).
+
+    Returns:
+      a `LoopResult`.
+    """
+    integrator.check_terms(terms)   # before anything compiles
+    faces = np.asarray(faces)
+    W = faces.shape[0]
+    targets = np.asarray(targets, np.float64).reshape(W, -1) if terms.bias else np.zeros((W, terms.n_particles))
+    batching = default_batching() if batching is None else batching
+    block = batched_block(integrator, int(opts.block_steps), terms, batching=batching,
+                          devices=None if devices is None else tuple(devices))
+    place = window_placer(devices, W)
+    carry = jax.vmap(integrator.init)(state, params)
+    dts = np.asarray(params.dt, np.float64).reshape(W)  # each window's nominal step (stall test)
+    if resume is not None:
+        carry, stats, faces, status, n_blocks, loop = _restore(integrator, carry, resume, W)
+    else:
+        e0, chi0 = _start(state, faces, params, terms, W)
+        kb = np.asarray(params.kappa_b, np.float64).reshape(W)
+        loop = {"streak": np.zeros(W, int), "e_prev": e0.copy() if opts.rate_from_start else np.full(W, np.nan),
+                "t_prev": np.asarray(state.time, np.float64).reshape(W).copy(), "chi": chi0,
+                "rates": np.full(W, np.inf), "repairs": np.zeros(W, int), "e0": e0,
+                "scale": np.maximum(np.abs(e0), np.asarray(E.energy_norm(kb), np.float64)),
+                "n_flipped": np.zeros(W, int), "fail_step": np.full(W, -1),
+                "eff": (ramped_targets(targets, chi0, opts.ramp) if terms.bias and opts.ramp is not None
+                        else targets.copy())}
+        stats, status, n_blocks = None, [RUNNING] * W, 0
+    carry = place(carry)
+    t_start = _time.perf_counter()
+    compile_s = 0.0
+    while any(s.running for s in status):
+        t0 = _time.perf_counter()
+        eff_used = loop["eff"].copy()
+        p_eff = (dataclasses.replace(params, chi_target=jnp.asarray(eff_used, params.chi_target.dtype))
+                 if terms.bias else params)
+        new_carry, st = block(carry, place(jnp.asarray(faces)), place(p_eff))
+        st = jax.tree_util.tree_map(np.asarray, st)
+        if n_blocks == 0:
+            compile_s = _time.perf_counter() - t0
+        n_blocks += 1
+        new_state = integrator.state_of(new_carry)
+        block_time = np.asarray(new_state.time, np.float64).reshape(W) - loop["t_prev"]
+        active = np.array([s.running for s in status])
+        keep_old, repair = ~active, np.zeros(W, bool)
+        for w in np.flatnonzero(active):
+            keep_old[w], repair[w] = _judge(w, st, new_state, loop, status, opts, integrator, targets, dts,
+                                            n_blocks)
+        old_carry, old_stats = carry, stats
+        if keep_old.any():
+            new_carry = _select(keep_old, new_carry, carry)
+            st = jax.tree_util.tree_map(np.asarray, _select(keep_old, st, stats)) if stats is not None else st
+        carry, stats = new_carry, st
+        if on_block is not None:
+            on_block(BlockReport(block=n_blocks, state=integrator.state_of(carry), stats=stats, status=list(status),
+                                 chi=loop["chi"].copy(), energy_rate=loop["rates"].copy(),
+                                 block_time=block_time, eff_used=eff_used,
+                                 eff=loop["eff"].copy(), repaired=repair.copy(), active=active, faces=faces,
+                                 n_flipped=loop["n_flipped"].copy(), wall_s=_time.perf_counter() - t_start))
+        carry, faces, failed = _remesh(carry, faces, status, repair, st.n_inverted, integrator, params, opts,
+                                       n_blocks, loop, old_carry)
+        if failed.any():  # the remesh could not repair them: back to the block's start
+            carry = _select(failed, carry, old_carry)
+            stats = jax.tree_util.tree_map(np.asarray, _select(failed, stats, old_stats)) \
+                if old_stats is not None else stats
+        if checkpoint is not None:
+            checkpoint(_checkpoint_arrays(integrator, carry, stats, faces, status, n_blocks, loop))
+    return LoopResult(carry=carry, state=integrator.state_of(carry), stats=stats, faces=faces, status=status, eff=loop["eff"], chi=loop["chi"],
+                      rates=loop["rates"], repairs=loop["repairs"], n_flipped=loop["n_flipped"],
+                      fail_step=loop["fail_step"], n_blocks=n_blocks, compile_s=compile_s,
+                      wall_s=_time.perf_counter() - t_start)

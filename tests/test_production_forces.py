@@ -1,0 +1,91 @@
+"""The production force path: `dynamics.compute_forces`, the function every step calls.
+
+It must be exactly minus the gradient of `dynamics.total_energy` (the energy the runs report,
+bias included) for the membrane (w.r.t. x) and for the particles (w.r.t. the centres: the
+Morse reaction times the bias factor, plus the excluded volume), in both force modes; in the
+analytic mode without bending, whose eq. (8) is a discretised continuum variation
+(tests/test_forces.py measures its distance from -grad E_b).
+
+"relative" is max|f - g| / max|g|; every compared force is checked to be non-trivial.
+"""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxvesicle as jv
+from jaxvesicle import dynamics as D
+from jaxvesicle import energies as E
+
+R_P, RHO = 0.3, 0.01
+TOL = 1e-10
+
+
+def _site(x, theta, phi, depth):
+    """A particle centre along the direction (theta, phi), ``R_P - depth`` outside the membrane there."""
+    n = np.array([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)])
+    near = x @ n > np.cos(0.1) * np.linalg.norm(x, axis=1)   # the vertices within 0.1 rad of n
+    return (np.mean(np.linalg.norm(x[near], axis=1)) + R_P - depth) * n
+
+
+def _state(n_particles):
+    """A generic level-3 membrane with P particles pressed into it.
+
+    A smoothly deformed icosphere; the particles sit 0.08 into the membrane and the vertices under
+    them are moved onto their surfaces at smoothly varying d in [-0.5, 1.5] rho, so that several
+    vertices are inside the Morse range of each particle (6 within 2 rho; chi 0.065 and 0.097).
+    Two particles overlap by 0.050.
+    """
+    m = jv.icosphere(3)
+    v = m.vertices
+    th = np.arctan2(np.hypot(v[:, 0], v[:, 1]), v[:, 2])
+    ph = np.arctan2(v[:, 1], v[:, 0])
+    r = 1 + 0.04 * np.cos(2 * th) + 0.02 * np.sin(th) ** 2 * np.cos(3 * ph) + 0.01 * np.sin(2 * th) * np.sin(ph)
+    x = v * r[:, None] * np.array([1.0, 0.95, 1.1])
+    sites = [(0.205, 0.5), (0.205, 0.5 + np.pi)][:n_particles]
+    c = np.array([_site(x, t, p, 0.08) for t, p in sites])
+    for _ in range(3):   # the pushes out of one particle may enter the other: repeat
+        for cp in c:
+            rel = x - cp
+            dist = np.linalg.norm(rel, axis=1)
+            inside = dist < R_P + 0.5 * RHO
+            d = RHO * (0.5 + np.sin(7.0 * x[inside, 0] + 5.0 * x[inside, 1]))   # in [-0.5, 1.5] rho
+            x[inside] = cp + rel[inside] / dist[inside, None] * (R_P + d[:, None])
+    return jnp.asarray(x), jnp.asarray(m.faces, jnp.int32), jnp.asarray(c)
+
+
+def _rel(f, g):
+    return float(jnp.max(jnp.abs(f - g)) / jnp.max(jnp.abs(g)))
+
+
+@pytest.mark.parametrize("frame", ["body", "space"])
+@pytest.mark.parametrize("bias", [False, True])
+@pytest.mark.parametrize("n_particles", [1, 2])
+@pytest.mark.parametrize("mode", ["autodiff", "analytic"])
+def test_compute_forces_is_minus_grad_of_total_energy(mode, n_particles, bias, frame):
+    x, faces, c = _state(n_particles)
+    t = D.Terms(bending=mode == "autodiff", area=True, volume=True, n_particles=n_particles, bias=bias,
+                excluded_volume=n_particles == 2, frame=frame, force_mode=mode)
+    p = D.make_params(A0=4 * np.pi * 1.02, kappa_v=2.0, V0=4.1, radius=[R_P] * n_particles, rho=RHO,
+                      chi_target=[0.4] * n_particles, k_chi=10.0)
+    e, chi = D.energy_terms(x, c, faces, p, t)
+    d = np.linalg.norm(np.asarray(x)[None] - np.asarray(c)[:, None], axis=2) - R_P
+    # each particle holds several vertices in its Morse range and is partly wrapped
+    assert np.all(np.sum(np.abs(d) < 2 * RHO, axis=1) >= 5)
+    assert np.all((np.asarray(chi) > 0.05) & (np.asarray(chi) < 0.2)), chi
+    if bias:   # the bias factor is far from 1
+        assert float(e[4]) > 0.01
+    if n_particles == 2:   # they overlap: the excluded-volume force is not small beside the Morse one
+        gap = float(jnp.linalg.norm(c[0] - c[1])) - 2 * R_P
+        assert -0.07 < gap < -0.03, gap
+        f_ev = -jax.grad(E.excluded_volume)(c, p.radius, p.k_ev)
+        assert float(jnp.min(jnp.linalg.norm(f_ev, axis=1))) > 0.3   # measured 0.495 (Morse part ~1-2)
+
+    fx, fc = D.compute_forces(x, c, faces, p, t)
+    gx, gc = jax.grad(D.total_energy, argnums=(0, 1))(x, c, faces, p, t)
+    gx, gc = -gx, -gc
+    assert fx.shape == x.shape and fc.shape == c.shape
+    assert float(jnp.max(jnp.abs(gx))) > 0.05 and float(jnp.min(jnp.linalg.norm(gc, axis=1))) > 0.05
+    print(mode, n_particles, bias, frame, "rel membrane", _rel(fx, gx), "rel particles", _rel(fc, gc))
+    assert _rel(fx, gx) < TOL
+    assert _rel(fc, gc) < TOL
