@@ -278,15 +278,27 @@ def _arc_curve(P: Params, chi: float, rn_frac: float = 0.5):
     return bps, z0, s1
 
 
-def start_state(P: Params, chi: float, n: int):
-    bps, z0, sc = _arc_curve(P, chi)
+def _start_from_arcs(P: Params, chi_geom: float, n: int):
+    bps, z0, sc = _arc_curve(P, chi_geom)
     L = bps[-1][0]
     width = GRID_WIDTH * math.sqrt(P.rho * P.rp)
     G = make_grid(n, L, sc, width)
-    s = G.t * L
-    psi = np.interp(s, [b[0] for b in bps], [b[1] for b in bps])
-    x = np.concatenate([psi[1:-1], [L, z0]])
-    return x, G
+    psi = np.interp(G.t * L, [b[0] for b in bps], [b[1] for b in bps])
+    return np.concatenate([psi[1:-1], [L, z0]]), G
+
+
+def start_state(P: Params, chi: float, n: int):
+    """The arc start whose chi (Morse tails included) equals chi: its contact angle is found by
+    root finding, so that Newton starts on (or next to) the constraint surface."""
+    def f(cg):
+        x, G = _start_from_arcs(P, cg, n)
+        return evaluate(x, P, G)["chi"] - chi
+    try:
+        lo, hi = 1e-3, 0.999
+        cg = optimize.brentq(f, lo, hi, xtol=1e-6) if f(lo) < 0 < f(hi) else chi
+    except (RuntimeError, ValueError):
+        cg = chi
+    return _start_from_arcs(P, cg, n)
 
 
 def regrid(x, G: Grid, n: int, sc: float, width: float):
@@ -348,7 +360,8 @@ def solve_kkt(x, P: Params, G: Grid, chi_target: float | None, free=None, closur
     m = len(c)
     gE = ev["gE"][free]
     lam = np.linalg.lstsq(J.T, -gE, rcond=None)[0] if m else np.zeros(0)
-    nu = 10.0 * (np.max(np.abs(lam)) if m else 0.0) + 1e-3
+    nu = 2.0 * (np.max(np.abs(lam)) if m else 0.0) + 1e-3
+    mu, beta = 0.0, 1.0     # Levenberg-Marquardt damping; fraction of the constraint step
     hist = []
     for it in range(maxit):
         c, J = cons(ev)
@@ -368,60 +381,79 @@ def solve_kkt(x, P: Params, G: Grid, chi_target: float | None, free=None, closur
         if chi_target is not None:
             wad = 1.0 - lam[k] / P.chi_norm
         H = lagrangian_hessian(x, P, G, free, wad, wg)
-        # reduced Hessian: shift if not positive definite
+        dscale = np.maximum(np.abs(np.diag(H)), 1e-8 * np.max(np.abs(np.diag(H))))
+        # reduced Hessian (on the tangent space of the constraints)
         if m:
             Q, _ = np.linalg.qr(J.T, mode="complete")
             Zb = Q[:, m:]
             Hr = Zb.T @ H @ Zb
+            Dr = (Zb.T * dscale) @ Zb
         else:
-            Hr = H
-        try:
-            np.linalg.cholesky(Hr)
-            shift = 0.0
-        except np.linalg.LinAlgError:
-            ev_min = linalg.eigvalsh(Hr, subset_by_index=[0, 0])[0]
-            shift = -ev_min + 1e-3 * np.mean(np.abs(np.diag(H)))
-        Hs = H + shift * np.eye(len(free))
-        K = np.zeros((len(free) + m, len(free) + m))
-        K[: len(free), : len(free)] = Hs
-        K[: len(free), len(free):] = J.T
-        K[len(free):, : len(free)] = J
-        sol = np.linalg.solve(K, -np.concatenate([gE, c]))
-        p, lam_new = sol[: len(free)], sol[len(free):]
-        if m:
-            nu = max(nu, 2.0 * np.max(np.abs(lam_new)) + 1e-6)
-        phi0 = merit(ev, nu)
-        dphi = gE @ p - nu * np.sum(np.abs(c))
-        alpha = 1.0
+            Hr, Dr = H, np.diag(dscale)
+        nf = len(free)
         accepted = False
-        for _ in range(40):
-            xt = x.copy()
-            xt[free] += alpha * p
-            evt = evaluate(xt, P, G)
-            if ok(evt) and merit(evt, nu) <= phi0 + 1e-4 * alpha * min(dphi, 0.0):
-                accepted = True
-                break
-            if alpha == 1.0 and ok(evt) and m:
-                # second-order correction (Maratos effect)
-                ct, _ = cons(evt)
-                psoc = -J.T @ np.linalg.solve(J @ J.T, ct)
-                xs = xt.copy()
-                xs[free] += psoc
-                evs = evaluate(xs, P, G)
-                if ok(evs) and merit(evs, nu) <= phi0 + 1e-4 * min(dphi, 0.0):
-                    xt, evt = xs, evs
+        for _ in range(60):
+            # Levenberg-Marquardt damping mu: H + mu diag|H| positive definite on the tangent space
+            try:
+                np.linalg.cholesky(Hr + mu * Dr)
+            except np.linalg.LinAlgError:
+                mu = max(4.0 * mu, 1e-6)
+                continue
+            K = np.zeros((nf + m, nf + m))
+            K[:nf, :nf] = H + np.diag(mu * dscale)
+            K[:nf, nf:] = J.T
+            K[nf:, :nf] = J
+            sol = np.linalg.solve(K, -np.concatenate([gE, beta * c]))
+            p, lam_new = sol[:nf], sol[nf:]
+            if m and mu == 0.0 and beta == 1.0:
+                nu = max(nu, 2.0 * np.max(np.abs(lam_new)) + 1e-6)
+            phi0 = merit(ev, nu)
+            dphi = gE @ p - nu * beta * np.sum(np.abs(c))
+            for alpha in (1.0, 0.5, 0.25):
+                xt = x.copy()
+                xt[free] += alpha * p
+                evt = evaluate(xt, P, G)
+                if ok(evt) and merit(evt, nu) <= phi0 + 1e-4 * alpha * min(dphi, 0.0):
                     accepted = True
                     break
-            alpha *= 0.5
+                if alpha == 1.0 and ok(evt) and m:
+                    # second-order correction (Maratos effect)
+                    ct, _ = cons(evt)
+                    xs = xt.copy()
+                    xs[free] += -J.T @ np.linalg.solve(J @ J.T, ct)
+                    evs = evaluate(xs, P, G)
+                    if ok(evs) and merit(evs, nu) <= phi0 + 1e-4 * min(dphi, 0.0):
+                        xt, evt = xs, evs
+                        accepted = True
+                        break
+            if accepted:
+                break
+            # the linearised constraints (Morse: exponential in d) and the quadratic model are
+            # both trusted too far: damp both
+            mu = max(4.0 * mu, 1e-6)
+            beta *= 0.5
         if not accepted:
-            # tiny residuals: accept the full step if it does not make things worse
             if res_g < 1e3 * TOL_GRAD and res_c < 1e3 * TOL_CONS:
                 return x, lam, ev, dict(iterations=it, converged=True, hist=hist, note="line search floor")
             raise SolveError(f"line search failed at iteration {it} (|gL| {res_g:.2e}, |c| {res_c:.2e})")
         if verbose:
-            print(f"     alpha {alpha:.2e} shift {shift:.2e} nu {nu:.2e} lam {lam_new} rbmin {evt['rb_min']:.2e} |p| {np.max(np.abs(p)):.2e}")
+            print(f"     alpha {alpha:.2e} mu {mu:.2e} beta {beta:.2e} nu {nu:.2e} lam {lam_new} |p| {np.max(np.abs(p)):.2e}")
+        mu = mu / 4.0 if alpha == 1.0 else mu
+        if mu < 1e-10:
+            mu = 0.0
+        beta = min(1.0, 4.0 * beta)
+        damped = mu > 0.0 or beta < 1.0 or alpha < 1.0
         x, ev = xt, evt
-        lam = lam + alpha * (lam_new - lam) if m else lam
+        if m:
+            if damped:
+                # the damped system's multipliers carry mu * beta * c: use least squares instead
+                _, Jn = cons(ev)
+                lam = np.linalg.lstsq(Jn.T, -ev["gE"][free], rcond=None)[0]
+            else:
+                lam = lam_new
+            nu = max(nu, 2.0 * np.max(np.abs(lam)) + 1e-6)
+        if np.max(np.abs(alpha * p)) < 1e-14 and res_g < 1e-6 and res_c < TOL_CONS:
+            return x, lam, ev, dict(iterations=it, converged=True, hist=hist, note="step below 1e-14")
     raise SolveError(f"no convergence in {maxit} iterations (|gL| {res_g:.2e}, |c| {res_c:.2e})")
 
 

@@ -63,9 +63,9 @@ def run_all(a):
                     how = "read back"
                 else:
                     slow = side == "inside" and a.start == "touching"
-                    L.run_landscape(out, radius=radius, side=side, level=level, start=a.start,
-                                    max_steps=a.inside_max_steps if slow else a.max_steps,
-                                    ramp=a.inside_ramp if slow else None, devices=devices)
+                    L.run_landscape(out, L.LandscapeConfig(radius=radius, side=side, level=level, start=a.start,
+                                                           max_steps=a.inside_max_steps if slow else a.max_steps,
+                                                           ramp=a.inside_ramp if slow else None), devices=devices)
                     got = _read_csv(csv_path)
                     how = f"{time.perf_counter() - t0:.0f} s"
                 print(f"R_p = {radius} {side} level {level}: {how}", flush=True)

@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import re
 import time as _time
 from functools import lru_cache
 from typing import Callable
@@ -65,23 +66,28 @@ class Status(enum.Enum):
 
 @dataclasses.dataclass(frozen=True)
 class WindowStatus:
-    """A `Status` and, for ``DIVERGED`` and ``STOPPED``, its cause.
+    """A `Status` and, for ``DIVERGED`` and ``STOPPED``, its cause and the block it happened in.
 
     ``str(status)`` is the text of the files: ``"converged"``, ``"stalled"``, ``"step budget"``,
-    ``"diverged: <cause>"``, ``"stopped: <cause>"``; `parse` reads it back.
+    ``"diverged: <cause> (block <n>)"``, ``"stopped: <cause>"``; `parse` reads it back.
     """
 
     kind: Status
     cause: str = ""
+    block: int | None = None
 
     def __str__(self) -> str:
-        return f"{self.kind.value}: {self.cause}" if self.cause else self.kind.value
+        text = f"{self.kind.value}: {self.cause}" if self.cause else self.kind.value
+        return text if self.block is None else f"{text} (block {self.block})"
 
     @classmethod
     def parse(cls, text: str) -> "WindowStatus":
         head, sep, cause = str(text).partition(": ")
+        m = re.fullmatch(r"(.*) \(block (\d+)\)", cause, flags=re.S) if sep else None
+        block = int(m.group(2)) if m else None
+        cause = m.group(1) if m else cause
         try:
-            return cls(Status(head), cause if sep else "")
+            return cls(Status(head), cause if sep else "", block)
         except ValueError:
             raise ValueError(f"not a window status: {text!r} (one of {[s.value for s in Status]}, "
                              "with ': cause' after diverged/stopped)") from None
@@ -391,7 +397,7 @@ def _judge(w, st, new_state, loop, status, opts, integrator, targets, dts, n_blo
     elif etot > loop["e0"][w] + opts.blowup * loop["scale"][w]:
         cause = f"energy blew up ({etot:.4g}, started at {loop['e0'][w]:.4g})"
     if cause is not None:
-        status[w] = WindowStatus(Status.DIVERGED, f"{cause} (block {n_blocks})")
+        status[w] = WindowStatus(Status.DIVERGED, cause, n_blocks)
         loop["fail_step"][w] = bad - 1 if bad >= 0 else int(np.asarray(new_state.step)[w])
         return True, False
     tnow = float(np.asarray(new_state.time)[w])
@@ -440,7 +446,7 @@ def _remesh(carry, faces, status, repair, n_inverted, integrator, params, opts, 
             left = D.count_inverted(new_x[w], new_f[w])
             if left:
                 status[w] = WindowStatus(Status.DIVERGED, f"{n_inverted[w]} triangles inverted, {left} left "
-                                                          f"after a remesh (block {n_blocks})")
+                                                          "after a remesh", n_blocks)
                 loop["fail_step"][w] = int(np.asarray(integrator.state_of(old_carry).step)[w])
                 failed[w], need[w] = True, False
                 new_x[w], new_f[w] = np.asarray(integrator.state_of(old_carry).x)[w], faces[w]

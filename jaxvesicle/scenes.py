@@ -612,6 +612,190 @@ def _ts_row(row, stage, active_idx, P_total, norm):
     return out
 
 
+class _SceneRun:
+    """One scene run's host record: the trajectory frames, the snapshot schedule, the time series,
+    the particles placed so far and ``run.h5`` (every write through `io.write_run`)."""
+
+    FRAME_KEYS = ("x", "faces", "centers", "time", "step", "stage")
+
+    def __init__(self, scene: Scene, out: str, ck: dict | None, ts_rows: list):
+        self.scene, self.out, self.ts_rows = scene, out, ts_rows
+        self.h5 = os.path.join(out, "run.h5")
+        self.meta = {"job": "scene", "scene": scene.to_dict(), "dtype": scene.dynamics["dtype"]}
+        self.frames: dict = {k: [] for k in self.FRAME_KEYS}
+        self.snap_times = sorted(scene.output["snapshot_times"])
+        self.every = scene.output["snapshot_every"]
+        P = len(scene.particles)
+        if ck:
+            self.x0, self.f0 = ck["vesicle_x"], ck["vesicle_faces"]
+            self.A0, self.V0 = float(ck["A0"]), float(ck["V0"])
+            self.prep = json.loads(str(ck["prep_info"]))
+            self.centers = np.asarray(ck["centers_all"], np.float64).copy()
+            self.placed = np.asarray(ck["placed"], bool).copy()
+            self.stage_status = [str(s) for s in json.loads(str(ck["stage_status"]))]
+            for k in self.FRAME_KEYS:
+                if f"traj_{k}" in ck:
+                    self.frames[k] = list(np.asarray(ck[f"traj_{k}"]))
+            self.next_snap = float(ck["next_snap"])
+        else:
+            self.centers, self.placed = np.full((P, 3), np.nan), np.zeros(P, bool)
+            self.stage_status, self.next_snap = [], 0.0
+
+    def want_snapshot(self, t_now, t_prev) -> bool:
+        hit = any(t_prev < t <= t_now for t in self.snap_times)
+        if self.every is not None and t_now >= self.next_snap + self.every - 1e-9:
+            self.next_snap = self.every * math.floor((t_now + 1e-9) / self.every)
+            hit = True
+        return hit
+
+    def add_frame(self, x, faces, centers, t, step, stage):
+        for k, v in zip(self.FRAME_KEYS, (np.array(x, np.float64), np.array(faces, np.int32),
+                                          np.array(centers, np.float64), float(t), int(step), int(stage))):
+            self.frames[k].append(v)  # copies: the live arrays change later
+
+    def save(self, extra: dict):
+        from . import io
+
+        arrays = {"vesicle_x": self.x0, "vesicle_faces": self.f0, "A0": np.asarray(self.A0),
+                  "V0": np.asarray(self.V0), "prep_info": np.asarray(json.dumps(self.prep)),
+                  "centers_all": self.centers, "placed": self.placed,
+                  "stage_status": np.asarray(json.dumps(self.stage_status)), "next_snap": np.asarray(self.next_snap)}
+        for k, v in self.frames.items():
+            if v:
+                arrays[f"traj_{k}"] = np.stack([np.asarray(a) for a in v])
+        arrays.update(extra)
+        io.write_run(self.h5, self.meta, arrays, self.ts_rows)
+
+    def place_particles(self, k, active_idx, x, faces):
+        """Put the particles that enter at stage ``k`` on their sites (checked against the others)."""
+        scene = self.scene
+        for i in [i for i in active_idx if not self.placed[i]]:
+            p = scene.particles[i]
+            where = f"[[particles]] #{i + 1} ({p.name})"
+            c = (np.asarray(p.position, np.float64) if p.position is not None
+                 else site_center(x, faces, p, source=scene.source, where=where))
+            _check_particle(x, faces, c, p, scene.source, where)
+            for j in active_idx:
+                if self.placed[j]:
+                    dd = np.linalg.norm(c - self.centers[j])
+                    if dd < 0.999 * (p.radius + scene.particles[j].radius):
+                        raise SceneError(f"{scene.source}: {where} overlaps particle #{j + 1} (centre distance "
+                                         f"{dd:.3g} < sum of radii). Fix: place them apart.")
+            self.centers[i], self.placed[i] = c, True
+
+    def stage_checkpoint(self, d, k, active_idx, budget, last_t):
+        """Record the loop's checkpoint ``d`` (`driver.relax`, W = 1) of stage ``k``."""
+        t_now = float(d["time"][0])
+        cen_now = self.centers.copy()
+        cen_now[active_idx] = np.asarray(d["centers"][0])
+        if self.want_snapshot(t_now, last_t[0]):
+            self.add_frame(d["x"][0], d["faces"][0], cen_now, t_now, int(d["step"][0]), k)
+        last_t[0] = t_now
+        extra = {f"relax_{kk}": np.asarray(v) for kk, v in d.items() if kk != "history"}
+        extra["relax_history"] = np.asarray(json.dumps(d["history"]))
+        extra.update(stage=np.asarray(k), stage_done=np.asarray(False), stage_budget=np.asarray(budget),
+                     x=np.asarray(d["x"][0]), faces=np.asarray(d["faces"][0]), step=np.asarray(d["step"][0]),
+                     time=np.asarray(d["time"][0]))
+        self.save(extra)
+
+
+def _stage_status(err, scene, active_idx) -> str:
+    """The status of a stage that raised `driver.DivergenceError`: diverged, or stopped when two
+    particles squeezed the membrane between them to nothing."""
+    status = f"diverged: {err}"
+    touching = _touching_pair(np.asarray(err.state.centers), [scene.particles[i] for i in active_idx])
+    if touching is not None:
+        (a, b), dist, lim = touching
+        status = (f"stopped: particles {active_idx[a] + 1} and {active_idx[b] + 1} in contact through "
+                  f"the membrane (distance {dist:.4f} < {lim:.4f}): the membrane between them is "
+                  f"squeezed to nothing, where the paper expects fusion; the model cannot go on ({err})")
+    return status
+
+
+def _run_stage(rec: _SceneRun, k, x, faces, step0, time0, dtype, relax_ck, stage_budget, progress):
+    """Stage ``k`` of the scene's protocol through `driver.relax`; returns ``(status, state, faces)``."""
+    import jax.numpy as jnp
+
+    from . import driver
+
+    scene, dyn = rec.scene, rec.scene.dynamics
+    spec = scene.stages[k - 1]
+    active_idx = [i for i, p in enumerate(scene.particles) if p.stage <= k]
+    rec.place_particles(k, active_idx, x, faces)
+    terms = stage_terms(scene, k)
+    params = _stage_params(scene, k, rec.A0, rec.V0, dtype)
+    cen = rec.centers[active_idx] if active_idx else np.zeros((0, 3))
+    state = D.State(x=jnp.asarray(x, dtype), centers=jnp.asarray(cen, dtype),
+                    step=jnp.asarray(step0, jnp.int64), time=jnp.asarray(time0, dtype))
+    if relax_ck is None:
+        rec.add_frame(x, faces, rec.centers, time0, step0, k)
+    budget = step0 + spec.max_steps if relax_ck is None else stage_budget
+    norm = float(E.energy_norm(scene.membrane["kappa_b"]))
+    last_t = [time0]
+
+    def callback(row):
+        rec.ts_rows.append(_ts_row(row, k, active_idx, len(scene.particles), norm))
+        if progress is not None:
+            progress({**row, "stage": k, "stage_name": spec.name, "E_bending_norm": row["E_bending"] / norm})
+
+    try:
+        res = driver.relax(state, faces, params, terms, block_steps=dyn["block_steps"], max_steps=budget,
+                           remesh_every=dyn["remesh_every"],
+                           f_tol=dyn["f_tol"] if dyn["f_tol"] is not None else driver.DEFAULT_F_TOL,
+                           e_tol=dyn["e_tol"], route=spec.route or dyn["route"],
+                           bias_ramp=dyn["bias_ramp"] if terms.bias else None, callback=callback,
+                           checkpoint=lambda d: rec.stage_checkpoint(d, k, active_idx, budget, last_t),
+                           resume=relax_ck)
+        status, st, faces_new = res.reason, res.state, res.faces
+    except driver.DivergenceError as err:
+        status, st, faces_new = _stage_status(err, scene, active_idx), err.state, err.faces
+    rec.centers[active_idx] = np.asarray(st.centers)
+    return status, st, faces_new
+
+
+def _write_outputs(rec: _SceneRun, x, faces):
+    """timeseries.csv, final.vtu and the snapshots (VTU, and PNG when ``[output] png``)."""
+    from . import io
+    from .mesh import Mesh, save
+
+    blank = lambda v: "" if isinstance(v, float) and math.isnan(v) else v  # noqa: E731
+    io.write_csv(os.path.join(rec.out, "timeseries.csv"),
+                 [{kk: blank(v) for kk, v in r.items()} for r in rec.ts_rows],
+                 _timeseries_columns(len(rec.scene.particles)))
+    save(Mesh(x, faces), os.path.join(rec.out, "final.vtu"))
+    snapdir = os.path.join(rec.out, "snapshots")
+    for j in range(len(rec.frames["time"])):
+        save(Mesh(rec.frames["x"][j], rec.frames["faces"][j]), os.path.join(snapdir, f"snap_{j:04d}.vtu"))
+    if rec.scene.output["png"]:
+        _render_pngs(rec.scene, rec.frames, snapdir)
+
+
+def _summary(rec: _SceneRun, step0, time0, wall) -> dict:
+    scene, P_total = rec.scene, len(rec.scene.particles)
+    last = rec.ts_rows[-1] if rec.ts_rows else None
+    chi = [None] * P_total
+    if last is not None:
+        for i in range(P_total):
+            c = float(last.get(f"chi_{i}", math.nan))
+            chi[i] = None if math.isnan(c) else c
+    distance = (float(np.linalg.norm(rec.centers[0] - rec.centers[1]))
+                if P_total == 2 and rec.placed.all() else None)
+    ss = rec.stage_status
+    return {
+        "scene": scene.name, "chi": chi, "distance": distance,
+        "E_bending_norm": last["E_bending_norm"] if last else None,
+        "E_total_norm": last["E_total_norm"] if last else None,
+        "reduced_volume": last["reduced_volume"] if last else None,
+        "converged": len(ss) == len(scene.stages) and all(s == "converged" for s in ss),
+        "stages": [{"name": s.name, "status": ss[i] if i < len(ss) else "not run"}
+                   for i, s in enumerate(scene.stages)],
+        "steps": step0, "time": time0, "centers": rec.centers.tolist(),
+        "energies": {kk: last[kk] for kk in _ENERGY_COLUMNS} if last else None,
+        "level": scene.vesicle["level"], "dtype": scene.dynamics["dtype"], "route": scene.dynamics["route"],
+        "prepared_vesicle": rec.prep, "snapshots": len(rec.frames["time"]), "wall_time_s": wall,
+    }
+
+
 def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int | None = None,
               progress: Callable[[dict], None] | None = None) -> dict:
     """Run a scene into the folder ``out``; returns the summary (also ``summary.json``).
@@ -621,13 +805,14 @@ def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int 
     start of each stage, at the snapshot times and at the end,
     ``vesicle.vtu`` (the membrane before any particle), ``final.vtu``,
     ``run.h5`` (parameters, history, trajectory frames and a checkpoint after
-    every block) and ``summary.json``.
+    every block) and ``summary.json``. Each stage is one `driver.relax` (the host loop of
+    `engine`) with the stage's terms, particles and budget.
 
     Args:
       scene: a `Scene`, a scene file or a shipped scene's name.
       resume: continue from ``out/run.h5`` (the scene stored there is used);
         gives the same result as an uninterrupted run.
-      level: override the icosphere level of the scene.
+      level: override the icosphere level of the scene (with ``resume``: must be the stored one).
       progress: called with each history row (plus ``stage`` and ``stage_name``).
 
     Summary keys: ``chi`` (one per particle, file order), ``distance`` (two
@@ -637,206 +822,54 @@ def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int 
     """
     import jax.numpy as jnp
 
-    from . import driver, io
+    from . import io
     from .mesh import Mesh, save
 
-    os.makedirs(out, exist_ok=True)
+    os.makedirs(os.path.join(out, "snapshots"), exist_ok=True)
     h5 = os.path.join(out, "run.h5")
-    snapdir = os.path.join(out, "snapshots")
-    os.makedirs(snapdir, exist_ok=True)
-    ck: dict = {}
+    ck, ts_rows = {}, []
     if resume:
-        if not os.path.exists(h5):
-            raise SceneError(f"--resume: {h5} does not exist; start the run without --resume.")
-        meta, ck, ts_rows, _ = io.read_run(h5)
-        if meta.get("job") != "scene":
-            raise SceneError(f"--resume: {h5} is not a scene run (job = {meta.get('job')!r}).")
+        try:
+            meta = io.check_resume(h5, "scene")
+        except ValueError as err:
+            raise SceneError(str(err)) from None
+        _, ck, ts_rows, _ = io.read_run(h5)
         scene = Scene.from_dict(meta["scene"])
+        if level is not None and level != scene.vesicle["level"]:
+            raise SceneError(f"--resume: run.h5 was written with level={scene.vesicle['level']}, this call asks "
+                             f"level={level}. Fix: drop --level (a resumed run continues with the stored one)")
     else:
-        if not isinstance(scene, Scene):
-            scene = load_scene(scene)
-        if level is not None:
-            scene = scene.with_level(level)
-        ts_rows = []
+        scene = load_scene(scene) if not isinstance(scene, Scene) else scene
+        scene = scene.with_level(level) if level is not None else scene
     dtype = {"float64": jnp.float64, "float32": jnp.float32}[scene.dynamics["dtype"]]
-    dyn = scene.dynamics
-    P_total = len(scene.particles)
-    norm = float(E.energy_norm(scene.membrane["kappa_b"]))
-    meta = {"job": "scene", "scene": scene.to_dict(), "dtype": scene.dynamics["dtype"]}
-
-    # trajectory frames (host copies; stored in run.h5)
-    frames: dict = {"x": [], "faces": [], "centers": [], "time": [], "step": [], "stage": []}
+    rec = _SceneRun(scene, out, ck, ts_rows)
     if resume:
-        x0, f0 = ck["vesicle_x"], ck["vesicle_faces"]
-        A0, V0 = float(ck["A0"]), float(ck["V0"])
-        prep = json.loads(str(ck["prep_info"]))
-        centers_all = np.asarray(ck["centers_all"], np.float64).copy()
-        placed = np.asarray(ck["placed"], bool).copy()
-        stage_status = [str(s) for s in json.loads(str(ck["stage_status"]))]
-        for k in frames:
-            if f"traj_{k}" in ck:
-                frames[k] = list(np.asarray(ck[f"traj_{k}"]))
-        start_stage = int(ck["stage"])
-        relax_ck = {k[6:]: ck[k] for k in ck if k.startswith("relax_")}
-        if "relax_history" in ck:
+        x, faces = np.asarray(ck["x"], np.float64), np.asarray(ck["faces"])
+        step0, time0, start_stage = int(ck["step"]), float(ck["time"]), int(ck["stage"])
+        relax_ck = {k[6:]: ck[k] for k in ck if k.startswith("relax_")} or None
+        if relax_ck is not None:
             relax_ck["history"] = json.loads(str(ck["relax_history"]))
-            for key in ("block", "good_streak", "n_flipped"):
-                relax_ck[key] = int(relax_ck[key])
-        stage_done = bool(ck["stage_done"])
+        if bool(ck["stage_done"]):
+            start_stage, relax_ck = start_stage + 1, None
     else:
-        x0, f0, A0, V0, prep = _prepare_vesicle(scene, dtype)
-        save(Mesh(x0, f0), os.path.join(out, "vesicle.vtu"))
-        centers_all = np.full((P_total, 3), np.nan)
-        placed = np.zeros(P_total, bool)
-        stage_status = []
-        start_stage, relax_ck, stage_done = 1, None, False
-
-    x, faces = (np.asarray(ck["x"], np.float64), np.asarray(ck["faces"])) if resume else (x0, f0)
-    step0 = int(ck["step"]) if resume else 0
-    time0 = float(ck["time"]) if resume else 0.0
-    snap_times = sorted(scene.output["snapshot_times"])
-    every = scene.output["snapshot_every"]
-    next_snap = {"t": float(ck["next_snap"])} if resume else {"t": 0.0}
-
-    def want_snapshot(t_now, t_prev):
-        hit = any(t_prev < t <= t_now for t in snap_times)
-        if every is not None and t_now >= next_snap["t"] + every - 1e-9:
-            next_snap["t"] = every * math.floor((t_now + 1e-9) / every)
-            hit = True
-        return hit
-
-    def add_frame(xf, ff, cf, t, s, k):
-        frames["x"].append(np.array(xf, np.float64))  # copies: the live arrays change later
-        frames["faces"].append(np.array(ff, np.int32))
-        frames["centers"].append(np.array(cf, np.float64))
-        frames["time"].append(float(t))
-        frames["step"].append(int(s))
-        frames["stage"].append(int(k))
-
-    def save_h5(extra):
-        arrays = {"vesicle_x": x0, "vesicle_faces": f0, "A0": np.asarray(A0), "V0": np.asarray(V0),
-                  "prep_info": np.asarray(json.dumps(prep)), "centers_all": centers_all, "placed": placed,
-                  "stage_status": np.asarray(json.dumps(stage_status)), "next_snap": np.asarray(next_snap["t"])}
-        for k, v in frames.items():
-            if v:
-                arrays[f"traj_{k}"] = np.stack([np.asarray(a) for a in v])
-        arrays.update(extra)
-        io.write_run(h5, meta, arrays, ts_rows)
-
+        rec.x0, rec.f0, rec.A0, rec.V0, rec.prep = _prepare_vesicle(scene, dtype)
+        save(Mesh(rec.x0, rec.f0), os.path.join(out, "vesicle.vtu"))
+        x, faces, step0, time0, start_stage, relax_ck = rec.x0, rec.f0, 0, 0.0, 1, None
     t_wall = _time.perf_counter()
     for k in range(start_stage, len(scene.stages) + 1):
-        spec_stage = scene.stages[k - 1]
-        active_idx = [i for i, p in enumerate(scene.particles) if p.stage <= k]
-        if stage_done and k == start_stage:
-            continue
-        new = [i for i in active_idx if not placed[i]]
-        for i in new:
-            p = scene.particles[i]
-            where = f"[[particles]] #{i + 1} ({p.name})"
-            c = (np.asarray(p.position, np.float64) if p.position is not None
-                 else site_center(x, faces, p, source=scene.source, where=where))
-            _check_particle(x, faces, c, p, scene.source, where)
-            for j in active_idx:
-                if placed[j]:
-                    dd = np.linalg.norm(c - centers_all[j])
-                    if dd < 0.999 * (p.radius + scene.particles[j].radius):
-                        raise SceneError(f"{scene.source}: {where} overlaps particle #{j + 1} (centre distance "
-                                         f"{dd:.3g} < sum of radii). Fix: place them apart.")
-            centers_all[i] = c
-            placed[i] = True
-        terms = stage_terms(scene, k)
-        params = _stage_params(scene, k, A0, V0, dtype)
-        cen = centers_all[active_idx] if active_idx else np.zeros((0, 3))
-        state = D.State(x=jnp.asarray(x, dtype), centers=jnp.asarray(cen, dtype),
-                        step=jnp.asarray(step0, jnp.int64), time=jnp.asarray(time0, dtype))
-        route = spec_stage.route or dyn["route"]
-        if relax_ck is None:
-            add_frame(x, faces, centers_all, time0, step0, k)
-        budget = step0 + spec_stage.max_steps if relax_ck is None else int(ck["stage_budget"])
-        last_t = {"t": time0}
-
-        def callback(row, k=k, active_idx=active_idx, spec_stage=spec_stage):
-            ts_rows.append(_ts_row(row, k, active_idx, P_total, norm))
-            if progress is not None:
-                progress({**row, "stage": k, "stage_name": spec_stage.name,
-                          "E_bending_norm": row["E_bending"] / norm})
-
-        def checkpoint(d, k=k, active_idx=active_idx, budget=budget):
-            t_now = float(d["state_time"])
-            cen_now = centers_all.copy()
-            cen_now[active_idx] = np.asarray(d["state_centers"])
-            if want_snapshot(t_now, last_t["t"]):
-                add_frame(d["state_x"], d["faces"], cen_now, t_now, int(d["state_step"]), k)
-            last_t["t"] = t_now
-            extra = {f"relax_{kk}": np.asarray(v) for kk, v in d.items() if kk != "history"}
-            extra["relax_history"] = np.asarray(json.dumps(d["history"]))
-            extra.update(stage=np.asarray(k), stage_done=np.asarray(False), stage_budget=np.asarray(budget),
-                         x=np.asarray(d["state_x"]), faces=np.asarray(d["faces"]),
-                         step=np.asarray(d["state_step"]), time=np.asarray(d["state_time"]))
-            save_h5(extra)
-
-        try:
-            res = driver.relax(state, faces, params, terms, block_steps=dyn["block_steps"],
-                               max_steps=budget, remesh_every=dyn["remesh_every"],
-                               f_tol=dyn["f_tol"] if dyn["f_tol"] is not None else driver.DEFAULT_F_TOL,
-                               e_tol=dyn["e_tol"], route=route,
-                               bias_ramp=dyn["bias_ramp"] if terms.bias else None,
-                               callback=callback, checkpoint=checkpoint, resume=relax_ck)
-            status = res.reason
-            st, faces_new = res.state, res.faces
-        except driver.DivergenceError as err:
-            st, faces_new = err.state, err.faces
-            status = f"diverged: {err}"
-            touching = _touching_pair(np.asarray(st.centers), [scene.particles[i] for i in active_idx])
-            if touching is not None:
-                (a, b), dist, lim = touching
-                status = (f"stopped: particles {active_idx[a] + 1} and {active_idx[b] + 1} in contact through "
-                          f"the membrane (distance {dist:.4f} < {lim:.4f}): the membrane between them is "
-                          f"squeezed to nothing, where the paper expects fusion; the model cannot go on "
-                          f"({err})")
+        status, st, faces = _run_stage(rec, k, x, faces, step0, time0, dtype, relax_ck,
+                                       int(ck["stage_budget"]) if relax_ck is not None else None, progress)
         relax_ck = None
-        x, faces = np.asarray(st.x, np.float64), np.asarray(faces_new)
-        centers_all[active_idx] = np.asarray(st.centers)
+        x, faces = np.asarray(st.x, np.float64), np.asarray(faces)
         step0, time0 = int(st.step), float(st.time)
-        stage_status.append(status)
-        add_frame(x, faces, centers_all, time0, step0, k)
-        save_h5({"stage": np.asarray(k), "stage_done": np.asarray(True), "stage_budget": np.asarray(step0),
-                 "x": x, "faces": faces, "step": np.asarray(step0), "time": np.asarray(time0)})
+        rec.stage_status.append(status)
+        rec.add_frame(x, faces, rec.centers, time0, step0, k)
+        rec.save({"stage": np.asarray(k), "stage_done": np.asarray(True), "stage_budget": np.asarray(step0),
+                  "x": x, "faces": faces, "step": np.asarray(step0), "time": np.asarray(time0)})
         if status.startswith(("diverged", "stopped")):
             break
-
-    # outputs
-    blank = lambda v: "" if isinstance(v, float) and math.isnan(v) else v  # noqa: E731
-    io.write_csv(os.path.join(out, "timeseries.csv"), [{kk: blank(v) for kk, v in r.items()} for r in ts_rows],
-                 _timeseries_columns(P_total))
-    save(Mesh(x, faces), os.path.join(out, "final.vtu"))
-    n_frames = len(frames["time"])
-    for j in range(n_frames):
-        save(Mesh(frames["x"][j], frames["faces"][j]), os.path.join(snapdir, f"snap_{j:04d}.vtu"))
-    if scene.output["png"]:
-        _render_pngs(scene, frames, snapdir)
-    last = ts_rows[-1] if ts_rows else None
-    chi = [None] * P_total
-    if last is not None:
-        for i in range(P_total):
-            c = float(last.get(f"chi_{i}", math.nan))
-            chi[i] = None if math.isnan(c) else c
-    distance = (float(np.linalg.norm(centers_all[0] - centers_all[1]))
-                if P_total == 2 and placed.all() else None)
-    summary = {
-        "scene": scene.name, "chi": chi, "distance": distance,
-        "E_bending_norm": last["E_bending_norm"] if last else None,
-        "E_total_norm": last["E_total_norm"] if last else None,
-        "reduced_volume": last["reduced_volume"] if last else None,
-        "converged": len(stage_status) == len(scene.stages) and all(s == "converged" for s in stage_status),
-        "stages": [{"name": s.name, "status": stage_status[i] if i < len(stage_status) else "not run"}
-                   for i, s in enumerate(scene.stages)],
-        "steps": step0, "time": time0, "centers": centers_all.tolist(),
-        "energies": {kk: last[kk] for kk in _ENERGY_COLUMNS} if last else None,
-        "level": scene.vesicle["level"], "dtype": scene.dynamics["dtype"], "route": scene.dynamics["route"],
-        "prepared_vesicle": prep, "snapshots": n_frames,
-        "wall_time_s": _time.perf_counter() - t_wall,
-    }
+    _write_outputs(rec, x, faces)
+    summary = _summary(rec, step0, time0, _time.perf_counter() - t_wall)
     io.write_json(os.path.join(out, "summary.json"), summary)
     return summary
 

@@ -16,7 +16,7 @@ import h5py
 import numpy as np
 import pytest
 
-from jaxvesicle import io, landscape, umbrella
+from jaxvesicle import engine, io, landscape
 from jaxvesicle.config import LandscapeConfig
 
 OPTS = LandscapeConfig(level=2, targets="0.3,0.6", max_steps=600, block_steps=20, remesh_every=5)
@@ -95,11 +95,11 @@ def test_crash_in_a_block_and_in_a_checkpoint_write_lose_nothing(tmp_path, unint
     out = tmp_path / "crash"
     h5 = out / "run.h5"
 
-    real = umbrella._batched_block
+    real = engine.batched_block  # the host loop's jitted block (engine.run_loop looks it up per run)
     calls = {"n": 0}
 
-    def crashing(route, n_steps, terms, **kw):
-        fn = real(route, n_steps, terms, **kw)
+    def crashing(integrator, n_steps, terms, **kw):
+        fn = real(integrator, n_steps, terms, **kw)
 
         def wrapped(*a):
             calls["n"] += 1
@@ -108,10 +108,10 @@ def test_crash_in_a_block_and_in_a_checkpoint_write_lose_nothing(tmp_path, unint
             return fn(*a)
         return wrapped
 
-    monkeypatch.setattr(umbrella, "_batched_block", crashing)
+    monkeypatch.setattr(engine, "batched_block", crashing)
     with pytest.raises(RuntimeError, match="simulated crash"):
         landscape.run_landscape(str(out), OPTS)
-    monkeypatch.setattr(umbrella, "_batched_block", real)
+    monkeypatch.setattr(engine, "batched_block", real)
     assert _n_blocks(h5) == 6
 
     # a crash half-way through writing the next checkpoint leaves the old file whole

@@ -22,6 +22,44 @@ def test_parse_targets():
         landscape.parse_targets("a,b")
 
 
+@pytest.mark.parametrize("kw,msg", [
+    (dict(radius=0.0), r"radius must be positive and finite, got 0\.0\. Fix: e\.g\. radius=0\.3"),
+    (dict(side="above"), r"side must be one of 'outside', 'inside', got 'above'"),
+    (dict(level=2.5), r"icosphere level must be an integer in \[0, 8\], got 2\.5"),
+    (dict(particles=3), r"particles must be 1 or 2, got 3"),
+    (dict(dtype="float16"), r"dtype must be one of 'float64', 'float32', got 'float16'"),
+    (dict(route="precond"), r"route must be one of 'euler', 'fire', got 'precond'"),
+    (dict(remesh_every=-1), r"remesh_every must be an integer >= 0 \(0: never\), got -1"),
+    (dict(ramp=-0.1), r"ramp must be positive and finite, got -0\.1"),
+    (dict(start="sideways"), r"start must be one of 'touching', 'wrapped', got 'sideways'"),
+])
+def test_landscape_config_names_the_bad_value_and_the_fix(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        LandscapeConfig(**kw)
+
+
+def test_landscape_config_is_frozen_typed_and_survives_the_run_file():
+    import dataclasses
+    import json
+
+    c = LandscapeConfig(targets=[0.2, 0.4], level=np.int64(3), radius=np.float64(0.25))
+    assert c.targets == (0.2, 0.4) and type(c.level) is int and type(c.radius) is float
+    stored = json.loads(json.dumps(dataclasses.asdict(c)))  # as run.h5 keeps it
+    assert LandscapeConfig(**stored) == c
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        c.level = 4
+    assert landscape.DEFAULTS == dataclasses.asdict(LandscapeConfig())
+
+
+def test_relax_config_resolves_its_defaults():
+    from jaxvesicle.config import RELAX_DEFAULT_DT, RelaxConfig
+
+    assert RelaxConfig(0.65).kappa_v == 2.0 and RelaxConfig(1.0).kappa_v == 0.0
+    assert RelaxConfig(0.65, route="precond").dt == RELAX_DEFAULT_DT["precond"] == 0.05
+    with pytest.raises(ValueError, match=r"--from 'nowhere\.vtu': not 'sphere', 'prolate', 'oblate'"):
+        RelaxConfig(0.65, start="nowhere.vtu")
+
+
 def test_cli_landscape_writes_every_output(tmp_path):
     rc = main(["landscape", "--level", "2", "--targets", "0.1,0.2", "--max-steps", "120",
                "--block-steps", "20", "--out", str(tmp_path), "--quiet"])
@@ -44,6 +82,15 @@ def test_cli_landscape_writes_every_output(tmp_path):
     for k in ("jaxvesicle_version", "jax_version", "device"):
         assert k in attrs
     assert len(hist) == int(arrays["n_blocks"]) and np.asarray(hist[0]["chi"]).shape == (2,)
+    # named state with units, the schema, and the final table equal to the CSV
+    assert attrs["schema"] == io.RUN_SCHEMA and arrays["stats_energies"].shape == (2, 7)
+    units = io.read_units(tmp_path / "run.h5")
+    assert units["state/x"] == "length" and units["state/stats_energies"] == "energy"
+    assert meta["options"] == {**landscape.DEFAULTS, "level": 2, "targets": "0.1,0.2", "max_steps": 120,
+                               "block_steps": 20}
+    table = io.read_table(tmp_path / "run.h5")
+    assert [str(t[k]) for t in table for k in t] == [v for r in rows for v in r.values()]
+    np.testing.assert_allclose(hist[-1]["E_total"], [float(r["E_total"]) for r in rows])
 
 
 def test_interrupted_landscape_resumes_to_the_same_result(tmp_path):

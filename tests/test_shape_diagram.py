@@ -54,7 +54,7 @@ def test_cup_start_that_closes_is_stopped_with_a_clear_status():
 
 
 def test_stomatocyte_start_pinches_its_neck_and_matches_the_reference():
-    # nested spheres with a resolved neck (mesh.stomatocyte): the neck closes to about one edge, the
+    # nested spheres with a resolved neck (shapes.stomatocyte): the neck closes to about one edge, the
     # run is reported as stopped by it, with the lowest-energy state. The benchmark measured level-3
     # errors of -1.24% to +0.03% at the three reference points (level 4: +0.30% to +0.39%), and the
     # 3% of the other branches' level-3 test bounds them
