@@ -197,7 +197,7 @@ def batched_block(integrator, n_steps: int, terms: D.Terms, batching: str = "vma
             raise ValueError("batching 'single' runs one window on one device")
         first = lambda tree: jax.tree_util.tree_map(lambda a: a[0], tree)  # noqa: E731
         again = lambda tree: jax.tree_util.tree_map(lambda a: a[None], tree)  # noqa: E731
-        return lambda c, f, p: again(fn(first(c), first(f), first(p)))
+        return jax.jit(lambda c, f, p: again(fn(first(c), first(f), first(p))))
     if batching == "vmap":
         return jax.jit(jax.vmap(fn))
     body = lambda c, f, p: jax.lax.map(lambda a: fn(*a), (c, f, p))  # noqa: E731

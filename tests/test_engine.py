@@ -1,0 +1,119 @@
+"""The integrators as values and the one host loop (engine.run_loop) under relax and the windows."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxvesicle as jv
+from jaxvesicle import driver, dynamics as D, engine, integrators as I, umbrella as U
+from jaxvesicle.engine import Status, WindowStatus
+
+
+def test_window_status_text_round_trips_and_refuses_junk():
+    for s in [WindowStatus(Status.CONVERGED), WindowStatus(Status.STALLED), WindowStatus(Status.STEP_BUDGET),
+              WindowStatus(Status.DIVERGED, "NaN/inf at step 113", 2),
+              WindowStatus(Status.STOPPED, "particles 1 and 2 in contact (distance 0.61 < 0.64)")]:
+        assert WindowStatus.parse(str(s)) == s
+    assert str(WindowStatus(Status.DIVERGED, "3 triangles inverted", 7)) == "diverged: 3 triangles inverted (block 7)"
+    assert str(WindowStatus(Status.STEP_BUDGET)) == "step budget"
+    assert WindowStatus.parse("diverged: x (block 4)").failed and not WindowStatus.parse("stalled").converged
+    with pytest.raises(ValueError, match="not a window status"):
+        WindowStatus.parse("done")
+
+
+def test_routes_are_objects_looked_up_in_one_table():
+    assert I.route("fire") is I.ROUTES["fire"] is I.FIRE and I.route("euler") is I.EULER
+    custom = I.Fire(f_dec=0.4)
+    assert I.route(custom) is custom and custom != I.FIRE and hash(custom) != hash(I.FIRE)
+    assert I.PARTICLE_ROUTES == ("euler", "fire")
+    with pytest.raises(ValueError, match=r"route must be one of \('euler', 'fire', 'precond'\), got 'rk4'"):
+        I.route("rk4")
+    with pytest.raises(ValueError, match="for umbrella windows, got 'precond'"):
+        I.route("precond", particles=True, where="for umbrella windows")
+    with pytest.raises(ValueError, match="or an integrator object; .* has no 'init'"):
+        I.route(object())
+    with pytest.raises(ValueError, match="beta"):
+        I.SmoothedHeavyBall(beta=1.0)
+
+
+def _window_batch(W=3):
+    return U.single_particle_windows([0.2, 0.4, 0.6][:W], radius=0.3, level=2, start="touching")
+
+
+def test_restart_puts_only_the_masked_windows_at_rest():
+    b = _window_batch()
+    fs = jax.vmap(I.FIRE.init)(b.state, b.params)
+    fs = dataclasses.replace(fs, v=jnp.ones_like(fs.v), vc=jnp.ones_like(fs.vc), alpha=jnp.full((3,), 0.05))
+    r = I.FIRE.restart(fs, jnp.asarray([True, False, True]))
+    np.testing.assert_array_equal(np.asarray(r.v)[[0, 2]], 0.0)
+    np.testing.assert_array_equal(np.asarray(r.v)[1], 1.0)
+    np.testing.assert_array_equal(np.asarray(r.alpha), [I.FIRE.alpha0, 0.05, I.FIRE.alpha0])
+    np.testing.assert_array_equal(np.asarray(r.vc), 1.0)            # the particle velocity is kept
+    pc = I.PRECOND.init(jax.tree_util.tree_map(lambda a: a[0], b.state), None)
+    pc = dataclasses.replace(pc, v=jnp.ones_like(pc.v))
+    assert float(jnp.max(jnp.abs(I.PRECOND.restart(pc, True).v))) == 0.0
+    assert I.EULER.restart(b.state, jnp.asarray([True] * 3)) is b.state
+
+
+@pytest.mark.parametrize("integ", [I.EULER, I.FIRE, I.PRECOND], ids=lambda i: i.name)
+def test_carry_to_named_arrays_and_back(integ):
+    m = jv.icosphere(1)
+    s = D.init_state(m.vertices)
+    c = integ.init(s, D.make_params())
+    arrays = integ.to_arrays(c)
+    assert {"x", "centers", "step", "time"} <= set(arrays)
+    back = integ.from_arrays(arrays, c)
+    for a, b in zip(jax.tree_util.tree_leaves(c), jax.tree_util.tree_leaves(back)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        assert a.dtype == b.dtype
+    if integ is not I.EULER:
+        with pytest.raises(ValueError, match=f"not run with route '{integ.name}'"):
+            integ.from_arrays(I.EULER.to_arrays(s), c)
+
+
+def test_a_parameter_sweep_does_not_retrace_the_block():
+    m = jv.icosphere(1)
+    s, t = D.init_state(m.vertices), D.Terms(bending=True, area=True)
+    I.run_block(I.FIRE.init(s, D.make_params()), m.faces, D.make_params(), integrator=I.FIRE, n_steps=3, terms=t)
+    before = I.run_block._cache_size()
+    for kb in (0.02, 0.03):
+        p = D.make_params(kappa_b=kb, dt=0.005)
+        I.run_block(I.FIRE.init(s, p), m.faces, p, integrator=I.FIRE, n_steps=3, terms=t)
+    assert I.run_block._cache_size() == before
+
+
+def test_relax_and_a_lone_window_are_the_same_loop():
+    """driver.relax (W = 1, unbatched block) and run_windows (W = 1, lax.map) step, ramp and remesh
+    a window alike: the same positions after 6 blocks with two remeshes (measured: identical to
+    round-off, max |dx| ~ 1e-16)."""
+    b = _window_batch(1)
+    kw = dict(block_steps=20, max_steps=120, remesh_every=3, e_tol=0.0)
+    win = U.run_windows(b, route="fire", ramp=0.1, batching="map", **kw)[0]
+    s = jax.tree_util.tree_map(lambda a: a[0], b.state)
+    p = jax.tree_util.tree_map(lambda a: a[0], b.params)
+    rel = driver.relax(s, b.faces[0], p, b.terms, route="fire", bias_ramp=0.1, f_tol=np.inf, **kw)
+    assert win["status"] == rel.reason == "step budget" and win["steps"] == rel.last["step"] == 120
+    np.testing.assert_array_equal(win["faces"], rel.faces)
+    np.testing.assert_allclose(win["x"], np.asarray(rel.state.x), rtol=0, atol=1e-13)
+    assert abs(win["chi"] - rel.last["chi_0"]) < 1e-12
+
+
+def test_window_checkpoints_are_named_arrays():
+    seen = []
+    U.run_windows(_window_batch(2), route="fire", block_steps=10, max_steps=20, checkpoint=seen.append)
+    a = seen[-1]
+    assert {"x", "faces", "fire_dt", "fire_v", "stats_energies", "stats_chi", "status", "eff", "n_blocks",
+            "integrator"} <= set(a)
+    assert not any(k.startswith(("carry_", "stats_0")) for k in a)
+    assert a["x"].shape[0] == a["stats_energies"].shape[0] == 2 and a["stats_energies"].shape[1] == 7
+    assert str(a["integrator"]) == "fire" and list(a["status"]) == ["step budget"] * 2
+
+
+def test_loop_options_are_checked_before_anything_compiles():
+    for bad, match in [(dict(block_steps=0), "block_steps"), (dict(e_tol=-1.0), "e_tol"),
+                       (dict(ramp=0.0), "ramp must be positive"), (dict(min_steps=-2), "min_steps"),
+                       (dict(blowup=0.0), "blowup")]:
+        with pytest.raises(ValueError, match=match):
+            engine.LoopOptions(**bad)
