@@ -251,6 +251,6 @@ class RelaxConfig:
         _number(self, "kappa_v", strict=False)
         if self.dt is None:
             object.__setattr__(self, "dt", RELAX_DEFAULT_DT[self.route])
-        _number(self, "dt")
+        _number(self, "dt", example=RELAX_DEFAULT_DT[self.route])
         check_run_options(max_steps=self.max_steps)
         object.__setattr__(self, "max_steps", int(self.max_steps))

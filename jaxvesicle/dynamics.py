@@ -37,7 +37,7 @@ import jax.numpy as jnp
 
 from . import energies as E
 from . import forces as Fo
-from .geometry import Geometry, compute_geometry
+from .geometry import Geometry, compute_geometry, face_areas
 
 __all__ = ["Terms", "Params", "State", "BlockStats", "make_params", "init_state",
            "energy_terms", "total_energy", "compute_forces", "euler_step", "block_stats", "count_inverted",
@@ -77,6 +77,13 @@ class Terms:
       excluded_volume: particle–particle repulsion (needs P >= 2).
       frame: ``"body"`` (particles fixed) or ``"space"`` (particles move).
       force_mode: ``"analytic"`` (paper) or ``"autodiff"`` (exact gradient).
+      adhesion_rule: how the Morse adhesion and chi are integrated (`energies.ADHESION_RULES`):
+        ``"vertex"`` (eq. 14, the paper's) or ``"quadN"`` (each triangle by an N-point rule of
+        the interpolated distance; the equilibrium mode's).
+      normal_forces: project every membrane force on its vertex normal,
+        ``f_i -> (f_i . n_i) n_i`` (the equilibrium mode: tangential placement is left to the
+        remesher, as in continuum membrane codes). The fixed points are the states where
+        every normal force vanishes; the particle forces are not projected.
     """
 
     bending: bool = True
@@ -87,8 +94,12 @@ class Terms:
     excluded_volume: bool = False
     frame: str = "body"
     force_mode: str = "analytic"
+    adhesion_rule: str = "vertex"
+    normal_forces: bool = False
 
     def __post_init__(self):
+        if self.adhesion_rule not in E.ADHESION_RULES:
+            raise ValueError(f"adhesion_rule must be one of {E.ADHESION_RULES}, got {self.adhesion_rule!r}")
         if self.frame not in ("body", "space"):
             raise ValueError(f"frame must be 'body' or 'space', got {self.frame!r}")
         if self.force_mode not in Fo.FORCE_MODES:
@@ -268,10 +279,17 @@ def _distances(x, centers, radius):
     return rhat, dist - radius[:, None]
 
 
-def _chis(geom, x, centers, p: Params):
+def _unit_adhesions(geom, x, centers, faces, p: Params, t: Terms):
+    """``E_ad,p / U_p`` of every particle ``(P,)`` by the rule of ``t.adhesion_rule``."""
     _, d = _distances(x, centers, p.radius)
-    e = jnp.sum(E.morse(d, 1.0, p.rho[:, None]) * geom.vertex_area[None, :], axis=1)
-    return E.chi_from_unit_adhesion(e, p.radius)
+    if t.adhesion_rule == "vertex":
+        return jnp.sum(E.morse(d, 1.0, p.rho[:, None]) * geom.vertex_area[None, :], axis=1)
+    return jax.vmap(lambda dp, rho: E.unit_adhesion_quadrature(geom.face_area, dp, faces, rho, t.adhesion_rule))(
+        d, p.rho)
+
+
+def _chis(geom, x, centers, faces, p: Params, t: Terms):
+    return E.chi_from_unit_adhesion(_unit_adhesions(geom, x, centers, faces, p, t), p.radius)
 
 
 def energy_terms(x, centers, faces, p: Params, t: Terms, geom: Geometry | None = None):
@@ -282,7 +300,7 @@ def energy_terms(x, centers, faces, p: Params, t: Terms, geom: Geometry | None =
     ea = E.area_from_geometry(g, p.kappa_a, p.A0) if t.area else zero
     ev = E.volume_from_geometry(g, p.kappa_v, p.V0) if t.volume else zero
     if t.adhesion:
-        chi = _chis(g, x, centers, p)
+        chi = _chis(g, x, centers, faces, p, t)
         ead = -jnp.sum(chi * 4.0 * jnp.pi * p.U * p.radius ** 2)
     else:
         chi = jnp.zeros((0,), x.dtype)
@@ -299,24 +317,48 @@ def total_energy(x, centers, faces, p: Params, t: Terms):
     return e[6] + e[4]
 
 
+def _bias_scale(g, x, centers, faces, p: Params, t: Terms):
+    """``(P,)`` factor ``1 - k_chi (chi - chi*) / (4 pi U R_p^2)`` of the biased adhesion forces."""
+    if not t.bias:
+        return jnp.ones((t.n_particles,), x.dtype)
+    chi = _chis(g, x, centers, faces, p, t)
+    return 1.0 - p.k_chi * (chi - p.chi_target) / (4.0 * jnp.pi * p.U * p.radius ** 2)
+
+
+def _quadrature_adhesion_forces(x, centers, faces, p: Params, t: Terms, scale):
+    """Membrane ``(V, 3)`` and particle ``(P, 3)`` forces of the triangle-quadrature adhesion
+    (times the bias factor ``scale``): minus its exact gradient."""
+    def energy(xx, cc):
+        area = face_areas(xx, faces)
+        d = jax.vmap(lambda c: Fo.unit_vectors(xx, c)[1])(cc) - p.radius[:, None]        # (P, V)
+        e = jax.vmap(lambda dp, rho: E.unit_adhesion_quadrature(area, dp, faces, rho, t.adhesion_rule))(d, p.rho)
+        return jnp.sum(jax.lax.stop_gradient(scale) * p.U * e)
+
+    gx, gc = jax.grad(energy, argnums=(0, 1))(x, centers)
+    return -gx, -gc
+
+
 def compute_forces(x, centers, faces, p: Params, t: Terms, geom: Geometry | None = None):
     """Membrane forces ``(V, 3)`` and particle forces ``(P, 3)``.
 
     Particle forces are the Morse-only reaction (times the bias factor) plus
     excluded volume; they are returned in both frames (the integrator ignores
-    them in the body frame).
+    them in the body frame). With ``t.adhesion_rule`` a quadrature rule, the adhesion
+    forces are minus the exact gradient of the quadrature energy in both force modes; with
+    ``t.normal_forces`` the membrane forces are projected on the vertex normals at the end.
     """
     g = compute_geometry(x, faces) if geom is None else geom
-    P = t.n_particles
+    vertex_rule = t.adhesion_rule == "vertex"
+    fx_ad = None
     if t.adhesion:
-        rhat, d = _distances(x, centers, p.radius)
-        scale = jnp.ones((P,), x.dtype)
-        if t.bias:
-            chi = _chis(g, x, centers, p)
-            scale = 1.0 - p.k_chi * (chi - p.chi_target) / (4.0 * jnp.pi * p.U * p.radius ** 2)
-        dm = E.morse_derivative(d, p.U[:, None], p.rho[:, None]) * scale[:, None]   # (P, V)
-        direct = jnp.einsum("pv,pvk->pvk", dm * g.vertex_area[None, :], rhat)        # (P, V, 3)
-        f_particles = jnp.sum(direct, axis=1)
+        scale = _bias_scale(g, x, centers, faces, p, t)
+        if vertex_rule:
+            rhat, d = _distances(x, centers, p.radius)
+            dm = E.morse_derivative(d, p.U[:, None], p.rho[:, None]) * scale[:, None]   # (P, V)
+            direct = jnp.einsum("pv,pvk->pvk", dm * g.vertex_area[None, :], rhat)        # (P, V, 3)
+            f_particles = jnp.sum(direct, axis=1)
+        else:
+            fx_ad, f_particles = _quadrature_adhesion_forces(x, centers, faces, p, t, scale)
     else:
         f_particles = jnp.zeros((0, 3), x.dtype)
     if t.excluded_volume:
@@ -324,18 +366,20 @@ def compute_forces(x, centers, faces, p: Params, t: Terms, geom: Geometry | None
 
     if t.force_mode == "autodiff":
         fx = -jax.grad(total_energy)(x, centers, faces, p, t)
-        return fx, f_particles
-
-    # all membrane terms in one fused evaluation (one scatter for every per-corner term)
-    w = (jnp.sum(E.morse(d, p.U[:, None], p.rho[:, None]) * scale[:, None], axis=0)   # (V,)
-         if t.adhesion else None)
-    fx = Fo.membrane_from_geometry(
-        g, x, faces,
-        kappa_b=p.kappa_b if t.bending else None, H0=p.H0,
-        kappa_a=p.kappa_a if t.area else None, A0=p.A0,
-        kappa_v=p.kappa_v if t.volume else None, V0=p.V0, area_weights=w)
-    if t.adhesion:
-        fx = fx - jnp.sum(direct, axis=0)
+    else:
+        # all membrane terms in one fused evaluation (one scatter for every per-corner term)
+        w = (jnp.sum(E.morse(d, p.U[:, None], p.rho[:, None]) * scale[:, None], axis=0)   # (V,)
+             if t.adhesion and vertex_rule else None)
+        fx = Fo.membrane_from_geometry(
+            g, x, faces,
+            kappa_b=p.kappa_b if t.bending else None, H0=p.H0,
+            kappa_a=p.kappa_a if t.area else None, A0=p.A0,
+            kappa_v=p.kappa_v if t.volume else None, V0=p.V0, area_weights=w)
+        if t.adhesion:
+            fx = fx - jnp.sum(direct, axis=0) if vertex_rule else fx + fx_ad
+    if t.normal_forces:
+        n = g.vertex_normal
+        fx = jnp.sum(fx * n, axis=-1, keepdims=True) * n
     return fx, f_particles
 
 

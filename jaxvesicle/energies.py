@@ -17,7 +17,10 @@ normalisation ``ENERGY_NORM = 8 pi`` (times kappa_b), the wrapping fraction.
 
 from __future__ import annotations
 
+import math
+
 import jax.numpy as jnp
+import numpy as np
 
 from .geometry import Geometry, compute_geometry
 
@@ -27,6 +30,7 @@ __all__ = [
     "umbrella_bias", "excluded_volume", "reduced_volume", "chi_from_unit_adhesion",
     "bending_from_geometry", "area_from_geometry", "volume_from_geometry",
     "adhesion_from_geometry", "wrapping_fraction_from_geometry",
+    "ADHESION_RULES", "triangle_rule", "unit_adhesion_quadrature", "adhesion_quadrature",
 ]
 
 #: Below ``d = MORSE_LINEAR_BELOW * rho`` (deep penetration into the particle)
@@ -120,6 +124,73 @@ def wrapping_fraction_from_geometry(geom: Geometry, vertices, center, radius, rh
     """``chi = -E_ad / (4 pi U R_p^2)``; independent of U (0 free, 1 fully wrapped)."""
     d = _distance(vertices, center, radius)
     return chi_from_unit_adhesion(jnp.sum(morse(d, 1.0, rho) * geom.vertex_area), radius)
+
+
+# --------------------------------------------------------------------------
+# the adhesion integrated over each triangle (equilibrium mode)
+
+ADHESION_RULES = ("vertex", "quad1", "quad4", "quad9", "quad16", "quad64")
+"""How the Morse adhesion (and chi) is integrated over the membrane:
+
+* ``"vertex"``: eq. (14), ``sum_i morse(d_i) A_i`` with the mixed vertex areas (the paper's);
+* ``"quadN"``: over each triangle by an N-point rule (`triangle_rule`) of the *linearly
+  interpolated distance* ``d(p) = sum_j lambda_j(p) d_j``: ``sum_t A_t sum_q w_q morse(d_q)``.
+  Interpolating d, not the positions, keeps the quadrature points on the membrane's own
+  distance field: the positions of a flat level-3 triangle lying on the particle would put
+  interior points 1.3 rho inside it (measured outside the package).
+
+Both are the same integral of the same potential in the continuum; they differ at the scale
+of one edge, where the Morse range rho = 0.01 sits (the level-4 edge is 0.05)."""
+
+
+def triangle_rule(n_points: int):
+    """The composite midpoint rule with ``n_points = n^2`` points on a triangle (host numpy).
+
+    The triangle is cut into n^2 congruent sub-triangles (n per edge); each point is a
+    sub-triangle's centroid, with weight ``1 / n^2``. Returns ``(bary (Q, 3), weights (Q,))``,
+    barycentric coordinates summing to 1. Exact for linear integrands; second order in the
+    sub-triangle size for smooth ones. ``n_points = 1``: the centroid.
+    """
+    n = int(round(math.sqrt(n_points)))
+    if n < 1 or n * n != n_points:
+        raise ValueError(f"a triangle rule has n^2 points (1, 4, 9, 16, ...), got {n_points!r}")
+    pts = []
+    for i in range(n):
+        for j in range(n - i):      # upward sub-triangles: corners (i, j), (i+1, j), (i, j+1) in steps 1/n
+            pts.append(((i + 1.0 / 3.0) / n, (j + 1.0 / 3.0) / n))
+            if i + j < n - 1:       # the downward one beside it: (i+1, j), (i, j+1), (i+1, j+1)
+                pts.append(((i + 2.0 / 3.0) / n, (j + 2.0 / 3.0) / n))
+    a = np.asarray(pts, np.float64)
+    bary = np.stack([1.0 - a[:, 0] - a[:, 1], a[:, 0], a[:, 1]], axis=1)
+    return bary, np.full(len(bary), 1.0 / len(bary))
+
+
+def _rule_points(rule: str) -> int:
+    if rule not in ADHESION_RULES or rule == "vertex":
+        raise ValueError(f"a quadrature rule must be one of {ADHESION_RULES[1:]}, got {rule!r}")
+    return int(rule[4:])
+
+
+def unit_adhesion_quadrature(face_area, d, faces, rho, rule: str = "quad4"):
+    """``E_ad / U`` by triangle quadrature of the interpolated distance; scalar.
+
+    Args:
+      face_area: ``(F,)`` triangle areas A_t; d: ``(V,)`` distance of each vertex to the
+        particle surface, ``|x_i - c| - R_p`` (length); faces: ``(F, 3)`` int; rho: range;
+      rule: ``"quadN"`` of `ADHESION_RULES`.
+
+    Returns ``sum_t A_t sum_q w_q morse(sum_j lambda_qj d_tj, 1, rho)`` (area).
+    """
+    bary, w = triangle_rule(_rule_points(rule))
+    dq = d[faces] @ jnp.asarray(bary.T, d.dtype)                # (F, Q)
+    return jnp.sum(face_area * (morse(dq, 1.0, rho) @ jnp.asarray(w, d.dtype)))
+
+
+def adhesion_quadrature(vertices, faces, center, radius, U, rho, rule: str = "quad4"):
+    """Morse adhesion of the membrane with one particle, integrated over each triangle
+    (`ADHESION_RULES`); scalar. Arguments as `adhesion`; ``chi = -E / (4 pi U R_p^2)``."""
+    g = compute_geometry(vertices, faces)
+    return U * unit_adhesion_quadrature(g.face_area, _distance(vertices, center, radius), faces, rho, rule)
 
 
 # --------------------------------------------------------------------------

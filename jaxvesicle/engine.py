@@ -17,8 +17,9 @@ budget, its recorder); none of them repeats a step of the loop::
         the route's inertia restarted where the mesh moved
         checkpoint(named arrays)                       # resumable, bit-identical
 
-Convergence of a window (all on ``patience`` consecutive blocks, and the effective umbrella
-target equal to chi*):
+Two convergence tests (`LoopOptions.test`), both with the effective umbrella target equal to chi*:
+
+``"rate"`` (the paper preset's), on ``patience`` consecutive blocks:
 
 * ``energy_rate = |E(t) - E(t - T_block)| / (|E(t)| T_block) < e_tol`` (E with the bias);
 * ``max_i |f_i . n_i| / A_i < f_tol`` (the normal force density);
@@ -26,7 +27,18 @@ target equal to chi*):
 
 A window that passes with less fictitious time than the route allows
 (``integrator.stalled``: FIRE's step collapsed at a discontinuity of the force field) is
-``STALLED``, not converged.
+``STALLED``, not converged. The rate test can pass while the energy still falls steadily
+(measured under Euler in the umbrella windows), so it does not mean equilibrium.
+
+``"equilibrium"`` (the equilibrium mode's): relax, then remesh, until the remesh no longer
+moves the state. A window is *relaxed* after a block whose normal force density
+``max_i |f_i . n_i| / A_i < f_tol``; it is then remeshed at once, and its energy just before
+that remesh is recorded. It is ``CONVERGED`` when it is relaxed and the last
+``fixed_point_cycles + 1`` recorded energies (consecutive relaxed remeshes) differ from one to
+the next by at most ``fixed_point_tol`` relative: a fixed point of relax-then-remesh, which is
+an equilibrium of the forces on a mesh that the remesher no longer changes. A window not
+relaxed ``remesh_every`` blocks after its last remesh is remeshed anyway, and the record starts
+again. At the step budget a window whose route's step had collapsed is ``STALLED``.
 """
 
 from __future__ import annotations
@@ -109,6 +121,10 @@ class WindowStatus:
 RUNNING = WindowStatus(Status.RUNNING)
 
 
+TESTS = ("rate", "equilibrium")
+"""The convergence tests of `LoopOptions.test` (module docstring)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class LoopOptions:
     """The loop's settings (validated once, before anything compiles).
@@ -131,6 +147,11 @@ class LoopOptions:
       rate_from_start: the first block's energy rate is measured against the start's energy
         (`driver.relax`); False: the first block has no rate and cannot count towards the
         streak (the umbrella windows).
+      test: ``"rate"`` or ``"equilibrium"`` (module docstring). With ``"equilibrium"``,
+        ``remesh_every`` is the most blocks a window goes between remeshes while not relaxed
+        (0: no limit), and e_tol, chi_tol and patience are not used.
+      fixed_point_tol, fixed_point_cycles: the equilibrium test's relative change of the
+        energy just before consecutive remeshes, and over how many remesh cycles.
     """
 
     block_steps: int = 100
@@ -148,8 +169,20 @@ class LoopOptions:
     blowup: float = 100.0
     ramp: float | None = None
     rate_from_start: bool = True
+    test: str = "rate"
+    fixed_point_tol: float = 1e-4
+    fixed_point_cycles: int = 2
 
     def __post_init__(self):
+        if self.test not in TESTS:
+            raise ValueError(f"test must be one of {TESTS}, got {self.test!r}")
+        if not self.fixed_point_tol >= 0:
+            raise ValueError(f"fixed_point_tol must be >= 0, got {self.fixed_point_tol!r}")
+        if int(self.fixed_point_cycles) != self.fixed_point_cycles or self.fixed_point_cycles < 1:
+            raise ValueError(f"fixed_point_cycles must be a positive integer, got {self.fixed_point_cycles!r}")
+        if self.test == "equilibrium" and not math.isfinite(self.f_tol):
+            raise ValueError("the equilibrium test needs a finite f_tol (the normal force density of a relaxed "
+                             "window), e.g. f_tol=1e-3")
         check_run_options(block_steps=self.block_steps, max_steps=self.max_steps, remesh_every=self.remesh_every,
                           remesh_min_angle=self.remesh_min_angle, f_tol=self.f_tol, e_tol=self.e_tol,
                           chi_tol=self.chi_tol, patience=self.patience)
@@ -291,7 +324,9 @@ class BlockReport:
         targets of this block and of the next. repaired ``(W,)``: windows remeshed after this
         block to repair inverted triangles. active ``(W,)``: the windows this block advanced.
         faces ``(W, F, 3)``: the connectivity the block ran on. n_flipped ``(W,)``: edge flips
-        of all remeshes so far. wall_s: seconds since the loop started.
+        of all remeshes so far. wall_s: seconds since the loop started. request ``(W,)``: the
+        windows the equilibrium test remeshes after this block; e_pre ``(W, cycles + 1)``:
+        their recorded pre-remesh energies (NaN: not yet).
     """
 
     block: int
@@ -308,6 +343,8 @@ class BlockReport:
     faces: np.ndarray
     n_flipped: np.ndarray
     wall_s: float
+    request: np.ndarray
+    e_pre: np.ndarray
 
 
 @dataclasses.dataclass
@@ -320,7 +357,9 @@ class LoopResult:
       stats: the last `dynamics.BlockStats` of each window (numpy; None if no block ran).
       faces ``(W, F, 3)``; status: W `WindowStatus`; eff ``(W, P)``; chi ``(W, P)``;
       rates ``(W,)``; repairs, n_flipped ``(W,)``; fail_step ``(W,)``: the last good step of a
-      diverged window (-1 otherwise); n_blocks; compile_s: wall time of the first block
+      diverged window (-1 otherwise); n_cycles ``(W,)``: remeshes; e_pre ``(W, cycles + 1)``:
+      the last pre-remesh energies of the equilibrium test; last_nfd ``(W,)``: the normal
+      force density of the last block; n_blocks; compile_s: wall time of the first block
       (compilation included); wall_s: of the whole loop.
     """
 
@@ -335,13 +374,15 @@ class LoopResult:
     repairs: np.ndarray
     n_flipped: np.ndarray
     fail_step: np.ndarray
+    n_cycles: np.ndarray
+    e_pre: np.ndarray
     n_blocks: int
     compile_s: float
     wall_s: float
 
 
 _LOOP_KEYS = ("streak", "e_prev", "t_prev", "chi", "rates", "eff", "repairs", "e0", "scale", "n_flipped",
-              "fail_step")
+              "fail_step", "since_remesh", "e_pre", "n_cycles")
 
 
 def _start(state, faces, params, terms, W):
@@ -381,8 +422,9 @@ def _restore(integrator, carry, resume, W):
 def _judge(w, st, new_state, loop, status, opts, integrator, targets, dts, n_blocks):
     """The host's verdict on window ``w`` after a block: updates ``loop`` and ``status`` in place.
 
-    Returns ``(keep_old, repair)``: whether the window falls back to the block's start, and
-    whether it is to be remeshed now to repair inverted triangles.
+    Returns ``(keep_old, repair, request)``: whether the window falls back to the block's
+    start, whether it is to be remeshed now to repair inverted triangles, and whether the
+    equilibrium test asks for its remesh now.
     """
     bad, inv = int(st.first_bad_step[w]), int(st.n_inverted[w])
     en = np.asarray(st.energies[w])
@@ -399,7 +441,7 @@ def _judge(w, st, new_state, loop, status, opts, integrator, targets, dts, n_blo
     if cause is not None:
         status[w] = WindowStatus(Status.DIVERGED, cause, n_blocks)
         loop["fail_step"][w] = bad - 1 if bad >= 0 else int(np.asarray(new_state.step)[w])
-        return True, False
+        return True, False, False
     tnow = float(np.asarray(new_state.time)[w])
     block_time = tnow - loop["t_prev"][w]
     e_prev = loop["e_prev"][w]
@@ -408,30 +450,59 @@ def _judge(w, st, new_state, loop, status, opts, integrator, targets, dts, n_blo
     dchi = float(np.max(np.abs(chi_new - loop["chi"][w]), initial=0.0))
     loop["e_prev"][w], loop["t_prev"][w], loop["chi"][w], loop["rates"][w] = etot, tnow, chi_new, rate
     at_target = bool(np.all(loop["eff"][w] == targets[w]))
-    ok = (at_target and rate < opts.e_tol and dchi < opts.chi_tol and not repair
-          and float(st.max_normal_force_density[w]) < opts.f_tol)
-    loop["streak"][w] = loop["streak"][w] + 1 if ok else 0
     step = int(np.asarray(new_state.step)[w])
-    if loop["streak"][w] >= opts.patience and step >= opts.min_steps:
-        stalled = integrator.stalled(block_time, opts.block_steps, dts[w])
-        status[w] = WindowStatus(Status.STALLED if stalled else Status.CONVERGED)
-    elif step >= opts.max_steps:
-        status[w] = WindowStatus(Status.STEP_BUDGET)
+    nfd = float(st.max_normal_force_density[w])
+    request = False
+    if opts.test == "rate":
+        ok = at_target and rate < opts.e_tol and dchi < opts.chi_tol and not repair and nfd < opts.f_tol
+        loop["streak"][w] = loop["streak"][w] + 1 if ok else 0
+        if loop["streak"][w] >= opts.patience and step >= opts.min_steps:
+            stalled = integrator.stalled(block_time, opts.block_steps, dts[w])
+            status[w] = WindowStatus(Status.STALLED if stalled else Status.CONVERGED)
+        elif step >= opts.max_steps:
+            status[w] = WindowStatus(Status.STEP_BUDGET)
+    else:
+        request = _equilibrium_verdict(w, etot, nfd, at_target and not repair, step, block_time, loop, status,
+                                       opts, integrator, dts)
     if opts.ramp is not None:
         loop["eff"][w] = ramped_targets(targets[w], chi_new, opts.ramp)
-    return False, repair
+    return False, repair, request
 
 
-def _remesh(carry, faces, status, repair, n_inverted, integrator, params, opts, n_blocks, loop, old_carry):
-    """Remesh the windows that need it (schedule, slivers, repair); returns ``(carry, faces, failed)``."""
+def _equilibrium_verdict(w, etot, nfd, eligible, step, block_time, loop, status, opts, integrator, dts) -> bool:
+    """The equilibrium test of window ``w`` (module docstring); returns whether to remesh it now."""
+    loop["since_remesh"][w] += 1
+    request = False
+    if eligible and nfd < opts.f_tol:          # relaxed: record the energy before this remesh
+        ep = loop["e_pre"][w]
+        ep[:-1], ep[-1] = ep[1:].copy(), etot
+        steps_ok = np.abs(np.diff(ep)) <= opts.fixed_point_tol * np.abs(ep[1:])
+        if bool(np.all(np.isfinite(ep))) and bool(np.all(steps_ok)) and step >= opts.min_steps:
+            status[w] = WindowStatus(Status.CONVERGED)
+            return False
+        request = True
+    elif opts.remesh_every and loop["since_remesh"][w] >= opts.remesh_every:
+        loop["e_pre"][w][:] = np.nan           # an unrelaxed cycle: the fixed-point record starts again
+        request = True
+    if step >= opts.max_steps:
+        stalled = integrator.stalled(block_time, opts.block_steps, dts[w])
+        status[w] = WindowStatus(Status.STALLED if stalled else Status.STEP_BUDGET)
+        request = False
+    return request
+
+
+def _remesh(carry, faces, status, repair, request, n_inverted, integrator, params, opts, n_blocks, loop,
+            old_carry):
+    """Remesh the windows that need it (schedule or the equilibrium test's request, slivers,
+    repair); returns ``(carry, faces, failed)``."""
     W = len(status)
-    scheduled = bool(opts.remesh_every) and n_blocks % opts.remesh_every == 0
-    if not (scheduled or opts.remesh_min_angle > 0 or repair.any()):
+    scheduled = opts.test == "rate" and bool(opts.remesh_every) and n_blocks % opts.remesh_every == 0
+    if not (scheduled or request.any() or opts.remesh_min_angle > 0 or repair.any()):
         return carry, faces, np.zeros(W, bool)  # positions reach the host only for a remesh
     cur = integrator.state_of(carry)
     xs, centers, radii = np.asarray(cur.x), np.asarray(cur.centers), np.asarray(params.radius)
     need = np.array([(status[w].running or repair[w]) and (
-        scheduled or repair[w] or (opts.remesh_min_angle > 0 and np.degrees(
+        scheduled or request[w] or repair[w] or (opts.remesh_min_angle > 0 and np.degrees(
             np.min(R.corner_angles(xs[w], faces[w]))) < opts.remesh_min_angle)) for w in range(W)])
     failed = np.zeros(W, bool)
     if not need.any():
@@ -440,6 +511,7 @@ def _remesh(carry, faces, status, repair, n_inverted, integrator, params, opts, 
     for w in np.flatnonzero(need):
         new_x[w], new_f[w], info = R.regularize(xs[w], faces[w], flips=opts.flips, averaging=opts.averaging)
         loop["n_flipped"][w] += info["n_flipped"]
+        loop["since_remesh"][w], loop["n_cycles"][w] = 0, loop["n_cycles"][w] + 1
         # averaging at the kinked contact line can push vertices into a particle
         new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w])
         if repair[w]:
@@ -501,7 +573,8 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
                 "t_prev": np.asarray(state.time, np.float64).reshape(W).copy(), "chi": chi0,
                 "rates": np.full(W, np.inf), "repairs": np.zeros(W, int), "e0": e0,
                 "scale": np.maximum(np.abs(e0), np.asarray(E.energy_norm(kb), np.float64)),
-                "n_flipped": np.zeros(W, int), "fail_step": np.full(W, -1),
+                "n_flipped": np.zeros(W, int), "fail_step": np.full(W, -1), "since_remesh": np.zeros(W, int),
+                "e_pre": np.full((W, opts.fixed_point_cycles + 1), np.nan), "n_cycles": np.zeros(W, int),
                 "eff": (ramped_targets(targets, chi0, opts.ramp) if terms.bias and opts.ramp is not None
                         else targets.copy())}
         stats, status, n_blocks = None, [RUNNING] * W, 0
@@ -521,10 +594,10 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
         new_state = integrator.state_of(new_carry)
         block_time = np.asarray(new_state.time, np.float64).reshape(W) - loop["t_prev"]
         active = np.array([s.running for s in status])
-        keep_old, repair = ~active, np.zeros(W, bool)
+        keep_old, repair, request = ~active, np.zeros(W, bool), np.zeros(W, bool)
         for w in np.flatnonzero(active):
-            keep_old[w], repair[w] = _judge(w, st, new_state, loop, status, opts, integrator, targets, dts,
-                                            n_blocks)
+            keep_old[w], repair[w], request[w] = _judge(w, st, new_state, loop, status, opts, integrator, targets,
+                                                        dts, n_blocks)
         old_carry, old_stats = carry, stats
         if keep_old.any():
             new_carry = _select(keep_old, new_carry, carry)
@@ -535,9 +608,10 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
                                  chi=loop["chi"].copy(), energy_rate=loop["rates"].copy(),
                                  block_time=block_time, eff_used=eff_used,
                                  eff=loop["eff"].copy(), repaired=repair.copy(), active=active, faces=faces,
-                                 n_flipped=loop["n_flipped"].copy(), wall_s=_time.perf_counter() - t_start))
-        carry, faces, failed = _remesh(carry, faces, status, repair, st.n_inverted, integrator, params, opts,
-                                       n_blocks, loop, old_carry)
+                                 n_flipped=loop["n_flipped"].copy(), wall_s=_time.perf_counter() - t_start,
+                                 request=request.copy(), e_pre=loop["e_pre"].copy()))
+        carry, faces, failed = _remesh(carry, faces, status, repair, request, st.n_inverted, integrator, params,
+                                       opts, n_blocks, loop, old_carry)
         if failed.any():  # the remesh could not repair them: back to the block's start
             carry = _select(failed, carry, old_carry)
             stats = jax.tree_util.tree_map(np.asarray, _select(failed, stats, old_stats)) \
@@ -546,5 +620,6 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
             checkpoint(_checkpoint_arrays(integrator, carry, stats, faces, status, n_blocks, loop))
     return LoopResult(carry=carry, state=integrator.state_of(carry), stats=stats, faces=faces, status=status, eff=loop["eff"], chi=loop["chi"],
                       rates=loop["rates"], repairs=loop["repairs"], n_flipped=loop["n_flipped"],
-                      fail_step=loop["fail_step"], n_blocks=n_blocks, compile_s=compile_s,
+                      fail_step=loop["fail_step"], n_cycles=loop["n_cycles"], e_pre=loop["e_pre"],
+                      n_blocks=n_blocks, compile_s=compile_s,
                       wall_s=_time.perf_counter() - t_start)

@@ -69,6 +69,7 @@ from typing import Any, Callable
 import numpy as np
 
 from . import dynamics as D
+from .engine import Status, WindowStatus
 from . import energies as E
 from .geometry import total_area, vertex_normals
 from .host_geometry import SITES, enclosed_volume
@@ -699,21 +700,21 @@ class _SceneRun:
         self.save(extra)
 
 
-def _stage_status(err, scene, active_idx) -> str:
+def _stage_status(err, scene, active_idx) -> WindowStatus:
     """The status of a stage that raised `driver.DivergenceError`: diverged, or stopped when two
     particles squeezed the membrane between them to nothing."""
-    status = f"diverged: {err}"
     touching = _touching_pair(np.asarray(err.state.centers), [scene.particles[i] for i in active_idx])
-    if touching is not None:
-        (a, b), dist, lim = touching
-        status = (f"stopped: particles {active_idx[a] + 1} and {active_idx[b] + 1} in contact through "
-                  f"the membrane (distance {dist:.4f} < {lim:.4f}): the membrane between them is "
-                  f"squeezed to nothing, where the paper expects fusion; the model cannot go on ({err})")
-    return status
+    if touching is None:
+        return WindowStatus(Status.DIVERGED, str(err))
+    (a, b), dist, lim = touching
+    return WindowStatus(Status.STOPPED, f"particles {active_idx[a] + 1} and {active_idx[b] + 1} in contact through "
+                                        f"the membrane (distance {dist:.4f} < {lim:.4f}): the membrane between "
+                                        f"them is squeezed to nothing, where the paper expects fusion; the model "
+                                        f"cannot go on ({err})")
 
 
 def _run_stage(rec: _SceneRun, k, x, faces, step0, time0, dtype, relax_ck, stage_budget, progress):
-    """Stage ``k`` of the scene's protocol through `driver.relax`; returns ``(status, state, faces)``."""
+    """Stage ``k`` of the scene's protocol through `driver.relax`; returns ``(WindowStatus, state, faces)``."""
     import jax.numpy as jnp
 
     from . import driver
@@ -746,7 +747,7 @@ def _run_stage(rec: _SceneRun, k, x, faces, step0, time0, dtype, relax_ck, stage
                            bias_ramp=dyn["bias_ramp"] if terms.bias else None, callback=callback,
                            checkpoint=lambda d: rec.stage_checkpoint(d, k, active_idx, budget, last_t),
                            resume=relax_ck)
-        status, st, faces_new = res.reason, res.state, res.faces
+        status, st, faces_new = res.status, res.state, res.faces
     except driver.DivergenceError as err:
         status, st, faces_new = _stage_status(err, scene, active_idx), err.state, err.faces
     rec.centers[active_idx] = np.asarray(st.centers)
@@ -786,7 +787,7 @@ def _summary(rec: _SceneRun, step0, time0, wall) -> dict:
         "E_bending_norm": last["E_bending_norm"] if last else None,
         "E_total_norm": last["E_total_norm"] if last else None,
         "reduced_volume": last["reduced_volume"] if last else None,
-        "converged": len(ss) == len(scene.stages) and all(s == "converged" for s in ss),
+        "converged": len(ss) == len(scene.stages) and all(WindowStatus.parse(s).converged for s in ss),
         "stages": [{"name": s.name, "status": ss[i] if i < len(ss) else "not run"}
                    for i, s in enumerate(scene.stages)],
         "steps": step0, "time": time0, "centers": rec.centers.tolist(),
@@ -862,11 +863,11 @@ def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int 
         relax_ck = None
         x, faces = np.asarray(st.x, np.float64), np.asarray(faces)
         step0, time0 = int(st.step), float(st.time)
-        rec.stage_status.append(status)
+        rec.stage_status.append(str(status))
         rec.add_frame(x, faces, rec.centers, time0, step0, k)
         rec.save({"stage": np.asarray(k), "stage_done": np.asarray(True), "stage_budget": np.asarray(step0),
                   "x": x, "faces": faces, "step": np.asarray(step0), "time": np.asarray(time0)})
-        if status.startswith(("diverged", "stopped")):
+        if status.failed:
             break
     _write_outputs(rec, x, faces)
     summary = _summary(rec, step0, time0, _time.perf_counter() - t_wall)

@@ -270,7 +270,8 @@ def _frozen_window_numbers(stats, final, faces, params, eff, terms, status):
 def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=20_000,
                 remesh_every=5, remesh_min_angle=DEFAULT_REMESH_MIN_ANGLE, averaging="tangential",
                 flips=True, ramp=None, repair_inverted=False,
-                f_tol=math.inf, e_tol=1e-4, chi_tol=2e-3, patience=2,
+                f_tol=math.inf, e_tol=1e-4, chi_tol=2e-3, patience=2, test="rate", fixed_point_tol=1e-4,
+                fixed_point_cycles=2,
                 devices=None, batching=None, callback=None, checkpoint=None, resume=None):
     """Run every window to convergence (or the step budget) in one batch.
 
@@ -348,7 +349,9 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     opts = engine.LoopOptions(block_steps=block_steps, max_steps=max_steps, remesh_every=remesh_every,
                               remesh_min_angle=remesh_min_angle, averaging=averaging, flips=flips,
                               repair_inverted=repair_inverted, f_tol=f_tol, e_tol=e_tol, chi_tol=chi_tol,
-                              patience=patience, ramp=ramp, rate_from_start=False)  # before anything compiles
+                              patience=patience, ramp=ramp, rate_from_start=False, test=test,
+                              fixed_point_tol=fixed_point_tol,
+                              fixed_point_cycles=fixed_point_cycles)  # before anything compiles
     terms, params = batch.terms, batch.params
     norm = float(E.energy_norm(float(np.asarray(params.kappa_b).reshape(-1)[0])))
 
@@ -375,7 +378,9 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
             "E_volume": e["E_volume"], "E_adhesion": e["E_adhesion"], "E_bias": e["E_bias"],
             "E_total_norm": e["E_total"] / norm, "E_bending_norm": e["E_bending"] / norm,
             "steps": int(steps[w]), "converged": status[w].converged,
-            "status": str(status[w]), "repairs": int(res.repairs[w]),
+            "status": str(status[w]), "repairs": int(res.repairs[w]), "remeshes": int(res.n_cycles[w]),
+            "max_normal_force_density": float(res.stats.max_normal_force_density[w]),
+            "pre_remesh_energies": [float(e) for e in res.e_pre[w] if np.isfinite(e)],
             "area_strain": float(total_area(x_all[w], faces[w]) / float(np.asarray(params.A0)[w]) - 1.0),
             "x": x_all[w], "faces": faces[w], "centers": c_all[w],
         })

@@ -312,7 +312,7 @@ LANDSCAPE = [
         from IPython.display import Image, display
 
         import jaxvesicle as jv
-        from jaxvesicle.landscape import run_landscape
+        from jaxvesicle.landscape import LandscapeConfig, run_landscape
         from jaxvesicle.plots import plot_mesh
 
         T0 = time.perf_counter()
@@ -326,8 +326,9 @@ LANDSCAPE = [
                 print(f"block {info['block']:3d}  chi {np.round(info['chi'], 3)}  {info['status']}")
 
 
-        rows = run_landscape(out_dir, level=LEVEL, targets=TARGETS, max_steps=MAX_STEPS,
-                             block_steps=BLOCK_STEPS, rho=RHO, radius=RADIUS, side=SIDE, progress=progress)
+        config = LandscapeConfig(level=LEVEL, targets=TARGETS, max_steps=MAX_STEPS, block_steps=BLOCK_STEPS,
+                                 rho=RHO, radius=RADIUS, side=SIDE)  # checked here, before anything runs
+        rows = run_landscape(out_dir, config, progress=progress)
         print(f"\\n{'chi*':>5} {'chi':>6} {'E_total/8pi kb':>15} {'E_b/8pi kb':>11}  status")
         for r in rows:
             print(f"{r['chi_target']:5.2f} {r['chi']:6.3f} {r['E_total_norm']:15.3f} "
@@ -515,9 +516,10 @@ BICONCAVE = [
 
 
         def keep_shape(loop):
-            if loop["block"] % every == 0:
-                snapshots.append((float(loop["state_time"]), np.asarray(loop["state_x"]),
-                                  np.asarray(loop["faces"]), np.asarray(loop["state_centers"])[0]))
+            # the loop's checkpoint: named arrays with a leading window axis (one window here)
+            if int(loop["n_blocks"]) % every == 0:
+                snapshots.append((float(loop["time"][0]), np.asarray(loop["x"][0]),
+                                  np.asarray(loop["faces"][0]), np.asarray(loop["centers"][0])[0]))
 
 
         res = driver.relax(D.init_state(x0, center[None]), faces0, params, terms, route="euler",

@@ -32,8 +32,9 @@ def test_spontaneous_curvature():
     x, f = sphere(4)
     # H = 1 everywhere: E_b = 2 kb (1 - H0)^2 A
     A = geometry.total_area(x, f)
-    np.testing.assert_allclose(energies.bending(x, f, KB, H0=1.0), 0.0, atol=1e-8)
-    np.testing.assert_allclose(energies.bending(x, f, KB, H0=-1.0), 2 * KB * 4 * A, rtol=1e-4)
+    np.testing.assert_allclose(energies.bending(x, f, KB, H0=1.0), 0.0, atol=2e-11)   # measured 3.2e-12, margin 6x
+    # measured rel. 1.75e-6 (H on the level-4 icosphere), margin 6x
+    np.testing.assert_allclose(energies.bending(x, f, KB, H0=-1.0), 2 * KB * 4 * A, rtol=1e-5)
 
 
 def test_area_and_volume_penalties():
@@ -57,8 +58,9 @@ def test_morse_kernel():
                                    energies.morse_derivative(d, U, rho), rtol=1e-12, atol=1e-12)
     # continuity at the join
     d0 = energies.MORSE_LINEAR_BELOW * rho
+    # measured rel. 4.0e-10 (the slope across the 2e-12 step), margin 5x
     np.testing.assert_allclose(energies.morse(d0 - 1e-12, U, rho), energies.morse(d0 + 1e-12, U, rho),
-                               rtol=1e-8)
+                               rtol=2e-9)
     assert abs(float(energies.morse(1.0, U, rho))) < 1e-40
 
 

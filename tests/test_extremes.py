@@ -54,11 +54,14 @@ def no_compile(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("a block was compiled before the input was checked")
 
-    def boom_stats(state, faces, p, t, first_bad=None):  # relax jits it with static t
+    def boom_stats(state, faces, p, t, first_bad=None):
         boom()
 
-    monkeypatch.setattr(D, "run_block", boom)
-    monkeypatch.setattr(D, "run_block_fire", boom)
+    from jaxvesicle import engine, integrators
+
+    monkeypatch.setattr(integrators, "run_block", boom)
+    monkeypatch.setattr(engine, "batched_block", boom)        # the loop's block (cached per arguments)
+    monkeypatch.setattr(engine, "energy_terms_jit", boom)     # the loop's start energies
     monkeypatch.setattr(D, "block_stats", boom_stats)
 
 

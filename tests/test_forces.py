@@ -88,7 +88,7 @@ def test_bending_force_vanishes_on_sphere():
 def test_kappa_G_gives_no_force():
     x, f = ellipsoid(3)
     g = forces.autodiff(energies.bending)(x, f, KB, 0.0, 0.7) - forces.autodiff(energies.bending)(x, f, KB)
-    assert float(jnp.max(jnp.abs(g))) < 1e-12
+    assert float(jnp.max(jnp.abs(g))) < 1e-13   # measured 1.1e-14, margin 9x
     np.testing.assert_array_equal(forces.bending(x, f, KB, 0.0, 0.7), forces.bending(x, f, KB))
 
 
@@ -104,8 +104,9 @@ def test_float32_matches_float64(fn):
     args32 = tuple(jnp.asarray(a, jnp.float32) for a in args)
     a32 = getattr(forces, fn)(x32, f, *args32)
     assert a32.dtype == jnp.float32
-    # float32 round-off amplified by the cotangent sums; bending (4th derivative) most
-    tol = {"bending": 2e-3, "area": 1e-4, "volume": 1e-5, "adhesion": 1e-4}[fn]
+    # float32 round-off through the cotangent sums: measured rel. L2 8.4e-7 (bending), 7.5e-6 (area),
+    # 2.9e-7 (volume), 5.1e-6 (adhesion); margin about 6x
+    tol = {"bending": 5e-6, "area": 5e-5, "volume": 2e-6, "adhesion": 3e-5}[fn]
     assert rel_l2(a32.astype(jnp.float64), a64) < tol
 
 

@@ -116,4 +116,4 @@ def test_geometry_is_jittable_and_float32():
 def test_reduced_volume_of_sphere():
     x, f = sphere(5)
     g = geometry.compute_geometry(x, f)
-    np.testing.assert_allclose(energies.reduced_volume(g.area, g.volume), 1.0, rtol=1e-3)
+    np.testing.assert_allclose(energies.reduced_volume(g.area, g.volume), 1.0, rtol=5e-4)   # measured 9.2e-5, margin 5x

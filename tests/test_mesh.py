@@ -151,8 +151,8 @@ def test_surface_of_revolution_of_a_circle_is_a_good_sphere():
     # rings lie on the 2000-segment polyline: off the circle by at most its sagitta (pi/2000)^2/8
     np.testing.assert_allclose(np.linalg.norm(x, axis=1), 1.0, atol=(np.pi / 2000) ** 2 / 8 + 1e-12)
     q = remesh.mesh_quality(x, m.faces)
-    # the faces of icosphere level 3 (1,280) to within 10 %, close to equilateral
-    assert abs(m.n_faces - 1280) < 128, m.n_faces
+    # the faces of icosphere level 3 (1,280), close to equilateral: measured 1,272 (8 off), margin 5x
+    assert abs(m.n_faces - 1280) < 40, m.n_faces
     assert q["min_angle_deg"] > 25.0 and abs(q["mean_edge"] - h) < 0.1 * h
     assert abs(q["area"] - 4 * np.pi) < 0.02 * 4 * np.pi
     assert q["volume"] > 0                                         # turned outward
@@ -176,8 +176,9 @@ def test_stomatocyte_start(level, v):
     x = np.asarray(m.vertices)
     q = remesh.mesh_quality(x, m.faces)
     assert abs(host_geometry.reduced_volume(x, m.faces) - v) < 0.005
-    assert abs(q["area"] - 4 * np.pi) < 1e-9
-    assert abs(m.n_faces - 20 * 4 ** level) < 0.05 * 20 * 4 ** level
+    assert abs(q["area"] - 4 * np.pi) < 2e-14   # rescaled to 4 pi: measured 3.6e-15, margin 5x
+    # measured 8 of 1,280 faces off (level 3), 12 of 5,120 (level 4): margin 3x and 8x
+    assert abs(m.n_faces - 20 * 4 ** level) < 0.02 * 20 * 4 ** level
     assert q["min_angle_deg"] > 25.0
     # an inner sphere hangs inside the outer one: points on the axis at three heights cross the
     # surface four times (outer, inner, inner, outer) — here: vertices near the axis at 4 z-levels
@@ -196,21 +197,51 @@ def test_stomatocyte_rejects_bad_arguments():
         shapes.stomatocyte(3, 0.95)
 
 
+def _profile_chi_by_quad(arcs, zc, radius, rho):
+    """chi of the surface of revolution swept by ``arcs`` (each ``(centre (r, z), radius, a0, a1)``,
+    points ``centre + radius (cos a, sin a)``), by scipy quadrature of the Morse well of eq. (15),
+    written out here: independent of the package's kernel and of the polyline the bisection uses."""
+    from scipy.integrate import quad
+
+    total = 0.0
+    for cen, rad, a0, a1 in arcs:
+        def point(a):
+            return cen[0] + rad * np.cos(a), cen[1] + rad * np.sin(a)
+
+        def integrand(a):   # -morse(d, U=1, rho) dA/da, dA = 2 pi r ds, ds = rad da
+            r, z = point(a)
+            d = np.hypot(r, z - zc) - radius
+            return -(np.exp(-2.0 * d / rho) - 2.0 * np.exp(-d / rho)) * 2.0 * np.pi * r * rad
+
+        lo, hi = min(a0, a1), max(a0, a1)
+        a = np.linspace(lo, hi, 2001)[1:-1]
+        r, z = point(a)
+        well = a[np.hypot(r, z - zc) - radius < 5 * rho][::20]   # break points where the well acts
+        total += quad(integrand, lo, hi, points=well if len(well) else None, limit=500,
+                      epsabs=1e-13, epsrel=1e-12)[0]
+    return total / (4.0 * np.pi * radius ** 2)
+
+
 @pytest.mark.parametrize("side", ["outside", "inside"])
 @pytest.mark.parametrize("chi", [0.2, 0.8])
 def test_wrapped_profile_reaches_its_chi_and_area_with_a_smooth_curve(side, chi):
     arcs, zc, angle, rv = shapes.wrapped_profile(0.3, side, chi)
-    p = shapes._arc_points(arcs, 20000)
-    assert abs(shapes._profile_chi(p, zc, 0.3, 0.01) - chi) < 1e-3
-    assert abs(shapes._profile_reduced_volume(*p.T)[1] - 4 * np.pi) < 1e-4
+    # chi by quadrature on the arcs themselves (the bisection sums a 3,000-point polyline):
+    # measured |chi - target| 1.6e-6 - 3.8e-6 over the four cases, margin 5x
+    assert abs(_profile_chi_by_quad(arcs, zc, 0.3, 0.01) - chi) < 2e-5
+    # the area of each arc's zone in closed form, 2 pi rad |cr (a1 - a0) + rad (sin a1 - sin a0)|:
+    # measured |A - 4 pi| 1.9e-6 - 4.3e-6, margin 5x
+    area = sum(2 * np.pi * r * abs(c[0] * (a1 - a0) + r * (np.sin(a1) - np.sin(a0))) for c, r, a0, a1 in arcs)
+    assert abs(area - 4 * np.pi) < 2e-5
     ends = [(c + r * np.array([np.cos(a0), np.sin(a0)]), c + r * np.array([np.cos(a1), np.sin(a1)]))
             for c, r, a0, a1 in arcs]
     np.testing.assert_allclose(ends[0][0], [0.0, -rv], atol=1e-12)           # the vesicle's south pole
     for k in range(2):                                                        # the arcs join ...
         np.testing.assert_allclose(ends[k][1], ends[k + 1][0], atol=1e-12)
-    seg = np.diff(p, axis=0)
-    seg /= np.linalg.norm(seg, axis=1, keepdims=True)
-    assert np.min(np.sum(seg[1:] * seg[:-1], axis=1)) > np.cos(np.radians(2.0))  # ... without a kink
+        (_, _, b0, b1), (_, _, c0, c1) = arcs[k], arcs[k + 1]                 # ... without a kink:
+        t_end = np.sign(b1 - b0) * np.array([-np.sin(b1), np.cos(b1)])       # the unit tangents meet
+        t_start = np.sign(c1 - c0) * np.array([-np.sin(c0), np.cos(c0)])
+        np.testing.assert_allclose(t_end, t_start, atol=1e-9)
     np.testing.assert_allclose(ends[2][1], [0.0, zc + (0.3 if side == "inside" else -0.3)], atol=1e-12)
     assert arcs[1][1] == pytest.approx(0.3)    # the default rim: the contact curvature radius R_p
 
@@ -237,7 +268,7 @@ def test_wrapped_vesicle_has_the_icosphere_vertex_count_and_its_chi(side):
     mesh.validate_mesh(m.vertices, m.faces)
     assert m.n_vertices == mesh.icosphere(3).n_vertices
     q = remesh.mesh_quality(m.vertices, m.faces)
-    assert q["min_angle_deg"] > 25.0 and abs(q["area"] / (4 * np.pi) - 1) < 5e-4
+    assert q["min_angle_deg"] > 25.0 and abs(q["area"] / (4 * np.pi) - 1) < 2e-5   # measured 2.8e-6, margin 7x
     d = np.linalg.norm(m.vertices - c, axis=1) - 0.3
     _, _, angle, _ = shapes.wrapped_profile(0.3, side, 0.6)
     cap = 2 * np.pi * 0.3 ** 2 * (1 - np.cos(angle)) / (4 * np.pi)    # the cap's share of the area
@@ -249,4 +280,6 @@ def test_wrapped_vesicle_has_the_icosphere_vertex_count_and_its_chi(side):
     assert check_particles(m.vertices, m.faces, c[None], [0.3], 0.01)[0]["side"] == side
     chi = float(energies.wrapping_fraction(jnp.asarray(m.vertices), jnp.asarray(m.faces), jnp.asarray(c), 0.3,
                                            0.01))
-    assert abs(chi - 0.6) < 0.03   # the discrete chi of the mesh (the continuum one is bisected)
+    # the discrete chi of the mesh (the continuum one is bisected): measured 0.6017 outside, 0.6002 inside;
+    # margin 5x
+    assert abs(chi - 0.6) < 0.008

@@ -91,6 +91,7 @@ def test_compute_forces_is_minus_grad_of_total_energy(mode, n_particles, bias, f
     assert _rel(fc, gc) < TOL
 
 
+@pytest.mark.slow   # 17-20 s CPU, nearly all of it compiling the autodiff blocks (the 500 steps take < 1 s)
 def test_autodiff_forces_drive_relax():
     """The autodiff mode through the whole host loop (`driver.relax`): a level-2 prolate with a free
     particle touching its pole (space frame), forward Euler. Euler on the exact gradient is a descent
@@ -102,15 +103,15 @@ def test_autodiff_forces_drive_relax():
     t = D.Terms(bending=True, area=True, n_particles=1, frame="space", force_mode="autodiff")
     p = D.make_params(radius=[R_P], dt=0.002)
     r = driver.relax(s, m.faces, p, t, route="euler", block_steps=50, max_steps=500, remesh_every=0)
-    print([h["E_total"] for h in r.history], [h["chi_0"] for h in r.history], r.last["center_0"])
     assert r.reason == "step budget" and not r.converged and r.last["step"] == 500
     e = np.array([h["E_total"] for h in r.history])
     assert np.all(np.diff(e) < 0), np.diff(e)      # measured: every block -0.018 ... -0.006
     assert e[0] - e[-1] > 0.08                      # measured 0.377 -> 0.278
-    assert r.last["chi_0"] > r.history[0]["chi_0"]  # measured 0.068 -> 0.074 (first rows of a 10-block run)
+    assert r.last["chi_0"] > r.history[0]["chi_0"]  # measured 0.0684 -> 0.0733
     assert 1.5 - r.last["center_0"][2] > 2e-4       # the particle moved towards the membrane: measured 5.0e-4
 
 
+@pytest.mark.slow   # 17-20 s CPU, nearly all compiling (measured: a second identical run takes 0.4 s)
 def test_autodiff_forces_drive_umbrella_windows():
     """The autodiff mode through `umbrella.run_windows` (FIRE, remesh every 2 blocks): a level-3 window
     started wrapped at its chi* = 0.3 is held there by the bias while its energy falls."""
@@ -121,9 +122,8 @@ def test_autodiff_forces_drive_umbrella_windows():
     rows = []
     o = umbrella.run_windows(b, route="fire", block_steps=50, max_steps=300, remesh_every=2,
                              callback=rows.append)[0]
-    print([float(r["chi"][0]) for r in rows], [float(r["energies"][0, 6] + r["energies"][0, 4]) for r in rows])
     assert o["status"] == "step budget" and not o["converged"] and o["steps"] == 300
-    assert abs(o["chi"] - 0.3) < 0.03, o["chi"]
+    assert abs(o["chi"] - 0.3) < 0.03, o["chi"]   # measured 0.318-0.326 over the 6 blocks
     e = [float(r["energies"][0, 6] + r["energies"][0, 4]) for r in rows]   # biased energy by block
-    assert e[-1] < e[0] - 0.01, e
+    assert len(rows) == 6 and e[-1] < e[0] - 0.01, e   # measured 0.2390 -> 0.2154
     assert np.all(np.isfinite(o["x"]))

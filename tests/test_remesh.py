@@ -243,7 +243,7 @@ def test_equiangulate_jittered_sphere_keeps_orientation_and_volume():
     assert q1["volume"] > 0
     # Each flip adds a thin tetrahedron (measured relative change 3.6e-5).
     rel = (q1["volume"] - q0["volume"]) / q0["volume"]
-    assert 0 < rel < 3e-4
+    assert 0 < rel < 2e-4   # margin 5.5x
     assert q1["min_angle_deg"] >= q0["min_angle_deg"]
 
 
@@ -346,7 +346,7 @@ def test_vertex_averaging_shapes_dtype_relax_and_errors():
         np.testing.assert_allclose(half - v, 0.5 * (w - v), atol=1e-15)
         w32 = remesh.vertex_averaging(v.astype(np.float32), f, mode=mode)
         assert w32.dtype == np.float32
-        np.testing.assert_allclose(w32, w, atol=1e-6)
+        np.testing.assert_allclose(w32, w, atol=3e-7)   # measured 5.7e-8, margin 5x
     with pytest.raises(ValueError, match="mode must be 'tangential' or 'paper'"):
         remesh.vertex_averaging(v, f, mode="laplacian")
     with pytest.raises(ValueError, match=r"relax must lie in \(0, 1\]"):

@@ -138,8 +138,8 @@ def test_sites_touch_the_membrane_at_the_morse_minimum(site, kw, expect):
     spec = S.ParticleSpec(radius=0.3, site=site, **kw)
     c = S.site_center(m.vertices, m.faces, spec)
     gap = np.min(np.linalg.norm(m.vertices - c, axis=1)) - 0.3
-    assert abs(gap) < 1e-9  # the nearest vertex sits at d = 0
-    np.testing.assert_allclose(c, expect, atol=5e-3)  # the icosphere's facets
+    assert abs(gap) < 1e-15  # the nearest vertex sits at d = 0: measured 5.6e-17 (round-off)
+    np.testing.assert_allclose(c, expect, atol=1e-3)  # the icosphere's facets: measured 1.8e-4, margin 5.7x
 
 
 def read_csv(path):

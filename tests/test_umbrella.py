@@ -47,8 +47,8 @@ def test_a_diverging_window_does_not_stop_the_others():
     dt = np.array([0.01, 1e4])
     b = dataclasses.replace(b, params=dataclasses.replace(b.params, dt=jnp.asarray(dt)))
     out = U.run_windows(b, route="euler", block_steps=20, max_steps=100, remesh_every=2)
-    assert out[1]["status"].startswith("diverged")
-    assert out[0]["status"] in ("converged", "step budget")
+    assert out[1]["status"] == "diverged: NaN/inf at step 5 (block 1)"   # measured
+    assert out[0]["status"] == "step budget"   # measured: last block's energy rate 2.6e-3, 26x e_tol (1e-4)
     assert np.isfinite(out[0]["E_total"]) and np.all(np.isfinite(out[1]["x"]))
 
 
@@ -187,7 +187,7 @@ def test_inverted_triangles_that_a_remesh_repairs_do_not_stop_the_window():
     out = U.run_windows(b, route="euler", block_steps=5, max_steps=10, remesh_every=0, repair_inverted=True)
 
     for r in out:
-        assert not r["status"].startswith("diverged"), r["status"]
+        assert r["status"] == "step budget", r["status"]   # measured: energy rate 2.5e7 (the repair over a block of 5e-9 time)
         assert r["repairs"] == 1
         assert D.count_inverted(r["x"], r["faces"]) == 0
     off = U.run_windows(b, route="euler", block_steps=5, max_steps=10, remesh_every=0)  # the default: off
