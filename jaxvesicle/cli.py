@@ -173,7 +173,13 @@ def _cmd_landscape(args) -> int:
         for r in rows:
             print(f"{r['chi_target']:6.3f} {r['chi']:7.4f} {r['E_total_norm']:12.4f} "
                   f"{r['E_bending_norm']:10.4f}  {r['status']}")
-        stalled = sum(r["status"] == "stalled" for r in rows)
+        from collections import Counter
+
+        from .engine import Status, WindowStatus
+
+        kinds = Counter(WindowStatus.parse(r["status"]).kind for r in rows)
+        print(", ".join(f"{n} {k.value}" for k, n in kinds.items()) + f" (of {len(rows)} windows)")
+        stalled = kinds[Status.STALLED]
         if stalled:
             print(f"{stalled} of {len(rows)} windows stalled: FIRE's step collapsed (at a contact line the "
                   f"force field is discontinuous), so their energies are constrained states, not equilibria "
@@ -241,6 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .config import DTYPES, RelaxConfig
     from .forces import FORCE_MODES
+    from .energies import ADHESION_RULES
     from .integrators import PARTICLE_ROUTES, ROUTES
 
     RD = {f.name: f.default for f in dataclasses.fields(RelaxConfig)}  # option not given: RelaxConfig's default
@@ -278,11 +285,26 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--targets", help="chi* list '0.1,0.5' or range 'start:stop:step' "
                                       f"(default {LD['targets']})")
     pl.add_argument("--dtype", choices=["float64", "float32"])
-    pl.add_argument("--force-mode", choices=["analytic", "autodiff"])
-    pl.add_argument("--route", choices=list(PARTICLE_ROUTES), help="fire (default) or euler (paper)")
+    pl.add_argument("--preset", choices=["equilibrium", "paper"],
+                    help="equilibrium (default): normal forces, triangle-quadrature adhesion, exact gradient, "
+                         "FIRE, converged = |f.n|/A < f-tol and the pre-remesh energy flat over two remeshes; "
+                         "paper: vertex Morse (eq. 14), full 3-D analytic forces, forward Euler, energy-rate "
+                         "test (the paper's dynamics, not an equilibrium). The options below default to the "
+                         "preset's")
+    pl.add_argument("--adhesion", choices=list(ADHESION_RULES),
+                    help="vertex (eq. 14) or quadN: each triangle by an N-point rule (equilibrium: quad4)")
+    pl.add_argument("--forces", choices=["normal", "full"],
+                    help="membrane forces projected on the vertex normals, or full 3-D (paper)")
+    pl.add_argument("--test", choices=["equilibrium", "rate"], help="the convergence test")
+    pl.add_argument("--f-tol", type=float,
+                    help="normal force density max|f.n|/A of a converged window (equilibrium: 1e-3)")
+    pl.add_argument("--force-mode", choices=["analytic", "autodiff"],
+                    help="analytic (eqs. 8-16) or autodiff (exact gradient; equilibrium preset)")
+    pl.add_argument("--route", choices=list(PARTICLE_ROUTES), help="fire (equilibrium) or euler (paper)")
     pl.add_argument("--max-steps", type=int, help=f"step budget per window (default {LD['max_steps']})")
     pl.add_argument("--block-steps", type=int, help="steps per jitted block (default 100)")
-    pl.add_argument("--remesh-every", type=int, help="blocks between remeshes (default 5)")
+    pl.add_argument("--remesh-every", type=int, help="blocks between remeshes (rate test; paper: 5), or the most "
+                                                     "blocks a window goes unrelaxed (equilibrium: 10)")
     pl.add_argument("--k-chi", type=float, help=f"umbrella stiffness (default {LD['k_chi']})")
     pl.add_argument("--e-tol", type=float, help="energy-rate tolerance (default 1e-4)")
     pl.add_argument("--ramp", type=float, help="largest change of a window's effective target per block "

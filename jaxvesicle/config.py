@@ -113,16 +113,35 @@ class LandscapeConfig:
     excluded volume; Figs. 4-5); the CSV then adds ``chi_0, chi_1, distance``."""
     dtype: str = "float64"
     """Float dtype of the run: ``"float64"`` or ``"float32"``."""
-    force_mode: str = "analytic"
-    """``"analytic"`` (the paper's force formulas) or ``"autodiff"`` (-grad of the discrete energy)."""
-    route: str = "fire"
-    """Integrator route: ``"fire"`` (equilibrium, fictitious time) or ``"euler"`` (the paper's dynamics)."""
+    preset: str = "equilibrium"
+    """How the windows are run (`umbrella.PRESETS`): ``"equilibrium"`` (normal forces, the
+    triangle-quadrature adhesion, the exact gradient, FIRE, the equilibrium test) or ``"paper"``
+    (vertex Morse of eq. 14, full 3-D analytic forces, forward Euler, the energy-rate test). The
+    options below left at None take the preset's value."""
+    adhesion: str | None = None
+    """How the Morse adhesion and chi are integrated: ``"vertex"`` (eq. 14) or ``"quadN"``
+    (triangle quadrature, `energies.ADHESION_RULES`). None: the preset's."""
+    forces: str | None = None
+    """``"normal"`` (membrane forces projected on the vertex normals) or ``"full"`` (3-D). None:
+    the preset's."""
+    test: str | None = None
+    """The convergence test, ``"equilibrium"`` or ``"rate"`` (`engine.LoopOptions`). None: the preset's."""
+    f_tol: float | None = None
+    """Normal force density max |f.n|/A_i of a converged window (energy / length^3; the
+    equilibrium test's; inf: not tested). None: the preset's (1e-3 / inf)."""
+    force_mode: str | None = None
+    """``"analytic"`` (the paper's force formulas) or ``"autodiff"`` (-grad of the discrete energy).
+    None: the preset's."""
+    route: str | None = None
+    """Integrator route: ``"fire"`` (equilibrium, fictitious time) or ``"euler"`` (the paper's
+    dynamics). None: the preset's."""
     max_steps: int = 10000
     """Step budget per window (steps)."""
     block_steps: int = 100
     """Steps per jitted block; the host checks, remeshes and checkpoints between blocks (steps)."""
-    remesh_every: int = 5
-    """Blocks between remeshes (blocks; 0: never)."""
+    remesh_every: int | None = None
+    """Blocks between remeshes (rate test; 0: never), or the most blocks a window goes unrelaxed
+    between remeshes (equilibrium test). None: the preset's (5 / 10)."""
     k_chi: float = DEFAULT_K_CHI
     """Umbrella stiffness k_chi of E_bias = k_chi/2 (chi - chi*)^2 (energy)."""
     u: float = 2.0
@@ -151,6 +170,29 @@ class LandscapeConfig:
     def __post_init__(self):
         self.validate()
 
+    def _resolve_preset(self) -> None:
+        """Fill the options left at None from `umbrella.PRESETS` [preset]; check the model's choices."""
+        from .energies import ADHESION_RULES
+        from .engine import TESTS
+        from .umbrella import PRESETS
+
+        _choice(self, "preset", tuple(PRESETS))
+        pre = PRESETS[self.preset]
+        for name, value in (("adhesion", pre.adhesion_rule), ("forces", "normal" if pre.normal_forces else "full"),
+                            ("test", pre.test), ("f_tol", pre.f_tol), ("force_mode", pre.force_mode),
+                            ("route", pre.route), ("remesh_every", pre.remesh_every)):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
+        _choice(self, "adhesion", ADHESION_RULES)
+        _choice(self, "forces", ("normal", "full"))
+        _choice(self, "test", TESTS)
+        if not (isinstance(self.f_tol, (int, float)) and self.f_tol > 0):
+            raise ValueError(f"f_tol must be a positive number (inf: not tested), got {self.f_tol!r}. "
+                             f"Fix: e.g. f_tol=1e-3")
+        object.__setattr__(self, "f_tol", float(self.f_tol))
+        if self.test == "equilibrium" and not math.isfinite(self.f_tol):
+            raise ValueError("the equilibrium test needs a finite f_tol. Fix: e.g. f_tol=1e-3")
+
     def validate(self) -> None:
         """Check every option (run once, by ``__post_init__``); resolve ``start``; store numbers as int/float.
 
@@ -168,6 +210,7 @@ class LandscapeConfig:
                              f"two particles with the same target")
         object.__setattr__(self, "particles", int(self.particles))
         _choice(self, "dtype", DTYPES)
+        self._resolve_preset()
         _choice(self, "force_mode", FORCE_MODES)
         _choice(self, "route", PARTICLE_ROUTES)  # a name: run.h5 stores it
         check_run_options(block_steps=self.block_steps, max_steps=self.max_steps,

@@ -25,8 +25,11 @@ __all__ = ["LANDSCAPE_COLUMNS", "TWO_PARTICLE_COLUMNS", "ONE_PARTICLE_COLUMNS", 
 
 LANDSCAPE_COLUMNS = ["chi_target", "chi", "E_total", "E_bending", "E_area", "E_volume", "E_adhesion",
                      "E_bias", "E_total_norm", "E_bending_norm", "steps", "converged", "status", "repairs",
-                     "area_strain"]
-"""Columns of landscape.csv (E_total excludes the bias; *_norm divide by 8 pi kappa_b)."""
+                     "area_strain", "chi_vertex", "E_adhesion_vertex", "max_normal_force_density", "remeshes"]
+"""Columns of landscape.csv (E_total excludes the bias; *_norm divide by 8 pi kappa_b).
+``chi`` and ``E_adhesion`` are by the run's adhesion rule; ``chi_vertex`` and
+``E_adhesion_vertex`` by eq. (14) on the same final mesh (equal under ``adhesion = "vertex"``);
+``max_normal_force_density`` is max |f.n|/A_i of the last block; ``remeshes`` how many the window had."""
 
 DEFAULTS = dataclasses.asdict(LandscapeConfig())
 """The embedded default job, `config.LandscapeConfig`'s defaults as a dict (its fields say
@@ -84,6 +87,7 @@ def run_landscape(out: str, config: LandscapeConfig | None = None, *, resume: bo
                          f"call needs {pad}: resume on the same number of devices (--devices)")
     batch = make(run_targets, radius=config.radius, side=config.side, level=config.level, u=config.u,
                  rho=config.rho, k_chi=config.k_chi, force_mode=config.force_mode, dtype=dtype,
+                 adhesion_rule=config.adhesion, normal_forces=config.forces == "normal",
                  kappa_a=config.kappa_a, **({"start": config.start} if n_part == 1 else {}),
                  **({} if config.dt is None else {"dt": config.dt}))
     columns = LANDSCAPE_COLUMNS + (TWO_PARTICLE_COLUMNS if n_part == 2 else ONE_PARTICLE_COLUMNS)
@@ -106,7 +110,8 @@ def run_landscape(out: str, config: LandscapeConfig | None = None, *, resume: bo
 
     rows = umbrella.run_windows(
         batch, route=config.route, block_steps=config.block_steps, max_steps=config.max_steps,
-        remesh_every=config.remesh_every, e_tol=config.e_tol, ramp=config.ramp,
+        remesh_every=config.remesh_every, e_tol=config.e_tol, ramp=config.ramp, test=config.test,
+        f_tol=config.f_tol,
         repair_inverted=config.repair_inverted, devices=devices, callback=progress, checkpoint=checkpoint,
         resume=state)
     rows = rows[:len(targets)]  # drop the padding windows

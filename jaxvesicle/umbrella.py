@@ -37,7 +37,56 @@ from .engine import BATCHINGS, default_batching
 from .geometry import total_area
 from .mesh import icosphere
 
-__all__ = ["WindowBatch", "STARTS", "single_particle_windows", "two_particle_windows", "run_windows", "DEFAULT_RAMP"]
+__all__ = ["WindowBatch", "STARTS", "single_particle_windows", "two_particle_windows", "run_windows", "DEFAULT_RAMP",
+           "Preset", "PRESETS", "BATCHINGS", "default_batching"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    """How umbrella windows are run: the model's discretisation and the loop's test.
+
+    Attributes:
+      name: the preset's name (`PRESETS`).
+      adhesion_rule: `energies.ADHESION_RULES` (``"vertex"``: eq. 14; ``"quadN"``: triangle quadrature).
+      normal_forces: project the membrane forces on the vertex normals (`dynamics.Terms`).
+      force_mode: ``"analytic"`` (eqs. 8-16) or ``"autodiff"`` (-grad of the discrete energy).
+      route: a name of `integrators.ROUTES`.
+      test: the loop's convergence test (`engine.LoopOptions.test`).
+      f_tol: the normal force density a converged window is below (energy / length^3).
+      remesh_every: blocks between remeshes (``"rate"``), or the most blocks between remeshes
+        while a window is not relaxed (``"equilibrium"``).
+    """
+
+    name: str
+    adhesion_rule: str
+    normal_forces: bool
+    force_mode: str
+    route: str
+    test: str
+    f_tol: float
+    remesh_every: int
+
+
+PRESETS = {
+    "equilibrium": Preset("equilibrium", adhesion_rule="quad4", normal_forces=True, force_mode="autodiff",
+                          route="fire", test="equilibrium", f_tol=1e-3, remesh_every=10),
+    "paper": Preset("paper", adhesion_rule="vertex", normal_forces=False, force_mode="analytic", route="euler",
+                    test="rate", f_tol=math.inf, remesh_every=5),
+}
+"""The two ways to run the windows (SPEC: "Two ways to run the model").
+
+``"equilibrium"`` (the default): forces projected on the vertex normals (tangential placement
+is left to the remesher), the Morse adhesion and chi integrated over each triangle (4-point
+rule of the interpolated distance), the exact gradient of the discrete energy, FIRE, and the
+equilibrium test: max |f.n|/A_i < 1e-3 (0.1 kappa_b / R_v^3 with Table 1) and the energy just
+before each remesh flat to 1e-4 over two remesh cycles. Measured (level 4, R_p = 0.3 outside,
+wrapped start): the analytic bending force of eq. (8), whose H_i = sign(K_i . n_i)|K_i|/2 jumps
+at the contact line, stalls FIRE at chi* = 0.8 (|f.n|/A stays near 1 for 8,000 steps), where
+the exact gradient of the (H0 = 0, sign-free) discrete energy converges in 2,200 steps.
+
+``"paper"``: the paper's set-up as written (vertex Morse of eq. 14, full 3-D forces, the
+analytic forces, forward Euler at Table 1's dt = 0.01) with the energy-rate test: the paper's
+dynamics, not an equilibrium solver."""
 
 DEFAULT_REMESH_MIN_ANGLE = 0.0
 """Off by default: remesh a window between its scheduled remeshes as soon as a
@@ -119,7 +168,8 @@ window the same) or ``"wrapped"`` (each window already wrapped to its chi*,
 
 def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2.0, rho=0.01,
                             k_chi=D.DEFAULT_K_CHI, force_mode="analytic", dtype=jnp.float64,
-                            start="wrapped", fillet=None, **param_kw) -> WindowBatch:
+                            start="wrapped", fillet=None, adhesion_rule="vertex", normal_forces=False,
+                            **param_kw) -> WindowBatch:
     """One particle and a vesicle of area 4 pi, one window per target.
 
     Args:
@@ -128,6 +178,8 @@ def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2
       side: ``"outside"`` or ``"inside"``. Body frame: the particle is fixed.
       level: icosphere level; other keywords go to `dynamics.make_params`
         (Table 1 defaults, kappa_v = 0).
+      force_mode, adhesion_rule, normal_forces: the model's `dynamics.Terms` (a `Preset`
+        names a consistent set).
       start: ``"wrapped"`` (default) or ``"touching"``. ``"touching"``: the unit
         sphere with the particle touching it
         (centre at (0, 0, 1 + R_p) outside, (0, 0, 1 - R_p) inside); the bias
@@ -167,13 +219,14 @@ def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2
                              f"not {side}: level {level} is too coarse for its neck; use a higher level, a "
                              f"smaller chi* or start='touching'")
     terms = D.Terms(bending=True, area=True, n_particles=1, bias=True, frame="body",
-                    force_mode=force_mode)
+                    force_mode=force_mode, adhesion_rule=adhesion_rule, normal_forces=normal_forces)
     return _window_batch(mesh, c, p1, terms, targets, dtype)
 
 
 def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separation_deg=90.0, u=2.0,
                          rho=0.01, k_chi=D.DEFAULT_K_CHI, k_ev=D.DEFAULT_K_EV, mobility=0.01,
-                         force_mode="analytic", dtype=jnp.float64, **param_kw) -> WindowBatch:
+                         force_mode="analytic", dtype=jnp.float64, adhesion_rule="vertex", normal_forces=False,
+                         **param_kw) -> WindowBatch:
     """Two particles touching a unit spherical vesicle, both biased to the same chi* (Figs. 4-5).
 
     Args:
@@ -209,7 +262,8 @@ def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separa
     p1 = D.make_params(radius=[radius, radius], u=u, rho=rho, k_chi=k_chi, k_ev=k_ev, mobility=mobility,
                        dtype=dtype, **param_kw)
     terms = D.Terms(bending=True, area=True, n_particles=2, bias=True, excluded_volume=k_ev > 0,
-                    frame="space", force_mode=force_mode)
+                    frame="space", force_mode=force_mode, adhesion_rule=adhesion_rule,
+                    normal_forces=normal_forces)
     return _window_batch(mesh, centers, p1, terms, targets, dtype)
 
 
@@ -331,13 +385,17 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
       a list of W dicts, one per window: ``chi_target, chi, E_total,
       E_bending, E_area, E_volume, E_adhesion, E_bias, E_total_norm,
       E_bending_norm, steps, converged, status, repairs, area_strain``
-      (status: ``"converged"``, ``"step budget"``, ``"stalled"`` (FIRE passed the
-      convergence test in a block whose fictitious time was below
-      `driver.FIRE_STALL_FRACTION` of an Euler block: its step had collapsed; the
-      window stops there, not converged) or ``"diverged: ..."``;
+      (status: ``"converged"``, ``"step budget"``, ``"stalled"`` (the route's step had
+      collapsed: with the rate test FIRE passed it in a block whose fictitious time was below
+      `integrators.Fire.stall_fraction` of an Euler block, and the window stops there, not
+      converged; with the equilibrium test the budget ran out with FIRE's step collapsed) or
+      ``"diverged: ..."``; `engine.WindowStatus`);
       repairs: inverted-triangle repairs, see ``repair_inverted``;
-      area_strain: ``A / A0 - 1`` of the final mesh), plus ``x``, ``faces`` and
-      ``centers`` of the final state. ``E_total`` excludes the bias; ``*_norm``
+      area_strain: ``A / A0 - 1`` of the final mesh; remeshes: how many;
+      max_normal_force_density: of the last block; pre_remesh_energies: the equilibrium
+      test's last recorded energies (E_total + E_bias before each remesh); chi_vertex,
+      E_adhesion_vertex: by eq. (14) on the final mesh, whatever the run's adhesion rule),
+      plus ``x``, ``faces`` and ``centers`` of the final state. ``E_total`` excludes the bias; ``*_norm``
       divide by 8 pi kappa_b. With several particles ``chi`` is their mean and
       ``chi_0, chi_1, ...`` each one's; with two, ``distance`` is the distance
       between their centres.
@@ -370,6 +428,12 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     out = []
     en, chi_all = _frozen_window_numbers(res.stats, final, faces, params, res.eff, terms, status)
     x_all, c_all, steps = np.asarray(final.x), np.asarray(final.centers), np.asarray(final.step)
+    vterms = dataclasses.replace(terms, adhesion_rule="vertex")
+    vert = [engine.energy_terms_jit(final.x[w], final.centers[w], jnp.asarray(faces[w]),
+                                    dataclasses.replace(engine.window(params, w),
+                                                        chi_target=jnp.asarray(res.eff[w], params.chi_target.dtype)),
+                                    t=vterms) if terms.adhesion_rule != "vertex" else (en[w], chi_all[w])
+            for w in range(batch.targets.shape[0])]   # eq. (14) on the same meshes, beside the run's rule
     for w in range(batch.targets.shape[0]):
         e = dict(zip(D.ENERGY_NAMES, map(float, en[w])))
         out.append({
@@ -381,6 +445,8 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
             "status": str(status[w]), "repairs": int(res.repairs[w]), "remeshes": int(res.n_cycles[w]),
             "max_normal_force_density": float(res.stats.max_normal_force_density[w]),
             "pre_remesh_energies": [float(e) for e in res.e_pre[w] if np.isfinite(e)],
+            "chi_vertex": float(np.mean(np.asarray(vert[w][1]))),
+            "E_adhesion_vertex": float(np.asarray(vert[w][0])[3]),
             "area_strain": float(total_area(x_all[w], faces[w]) / float(np.asarray(params.A0)[w]) - 1.0),
             "x": x_all[w], "faces": faces[w], "centers": c_all[w],
         })
