@@ -207,7 +207,8 @@ def default_batching() -> str:
 
 
 @lru_cache(maxsize=None)
-def batched_block(integrator, n_steps: int, terms: D.Terms, batching: str = "vmap", devices=None):
+def batched_block(integrator, n_steps: int, terms: D.Terms, batching: str = "vmap", devices=None,
+                  skip_inactive: bool = False):
     """One jitted block ``(carry, faces, params) -> (carry, stats)`` for a batch with a leading window axis.
 
     ``batching="vmap"``: one vectorised program over the window axis (with ``devices``, the
@@ -216,6 +217,11 @@ def batched_block(integrator, n_steps: int, terms: D.Terms, batching: str = "vma
     maps over its own share (``jax.shard_map``), so the devices run side by side. Each window's
     arithmetic is that of a lone window. ``"single"``: one window (W = 1), run as the unbatched
     `integrators.run_block` (what `driver.relax` uses). Cached: one jitted block per arguments.
+
+    ``skip_inactive`` (``"map"`` only): the block takes a fourth argument ``active (W,)`` bool,
+    and a window that is not active is not advanced (``lax.cond``: it costs nothing; its carry
+    comes back unchanged with zero stats). `run_loop` uses it, so windows that have converged
+    stop costing time while the others run on.
     """
     from .integrators import run_block
 
@@ -233,7 +239,16 @@ def batched_block(integrator, n_steps: int, terms: D.Terms, batching: str = "vma
         return jax.jit(lambda c, f, p: again(fn(first(c), first(f), first(p))))
     if batching == "vmap":
         return jax.jit(jax.vmap(fn))
-    body = lambda c, f, p: jax.lax.map(lambda a: fn(*a), (c, f, p))  # noqa: E731
+    if skip_inactive:
+        def one(c, f, p, a):   # a window that has stopped costs nothing (its results are dropped)
+            def skip(c, f, p):
+                stats = jax.eval_shape(fn, c, f, p)[1]
+                return c, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), stats)
+            return jax.lax.cond(a, fn, skip, c, f, p)
+
+        body = lambda c, f, p, a: jax.lax.map(lambda x: one(*x), (c, f, p, a))  # noqa: E731
+    else:
+        body = lambda c, f, p: jax.lax.map(lambda a: fn(*a), (c, f, p))  # noqa: E731
     devices = list(devices) if devices is not None else []
     if len(devices) <= 1:
         return jax.jit(body)
@@ -559,8 +574,9 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
     W = faces.shape[0]
     targets = np.asarray(targets, np.float64).reshape(W, -1) if terms.bias else np.zeros((W, terms.n_particles))
     batching = default_batching() if batching is None else batching
+    skip = batching == "map"
     block = batched_block(integrator, int(opts.block_steps), terms, batching=batching,
-                          devices=None if devices is None else tuple(devices))
+                          devices=None if devices is None else tuple(devices), skip_inactive=skip)
     place = window_placer(devices, W)
     carry = jax.vmap(integrator.init)(state, params)
     dts = np.asarray(params.dt, np.float64).reshape(W)  # each window's nominal step (stall test)
@@ -586,14 +602,15 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
         eff_used = loop["eff"].copy()
         p_eff = (dataclasses.replace(params, chi_target=jnp.asarray(eff_used, params.chi_target.dtype))
                  if terms.bias else params)
-        new_carry, st = block(carry, place(jnp.asarray(faces)), place(p_eff))
+        active = np.array([s.running for s in status])
+        args = (carry, place(jnp.asarray(faces)), place(p_eff)) + ((place(jnp.asarray(active)),) if skip else ())
+        new_carry, st = block(*args)
         st = jax.tree_util.tree_map(np.asarray, st)
         if n_blocks == 0:
             compile_s = _time.perf_counter() - t0
         n_blocks += 1
         new_state = integrator.state_of(new_carry)
         block_time = np.asarray(new_state.time, np.float64).reshape(W) - loop["t_prev"]
-        active = np.array([s.running for s in status])
         keep_old, repair, request = ~active, np.zeros(W, bool), np.zeros(W, bool)
         for w in np.flatnonzero(active):
             keep_old[w], repair[w], request[w] = _judge(w, st, new_state, loop, status, opts, integrator, targets,

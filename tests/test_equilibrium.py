@@ -1,0 +1,135 @@
+"""The equilibrium mode's parts: triangle-quadrature adhesion, normal-projected forces (issue 19)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxvesicle as jv
+from jaxvesicle import dynamics as D
+from jaxvesicle import energies as E
+
+R_P, RHO = 0.3, 0.01
+
+
+def sphere_morse_integral(center_distance, radius=R_P, rho=RHO, rv=1.0, nodes=200, pieces=60):
+    """``int morse(|x - c| - R_p, 1, rho) dA`` over the sphere of radius rv (1-D, independent).
+
+    With s = |x - c| the area between s and s + ds is ``2 pi rv s ds / D`` (D = |c|), so the
+    integral is ``int_{|rv-D|}^{rv+D} 2 pi (rv / D) s morse(s - R_p) ds``: composite
+    Gauss-Legendre, the pieces packed where the Morse well is (s near R_p).
+    """
+    a, b = abs(rv - center_distance), rv + center_distance
+    cuts = sorted({a, b, *[min(max(radius + k * rho, a), b) for k in (-10, -3, 0, 3, 10, 30, 100)]})
+    xg, wg = np.polynomial.legendre.leggauss(nodes)
+    total = 0.0
+    for lo, hi in zip(cuts[:-1], cuts[1:]):
+        edges = np.linspace(lo, hi, pieces + 1)
+        for l, h in zip(edges[:-1], edges[1:]):
+            s = 0.5 * (h - l) * xg + 0.5 * (h + l)
+            m = np.asarray(E.morse(jnp.asarray(s - radius), 1.0, rho))
+            total += 0.5 * (h - l) * np.sum(wg * 2.0 * np.pi * rv * s / center_distance * m)
+    return total
+
+
+def chi_of_mesh(level, gap, rule):
+    m = jv.icosphere(level)
+    t = D.Terms(n_particles=1, adhesion_rule=rule)
+    p = D.make_params(radius=[R_P], rho=RHO)
+    _, chi = D.energy_terms(jnp.asarray(m.vertices), jnp.asarray([[0.0, 0.0, 1.0 + R_P + gap]]),
+                            jnp.asarray(m.faces), p, t)
+    return float(chi[0])
+
+
+def test_the_one_dimensional_reference_is_converged():
+    for gap in (0.0, -0.005):
+        coarse = sphere_morse_integral(1.0 + R_P + gap, nodes=100, pieces=30)
+        fine = sphere_morse_integral(1.0 + R_P + gap)
+        assert abs(coarse / fine - 1.0) < 1e-12     # measured: agree to round-off
+
+
+@pytest.mark.parametrize("gap", [0.0, -0.005], ids=["touching", "overlapping"])
+def test_vertex_and_quadrature_chi_converge_to_the_continuum_integral(gap):
+    exact = E.chi_from_unit_adhesion(sphere_morse_integral(1.0 + R_P + gap), R_P)
+    err = {rule: [abs(chi_of_mesh(lv, gap, rule) / exact - 1.0) for lv in (4, 5, 6)] for rule in ("vertex", "quad4")}
+    # measured (touching / overlapping): vertex 1.1e-2 / 2.5e-2, 2.8e-4 / 2.2e-4, 6.7e-5 / 4.4e-5;
+    # quad4 0.20 / 0.13, 0.052 / 0.026, 0.013 / 0.0058 (the linear interpolation of d across a
+    # triangle is second order: the error falls 4x per level)
+    for rule, e in err.items():
+        assert e[0] > e[1] > e[2], (rule, e)
+    assert err["vertex"][2] < 2e-4
+    assert err["quad4"][2] < 0.02
+    ratios = [err["quad4"][0] / err["quad4"][1], err["quad4"][1] / err["quad4"][2]]
+    assert all(3.3 < r < 5.2 for r in ratios), ratios
+
+
+@pytest.mark.parametrize("rule", ["vertex", "quad1", "quad4", "quad16"])
+def test_a_mesh_lying_on_the_particle_gives_its_own_area(rule):
+    m = jv.icosphere(3, R_P)
+    c = np.array([[0.2, -0.1, 0.4]])
+    t = D.Terms(n_particles=1, adhesion_rule=rule)
+    _, chi = D.energy_terms(jnp.asarray(m.vertices + c), jnp.asarray(c), jnp.asarray(m.faces),
+                            D.make_params(radius=[R_P], rho=RHO), t)
+    area = float(jv.geometry.total_area(m.vertices, m.faces))
+    assert float(chi[0]) == pytest.approx(area / (4 * np.pi * R_P ** 2), rel=1e-12)
+
+
+def test_triangle_rules():
+    for n in (1, 4, 9, 16, 64):
+        bary, w = E.triangle_rule(n)
+        assert bary.shape == (n, 3) and np.all(bary > 0) and abs(w.sum() - 1.0) < 1e-15
+        np.testing.assert_allclose(bary.sum(axis=1), 1.0, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(w @ bary, [1 / 3, 1 / 3, 1 / 3], rtol=0, atol=1e-15)   # exact for linear
+        # a quadratic, lambda_1^2: exact mean over the triangle 1/6; the composite midpoint rule's
+        # error is 1/(36 n^2)... measured: 1/(12 n^2) - (1/6 - 1/9)... simply: it converges as 1/n^2
+    errs = [abs(E.triangle_rule(n * n)[1] @ E.triangle_rule(n * n)[0][:, 1] ** 2 - 1 / 6) for n in (1, 2, 4)]
+    assert errs[0] > 3.5 * errs[1] > 3.5 * 3.5 * errs[2] > 0
+    for bad in (2, 5, 0):
+        with pytest.raises(ValueError, match="n\\^2 points"):
+            E.triangle_rule(bad)
+    with pytest.raises(ValueError, match="adhesion_rule must be one of"):
+        D.Terms(n_particles=1, adhesion_rule="quad3")
+
+
+def _window_state(level=3, two=False):
+    m = jv.icosphere(level)
+    rng = np.random.default_rng(3)
+    x = m.vertices * (1.0 + 0.02 * rng.standard_normal((len(m.vertices), 1)))
+    top = x[np.argmax(x[:, 2])]
+    centers = [top * (1.0 + (R_P - 0.002) / np.linalg.norm(top))]
+    if two:
+        side = x[np.argmax(x[:, 0])]
+        centers.append(side * (1.0 + (R_P + 0.004) / np.linalg.norm(side)))
+    return jnp.asarray(x), jnp.asarray(np.array(centers)), jnp.asarray(m.faces)
+
+
+@pytest.mark.parametrize("bias", [False, True], ids=["free", "biased"])
+@pytest.mark.parametrize("mode", ["analytic", "autodiff"])
+def test_quadrature_adhesion_forces_are_minus_the_gradient(bias, mode):
+    """Membrane and particle forces of the quadrature adhesion (with the bias factor) equal
+    -grad of total_energy to round-off (bending off: eq. 8 is not a gradient)."""
+    x, c, f = _window_state(two=True)
+    t = D.Terms(bending=False, area=True, n_particles=2, bias=bias, excluded_volume=True, frame="space",
+                force_mode=mode, adhesion_rule="quad4")
+    p = D.make_params(radius=[R_P, R_P], rho=RHO, chi_target=0.3, k_chi=10.0)
+    fx, fc = D.compute_forces(x, c, f, p, t)
+    gx, gc = jax.grad(D.total_energy, argnums=(0, 1))(x, c, f, p, t)
+    assert float(jnp.max(jnp.abs(fc))) > 1e-3               # the Morse reaction is there
+    np.testing.assert_allclose(np.asarray(fx), -np.asarray(gx), rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(gx))))
+    np.testing.assert_allclose(np.asarray(fc), -np.asarray(gc), rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(gc))))
+
+
+@pytest.mark.parametrize("rule", ["vertex", "quad4"])
+def test_the_normal_projection_keeps_minus_grad_along_the_normals(rule):
+    x, c, f = _window_state()
+    kw = dict(bending=True, area=True, n_particles=1, bias=True, force_mode="autodiff", adhesion_rule=rule)
+    p = D.make_params(radius=[R_P], rho=RHO, chi_target=0.2)
+    full, fc_full = D.compute_forces(x, c, f, p, D.Terms(**kw))
+    proj, fc_proj = D.compute_forces(x, c, f, p, D.Terms(**kw, normal_forces=True))
+    n = jv.geometry.vertex_normals(x, f)
+    g = -jax.grad(D.total_energy)(x, c, f, p, D.Terms(**kw))
+    scale = float(jnp.max(jnp.abs(g)))
+    np.testing.assert_allclose(np.asarray(jnp.sum(proj * n, -1)), np.asarray(jnp.sum(g * n, -1)),
+                               rtol=0, atol=1e-10 * scale)                       # the normal part: -grad's
+    assert float(jnp.max(jnp.linalg.norm(jnp.cross(proj, n), axis=-1))) < 1e-12 * scale   # nothing else
+    assert float(jnp.max(jnp.linalg.norm(jnp.cross(full, n), axis=-1))) > 1e-3 * scale    # full had more
+    np.testing.assert_array_equal(np.asarray(fc_proj), np.asarray(fc_full))     # particles: not projected
