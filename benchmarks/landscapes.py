@@ -65,7 +65,8 @@ def run_all(a):
                     slow = side == "inside" and a.start == "touching"
                     L.run_landscape(out, L.LandscapeConfig(radius=radius, side=side, level=level, start=a.start,
                                                            max_steps=a.inside_max_steps if slow else a.max_steps,
-                                                           ramp=a.inside_ramp if slow else None), devices=devices)
+                                                           ramp=a.inside_ramp if slow else None, preset=a.preset,
+                                                           route=a.route, adhesion=a.adhesion), devices=devices)
                     got = _read_csv(csv_path)
                     how = f"{time.perf_counter() - t0:.0f} s"
                 print(f"R_p = {radius} {side} level {level}: {how}", flush=True)
@@ -163,6 +164,10 @@ def main(argv=None):
     ap.add_argument("--radii", type=float, nargs="+", default=[0.2, 0.3, 0.4])
     ap.add_argument("--sides", nargs="+", choices=["outside", "inside"], default=["outside", "inside"])
     ap.add_argument("--levels", type=int, nargs="+", default=[4])
+    ap.add_argument("--preset", choices=["equilibrium", "paper"], default="equilibrium",
+                    help="how the windows run (umbrella.PRESETS; default equilibrium)")
+    ap.add_argument("--route", choices=["fire", "euler"], help="override the preset's route")
+    ap.add_argument("--adhesion", help="override the preset's adhesion rule (vertex, quad4, ...)")
     ap.add_argument("--max-steps", type=int, default=10000)
     ap.add_argument("--start", choices=["wrapped", "touching"], default="wrapped",
                     help="window start (default wrapped: each window starts wrapped to its chi*)")
