@@ -27,7 +27,7 @@ Discretisation. psi at N+1 nodes s_i = L t_i (t_i fixed fractions of the total l
 around the contact line); the curve is the polygon whose segment i has length h_i = L (t_{i+1} - t_i)
 and direction m_i = (psi_i + psi_{i+1})/2 (midpoint rule for r and z). Each segment contributes
 its midpoint value: c1_i = (psi_{i+1} - psi_i)/h_i, c2_i = sin(m_i)/rbar_i, rbar_i, zbar_i the
-segment midpoint. Second order in h (measured below). Unknowns: psi_1..psi_{N-1}, L, z0.
+segment midpoint. Second order in h (measured: docs/continuum.md). Unknowns: psi_1..psi_{N-1}, L, z0.
 The closure r(L) = 0 is an equality constraint; so that r stays positive at both poles while it
 is not yet met, r_i = R_i - t_i R_N with R_i the cumulative sum from the north pole (this only
 changes the functions off the constraint surface).
@@ -42,8 +42,10 @@ penalty is zero to round-off, lam is the exact constraint's multiplier and the l
 slope is dE_total/dchi* = -lam_chi (printed; checked against finite differences).
 
 Branches: at fixed chi* the constrained minimum need not be unique (R_p = 0.4 outside has two
-above chi ~ 0.7). A landscape solves every window from its own wrapped start and again by
-continuation from its neighbours, upwards and downwards in chi*, and keeps the lowest.
+above chi ~ 0.7: the adhered branch, and "pressed" states whose contact zone sits inside the
+soft repulsive side of the Morse well). A landscape solves every window from its own wrapped
+start and again by continuation from its neighbours, upwards and downwards in chi*, keeps the
+lowest and prints the others.
 
 Grid: node density proportional to 1 + A / (1 + ((s - s_c)/w)^2), s_c the contact line (where
 d first exceeds rho from the pole), w = 1.5 sqrt(rho R_p) (the width of the peeling zone), A = 30.
@@ -677,22 +679,33 @@ def slope_check(P: Params, chi: float = 0.5, dchi: float = 0.01, n: int = N_DEFA
 
 
 def sharp_limit(P: Params, chis=(0.3, 0.5, 0.7), rhos=RHOS_SHARP, n=N_DEFAULT):
-    """E_total, E_b and the slope at each chi* for rho halving, each rho continued from the
-    previous one; extrapolated to rho -> 0 two ways: a + b rho^p through the last three, and
-    a + b sqrt(rho) + c rho by least squares through all four."""
+    """E_total, E_b and the slope at each chi* for rho halving, extrapolated to rho -> 0 two
+    ways: a + b rho^p through the last three, a + b sqrt(rho) + c rho by least squares through
+    all four. Each rho is solved from the wrapped start and by continuation from the previous
+    rho, keeping the lowest state of the kind (adhered or pressed) found at the first rho; rows
+    whose kind still changes with rho are flagged by the printout and not extrapolated."""
     table = []
     for chi in chis:
-        vals, prev = [], None
+        vals, prev, want_pressed = [], None, None
         for rho in rhos:
             Pr = dataclasses.replace(P, rho=rho)
-            try:
-                r = solve_window(Pr, chi, n, x0=None if prev is None else prev["x"],
-                                 G0=None if prev is None else prev["grid"])
-            except SolveError:
-                r = solve_window(Pr, chi, n)
+            cands = []
+            for x0, G0 in ((None, None), (None, None) if prev is None else (prev["x"], prev["grid"])):
+                try:
+                    cands.append(solve_window(Pr, chi, n, x0=x0, G0=G0))
+                except SolveError:
+                    pass
+                if prev is None:
+                    break
+            if not cands:
+                raise SolveError(f"chi* = {chi}, rho = {rho}: no solution")
+            if want_pressed is None:
+                want_pressed = all(pressed(c) for c in cands)
+            same = [c for c in cands if pressed(c) == want_pressed] or cands
+            r = min(same, key=lambda c: c["E_total"])
             vals.append(r)
             prev = r
-        row = dict(chi=chi, rhos=list(rhos), rows=vals)
+        row = dict(chi=chi, rhos=list(rhos), rows=vals, pressed=want_pressed)
         for key in ("E_total", "E_b", "slope"):
             v = np.array([r[key] for r in vals])
             row[key] = v
@@ -709,6 +722,8 @@ def extrapolate(rhos, vals):
     if not np.isfinite(q) or q <= 1.0:
         return float(v3), float("nan")
     p = math.log(q, rhos[-3] / rhos[-2])
+    if not 0.1 < p < 4.0:
+        return float(v3), float("nan")
     return float(v3 - (v2 - v3) / (q - 1.0)), float(p)
 
 
@@ -828,20 +843,30 @@ def run_sharp(args, radii):
             print("| chi* | | " + " | ".join(f"rho = {r:g}" for r in rhos)
                   + " | rho -> 0: a + b rho^p (p) | a + b rho^0.5 + c rho |")
             print("|---|---|" + "---|" * (len(rhos) + 2))
+            mixed = []
             for row in tab:
+                row["mixed"] = any(pressed(r) != pressed(row["rows"][0]) for r in row["rows"])
+                if row["mixed"]:
+                    mixed.append(f"{row['chi']:.2f}")
                 for key, lab in (("E_total", "E_total/8pi kb"), ("E_b", "E_b/8pi kb")):
                     a, p = row["pow_" + key]
-                    print(f"| {row['chi']:.2f} | {lab} | " + " | ".join(f"{v:.4f}" for v in row[key])
-                          + f" | {a:.4f} ({p:.2f}) | {row['sqrt_' + key]:.4f} |")
+                    marks = "".join("p" if pressed(r) else "a" for r in row["rows"])
+                    lab += f" ({marks})" if "p" in marks else ""
+                    tail = (" | - | - |" if row["mixed"] else
+                            f" | {a:.4f} ({p:.2f}) | {row['sqrt_' + key]:.4f} |")
+                    print(f"| {row['chi']:.2f} | {lab} | " + " | ".join(f"{v:.4f}" for v in row[key]) + tail)
                 out.extend(row["rows"])
-            flagged = [f"{row['chi']:.2f}" for row in tab if any(pressed(r) for r in row["rows"])]
-            if flagged:
-                print(f"\npressed states (d contact < 0) at chi* = {', '.join(flagged)}")
+            if mixed:
+                print(f"\n(a/p: adhered/pressed state at each rho) the state changes kind with rho at "
+                      f"chi* = {', '.join(mixed)}: not extrapolated")
             for lab, pick in (("rho = 0.01", lambda row: (row["E_total"][0], row["slope"][0], row["rows"][0])),
                               ("rho -> 0 (sqrt fit)", lambda row: (row["sqrt_E_total"], row["sqrt_slope"],
                                                                     row["rows"][-1]))):
                 ext_rows = []
                 for row in tab:
+                    if row["mixed"] and lab != "rho = 0.01":
+                        ext_rows.append(None)
+                        continue
                     e, sl, ref = pick(row)
                     ext_rows.append(dict(chi_target=row["chi"], E_total=e, slope=sl,
                                          d_contact=ref["d_contact"]))
