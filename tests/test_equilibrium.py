@@ -133,3 +133,26 @@ def test_the_normal_projection_keeps_minus_grad_along_the_normals(rule):
     assert float(jnp.max(jnp.linalg.norm(jnp.cross(proj, n), axis=-1))) < 1e-12 * scale   # nothing else
     assert float(jnp.max(jnp.linalg.norm(jnp.cross(full, n), axis=-1))) > 1e-3 * scale    # full had more
     np.testing.assert_array_equal(np.asarray(fc_proj), np.asarray(fc_full))     # particles: not projected
+
+
+def test_the_default_job_converges_to_a_fixed_point_of_relax_then_remesh(tmp_path):
+    """The landscape job on its defaults (the equilibrium preset) at a setting the suite can
+    afford: level 3, one window. It ends converged, below the force tolerance, with the energy
+    before its last three remeshes flat to 1e-4 (measured: 3,500 steps, 11 remeshes, energies
+    0.261471, 0.261479, 0.261466: 3e-5 and 5e-5)."""
+    from jaxvesicle import io, landscape
+
+    cfg = landscape.LandscapeConfig(level=3, targets="0.3")
+    assert (cfg.preset, cfg.adhesion, cfg.forces, cfg.test, cfg.route) == (
+        "equilibrium", "quad4", "normal", "equilibrium", "fire")
+    rows = landscape.run_landscape(str(tmp_path), cfg)
+    assert [r["status"] for r in rows] == ["converged"]
+    assert rows[0]["max_normal_force_density"] < cfg.f_tol == 1e-3
+    _, arrays, _, _ = io.read_run(tmp_path / "run.h5")
+    e_pre = np.asarray(arrays["e_pre"])[0]
+    assert e_pre.shape == (3,) and np.all(np.isfinite(e_pre))
+    assert np.all(np.abs(np.diff(e_pre)) <= 1e-4 * np.abs(e_pre[1:]))
+    assert int(np.asarray(arrays["n_cycles"])[0]) >= 3          # it went through remesh cycles
+    assert abs(rows[0]["chi"] - 0.3) < 0.05                    # measured 0.2606 (k_chi = 10 holds it there)
+    # eq. (14) on the same mesh reads 0.3195: at level 3 (edge 0.1) the two rules differ by 0.06
+    assert 0.3 < rows[0]["chi_vertex"] < 0.34
