@@ -159,7 +159,7 @@ def run_stomatocyte(v, level, kappa, max_steps, route, dt):
     def keep_best(d):
         h = d["history"][-1]
         if not best or h["E_total"] < best["row"]["E_total"]:
-            best.update(row=dict(h), x=np.asarray(d["state_x"]), faces=np.asarray(d["faces"]))
+            best.update(row=dict(h), x=np.asarray(d["x"][0]), faces=np.asarray(d["faces"][0]))  # one window
 
     try:
         res = driver.reduced_volume_vesicle(v, level=level, start=start, kappa_a=kappa, kappa_v=kappa,

@@ -77,7 +77,7 @@ from .host_geometry import site_center as host_site_center
 
 __all__ = ["SceneError", "Scene", "ParticleSpec", "StageSpec", "load_scene", "parse_scene",
            "shipped_scenes", "scene_path", "site_center", "stage_terms", "run_scene",
-           "TIMESERIES_BASE_COLUMNS", "SITES"]
+           "TIMESERIES_BASE_COLUMNS", "SITES", "touching_pair"]
 
 SCENE_DIR = pathlib.Path(__file__).resolve().parent / "scene_files"
 
@@ -703,7 +703,7 @@ class _SceneRun:
 def _stage_status(err, scene, active_idx) -> WindowStatus:
     """The status of a stage that raised `driver.DivergenceError`: diverged, or stopped when two
     particles squeezed the membrane between them to nothing."""
-    touching = _touching_pair(np.asarray(err.state.centers), [scene.particles[i] for i in active_idx])
+    touching = touching_pair(np.asarray(err.state.centers), [scene.particles[i] for i in active_idx])
     if touching is None:
         return WindowStatus(Status.DIVERGED, str(err))
     (a, b), dist, lim = touching
@@ -875,7 +875,7 @@ def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int 
     return summary
 
 
-def _touching_pair(centers, specs):
+def touching_pair(centers, specs):
     """``((i, j), distance, limit)`` of the closest pair of particles closer than the sum
     of their radii plus 4 rho (the membrane sandwiched between them), or None."""
     best = None

@@ -47,7 +47,7 @@ def test_fire_and_euler_reach_the_same_sphere():
     eul = driver.relax(s, f, p, t, route="euler", block_steps=500, max_steps=40000, remesh_every=0,
                        f_tol=1e-4, e_tol=1e-6)
     assert fire.last["step"] * 5 < eul.last["step"]
-    np.testing.assert_allclose(fire.last["E_total"], eul.last["E_total"], rtol=2e-3)
+    np.testing.assert_allclose(fire.last["E_total"], eul.last["E_total"], rtol=4e-5)   # measured 7.9e-6, margin 5x
 
 
 COLLAPSED_FIRE = I.Fire(dt_max_factor=1e-9, f_dec=1e-9)
@@ -159,7 +159,7 @@ def test_deflation_reaches_reduced_volume_and_is_biconcave():
     # stiff penalties: Table 1's kappa_a = 1, kappa_v = 2 reach v = 0.703 instead (see README)
     res = driver.reduced_volume_vesicle(0.65, level=3, kappa_a=100.0, kappa_v=100.0)
     assert res.converged
-    assert abs(res.last["reduced_volume"] - 0.65) / 0.65 < 0.01
+    assert abs(res.last["reduced_volume"] - 0.65) / 0.65 < 5e-3   # measured v = 0.65072 (1.1e-3), margin 4.5x
     x = np.asarray(res.state.x)
     r = np.hypot(x[:, 0], x[:, 1])
     centre = np.ptp(x[r < 0.25, 2])
@@ -169,7 +169,7 @@ def test_deflation_reaches_reduced_volume_and_is_biconcave():
 
 def test_table1_penalties_miss_the_target_volume_as_documented():
     res = driver.reduced_volume_vesicle(0.65, level=3)
-    assert 0.68 < res.last["reduced_volume"] < 0.72  # measured 0.703
+    assert abs(res.last["reduced_volume"] - 0.703) < 0.002  # the README's 0.703: measured 0.70293
 
 
 def test_sphere_relaxes_back_to_8pi_kappa():
@@ -193,7 +193,7 @@ def test_cli_relax_writes_summary(tmp_path):
     for k in ("reduced_volume", "E_bending_norm", "E_total", "area", "volume", "steps", "time",
               "converged", "wall_time_s", "min_angle_deg"):
         assert k in s
-    assert abs(s["reduced_volume"] - 0.9) < 0.01
+    assert abs(s["reduced_volume"] - 0.9) < 0.003   # measured 0.90085, margin 3.5x
     m = jv.load(tmp_path / "final.vtu")
     assert m.n_faces == 320
 

@@ -20,10 +20,6 @@ import jaxvesicle as jv
 from jaxvesicle import checks, driver, dynamics as D, energies as E, remesh as R, umbrella as U
 from jaxvesicle.cli import main
 
-# statuses a window may end with (umbrella.run_windows docstring)
-STATUSES = ("converged", "step budget", "stalled", "diverged: ")
-
-
 def _jittered_sphere(level, frac=0.05, seed=0):
     """Icosphere with radial jitter of ``frac`` mean edges (the benchmark's stability scene)."""
     m = jv.icosphere(level)
@@ -100,7 +96,7 @@ def test_touching_particles_pass_silently(level, radius, side):
         warnings.simplefilter("error")
         rep = checks.check_particles(m.vertices, m.faces, c, [radius], 0.01)
     assert rep[0]["side"] == side
-    assert abs(rep[0]["gap"]) < 1e-12
+    assert abs(rep[0]["gap"]) < 1e-15   # measured 5.6e-17 (round-off)
 
 
 def test_overlapping_particle_is_refused_with_index_depth_and_fix():
@@ -239,7 +235,9 @@ def test_morse_is_safe_for_penetration_up_to_R_p(dtype):
             assert e.dtype == dtype, tag
             for a in (e, f, g):
                 assert bool(jnp.all(jnp.isfinite(a))), tag
-            tol = 2e-5 if dtype == jnp.float32 else 1e-12
+            # float32: measured rel. 2.8e-7 (autodiff vs analytic) and 1.9e-7 of the largest value (vs
+            # float64) over the six settings, margin 3.5x and 5x; float64: round-off
+            tol = 1e-6 if dtype == jnp.float32 else 1e-12
             np.testing.assert_allclose(g, f, rtol=tol, atol=tol * float(jnp.max(jnp.abs(f))), err_msg=tag)
             e64, f64, _ = _morse_all(jnp.asarray(d64), jnp.asarray(U_), jnp.asarray(rho))
             # float32 follows float64 to its own precision, relative to the largest value
@@ -249,7 +247,7 @@ def test_morse_is_safe_for_penetration_up_to_R_p(dtype):
             assert np.all(np.diff(np.asarray(e64[:200])) < 0), tag
             at = jnp.asarray([-10 * rho * (1 + 1e-9), -10 * rho * (1 - 1e-9)] + [0.0] * 599)
             _, f_sw, _ = _morse_all(at, jnp.asarray(U_), jnp.asarray(rho))
-            np.testing.assert_allclose(f_sw[0], f_sw[1], rtol=1e-6, err_msg=tag)
+            np.testing.assert_allclose(f_sw[0], f_sw[1], rtol=1e-7, err_msg=tag)   # measured 2.0e-8, margin 5x
 
 
 @partial(jax.jit, static_argnames=("t",))
@@ -326,7 +324,9 @@ def test_very_stiff_and_very_soft_moduli_run_or_say_why_not(kappa_b, kappa_a):
     res = driver.relax(D.init_state(x), f, p, t, **kw)
     e = np.array([r["E_total"] for r in res.history])
     assert np.all(np.isfinite(e)) and np.all(np.diff(e) <= 1e-12 * abs(e[0]))
-    assert res.last["area"] == pytest.approx(4 * np.pi, rel=0.05 if kappa_a < 1 else 0.01)
+    # measured |A / 4 pi - 1|: 1.7e-3, 5.0e-3, 5.0e-3 (kappa_a = 0.01), 4.1e-8 (kappa_a = 1e3); margin 2-5x
+    rel = {(1e-4, 1.0): 5e-3, (1.0, 1.0): 1e-2, (0.01, 1e-2): 1.5e-2, (0.01, 1e3): 2e-7}[(kappa_b, kappa_a)]
+    assert res.last["area"] == pytest.approx(4 * np.pi, rel=rel)
 
 
 # --------------------------------------------------------------------------
@@ -347,48 +347,54 @@ def _extreme_batch(level, dtype=jnp.float64):
                          terms=bs[0].terms, targets=np.concatenate([b.targets for b in bs])), labels
 
 
-def _assert_sensible(rows, labels):
-    """Each window converged near its target or stopped with a documented status;
-    never NaN; the reported chi and E_b are those of the reported mesh."""
-    for (R_, side, target), r in zip(labels, rows):
+def _assert_sensible(rows, labels, statuses):
+    """Each window ends with its measured status (``statuses``, one per window); a converged one
+    near its target; never NaN; the reported chi and E_b are those of the reported mesh."""
+    assert len(rows) == len(labels) == len(statuses)
+    for (R_, side, target), r, want in zip(labels, rows, statuses):
         tag = f"R_p={R_} {side} chi*={target}: {r['status']}"
-        assert r["status"].startswith(STATUSES), tag
+        assert r["status"] == want, tag
         assert np.all(np.isfinite(r["x"])), tag
         for k in ("chi", "E_total", "E_bending", "E_adhesion", "E_bias"):
             assert math.isfinite(r[k]), tag
         assert r["converged"] == (r["status"] == "converged")
         c = jnp.asarray([0.0, 0.0, 1.0 + R_ if side == "outside" else 1.0 - R_])
         eb, chi = _eb_chi(jnp.asarray(r["x"], jnp.float64), jnp.asarray(r["faces"]), c, jnp.asarray(R_))
-        rtol = 1e-9 if r["x"].dtype == np.float64 else 2e-4
-        np.testing.assert_allclose(r["chi"], float(chi), rtol=rtol, atol=1e-7, err_msg=tag)
-        np.testing.assert_allclose(r["E_bending"], float(eb), rtol=rtol, err_msg=tag)
+        # float64: measured equal to the bit; float32 (rows against their float64 re-evaluation):
+        # measured rel. 3.0e-6 (chi) and 2.3e-7 (E_b) at most, margin about 7x and 9x
+        f64 = r["x"].dtype == np.float64
+        np.testing.assert_allclose(r["chi"], float(chi), rtol=1e-12 if f64 else 2e-5, err_msg=tag)
+        np.testing.assert_allclose(r["E_bending"], float(eb), rtol=1e-12 if f64 else 2e-6, err_msg=tag)
         if r["converged"]:
             # the bias k/2 (chi - chi*)^2 holds chi within ~0.05 of chi* (dynamics.DEFAULT_K_CHI)
             assert abs(r["chi"] - target) < 0.05, tag
-        else:  # a window that diverges in its first block is frozen at step 0
-            assert r["steps"] >= (0 if r["status"].startswith("diverged") else 1), tag
+        elif not r["status"].startswith("diverged"):   # (one that diverges in its first block stays at step 0)
+            assert r["steps"] >= 1, tag
 
 
 def test_extreme_targets_level3_and_float32_against_float64():
     b64, labels = _extreme_batch(3)
-    rows64 = U.run_windows(b64, route="fire", block_steps=100, max_steps=400)
-    _assert_sensible(rows64, labels)
-    # measured (FIRE, 400 steps): every chi* = 0.05 window converges, chi = 0.075:
-    # the bias balances the adhesion force 4 pi u kappa_b, 0.251 / k_chi = 0.025 above the target
+    # measured (FIRE), float64 and float32 alike: every chi* = 0.05 window converges by step 300 or
+    # 400 (600 leaves two blocks' margin); every chi* = 0.95 window (touching start) is still far off
+    # at 600 steps (chi 0.04-0.18): step budget
+    statuses = ["converged" if target == 0.05 else "step budget" for _, _, target in labels]
+    rows64 = U.run_windows(b64, route="fire", block_steps=100, max_steps=600)
+    _assert_sensible(rows64, labels, statuses)
+    # the converged chi = 0.075: the bias balances the adhesion force 4 pi u kappa_b, 0.251 / k_chi
+    # = 0.025 above the target
     for (R_, side, target), r in zip(labels, rows64):
         if target == 0.05:
-            assert r["status"] == "converged", (R_, side, r["status"])
-            assert r["chi"] == pytest.approx(0.05 + 4 * np.pi * 2.0 * 0.01 / D.DEFAULT_K_CHI, abs=2e-3)
+            # measured within 2.2e-5 of it, margin 4.5x
+            assert r["chi"] == pytest.approx(0.05 + 4 * np.pi * 2.0 * 0.01 / D.DEFAULT_K_CHI, abs=1e-4)
 
     b32, _ = _extreme_batch(3, jnp.float32)
-    rows32 = U.run_windows(b32, route="fire", block_steps=100, max_steps=400)
-    _assert_sensible(rows32, labels)
+    rows32 = U.run_windows(b32, route="fire", block_steps=100, max_steps=600)
+    _assert_sensible(rows32, labels, statuses)
     for (R_, side, target), r64, r32 in zip(labels, rows64, rows32):
         assert r32["x"].dtype == np.float32
         if target == 0.05:  # both converged: the same equilibrium
-            assert r32["status"] == "converged"
-            assert abs(r32["chi"] - r64["chi"]) < 1e-3
-            assert abs(r32["E_bending"] - r64["E_bending"]) < 1e-4 * r64["E_bending"]
+            assert abs(r32["chi"] - r64["chi"]) < 1e-4   # measured 1.4e-5 at most, margin 7x
+            assert abs(r32["E_bending"] - r64["E_bending"]) < 1e-5 * r64["E_bending"]   # measured 1.5e-6, 7x
 
 
 def test_float32_evaluation_of_one_mesh_matches_float64():
@@ -400,8 +406,8 @@ def test_float32_evaluation_of_one_mesh_matches_float64():
         out[dt] = (float(eb), float(chi))
     eb64, chi64 = out[jnp.float64]
     eb32, chi32 = out[jnp.float32]
-    assert abs(eb32 - eb64) < 1e-5 * eb64
-    assert abs(chi32 - chi64) < 1e-5
+    assert abs(eb32 - eb64) < 1e-6 * eb64   # measured 1.1e-7, margin 9x
+    assert abs(chi32 - chi64) < 5e-7       # measured 7.7e-8, margin 6.5x
 
 
 def test_a_diverged_window_reports_the_numbers_of_its_returned_mesh():
@@ -412,16 +418,26 @@ def test_a_diverged_window_reports_the_numbers_of_its_returned_mesh():
     b = U.single_particle_windows([0.3, 0.3], radius=0.3, level=2, start="touching")
     b = dataclasses.replace(b, params=dataclasses.replace(b.params, dt=jnp.asarray([0.003, 0.03])))
     rows = U.run_windows(b, route="euler", block_steps=20, max_steps=100, remesh_every=1)
-    assert rows[1]["status"].startswith("diverged: NaN/inf at step")
-    _assert_sensible(rows, [(0.3, "outside", 0.3)] * 2)
+    # measured: window 0 ends its 100 steps with an energy rate of 4.2e-4 (e_tol 1e-4, two passing
+    # blocks needed); window 1 diverges in its first block and stays at step 0
+    _assert_sensible(rows, [(0.3, "outside", 0.3)] * 2, ["step budget", "diverged: NaN/inf at step 8 (block 1)"])
+    assert rows[1]["steps"] == 0
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("level,max_steps", [(4, 10000), (5, 10000)])
-def test_extreme_targets_level4_5(level, max_steps):
+@pytest.mark.parametrize("level", [4, 5])
+def test_extreme_targets_level4_5(level):
+    """Measured (FIRE, touching start): at level 4 every chi* = 0.05 window converges (by step 300-400,
+    R_p = 0.3 outside by 2,500); at level 5 only the inside ones do (300-400), the outside ones are
+    still short of it (chi 0.044-0.063) at 4,000 steps and at 10,000. Every chi* = 0.95 window is far
+    from its target at 4,000 steps (chi 0.08-0.70). Run to 10,000 steps, the two level-4 chi* = 0.95
+    outside windows diverge (inverted triangles at step ~6,000, NaN at step 6,344): the budget of 4,000
+    keeps them to the outcome measured with 1.5x margin."""
     b, labels = _extreme_batch(level)
-    rows = U.run_windows(b, route="fire", block_steps=100, max_steps=max_steps)
-    _assert_sensible(rows, labels)
+    rows = U.run_windows(b, route="fire", block_steps=100, max_steps=4000)
+    statuses = ["converged" if target == 0.05 and (level == 4 or side == "inside") else "step budget"
+                for _, side, target in labels]
+    _assert_sensible(rows, labels, statuses)
 
 
 # --------------------------------------------------------------------------

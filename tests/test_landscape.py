@@ -130,9 +130,10 @@ def test_level4_outside_windows_physics():
                                                     start="touching"),
                          max_steps=6000)
     low, mid = rows
+    # measured: neither has converged at 6,000 steps (last block's energy rate 3.6e-4 and 1.5e-3, e_tol 1e-4)
+    assert (low["status"], mid["status"]) == ("step budget", "step budget")
     assert abs(low["E_bending_norm"] - 1.0) < 0.02
     assert abs(low["chi"] - 0.1) < 0.03
-    assert not mid["status"].startswith("diverged")
     assert abs(mid["chi"] - 0.5) < 0.05
     assert mid["E_bending_norm"] > low["E_bending_norm"] + 0.3
     # the adhesion energy is -U chi 4 pi R^2 = -u kb chi 4 pi with u = 2
@@ -140,8 +141,11 @@ def test_level4_outside_windows_physics():
 
 
 def test_two_particle_landscape_adds_distance_and_keeps_particles_apart(tmp_path):
+    # FIRE on the paper's discretisation: its windows leave the shared ramp within 600 steps (the
+    # equilibrium preset's normal-only motion wraps slower: both windows still share the ramped
+    # target 0.18 at step 600, chi 0.1648 each, measured)
     rc = main(["landscape", "--particles", "2", "--level", "2", "--targets", "0.3,0.6", "--max-steps", "600",
-               "--out", str(tmp_path), "--quiet"])
+               "--preset", "paper", "--route", "fire", "--out", str(tmp_path), "--quiet"])
     assert rc == 0
     rows = list(csv.DictReader(open(tmp_path / "landscape.csv")))
     assert [c for c in ("chi_0", "chi_1", "distance") if c not in rows[0]] == []
@@ -167,9 +171,10 @@ def test_two_particle_windows_start_touching_the_membrane():
     c = np.asarray(b.state.centers)[0]
     x = np.asarray(b.state.x)[0]
     for k in range(2):
-        assert abs(np.min(np.linalg.norm(x - c[k], axis=1)) - 0.3) < 1e-9
+        assert abs(np.min(np.linalg.norm(x - c[k], axis=1)) - 0.3) < 1e-15   # measured 5.6e-17 (round-off)
+    # the sites snap to the level-3 mesh: measured 0.055 degrees off, margin 3.6x
     np.testing.assert_allclose(np.degrees(np.arccos(c[0] @ c[1] / np.linalg.norm(c[0]) / np.linalg.norm(c[1]))),
-                               90.0, atol=1.0)
+                               90.0, atol=0.2)
     assert b.terms.frame == "space" and b.terms.excluded_volume and b.terms.n_particles == 2
     with pytest.raises(ValueError, match="into each other"):
         umbrella.two_particle_windows([0.5], radius=0.3, separation_deg=10.0, level=2)
@@ -259,8 +264,12 @@ def test_level4_wrapped_windows_have_the_papers_barrier_outside_and_minimum_insi
                                                   level=4), max_steps=3000)
     inn = U.run_windows(U.single_particle_windows([0.3, 0.65, 0.9], radius=0.3, side="inside", level=4),
                         max_steps=3000)
+    # measured: FIRE stalls at the contact line (README) in the outside chi* = 0.3 and 0.65 windows (steps
+    # 1,500 and 2,400) and the inside 0.9 one (step 900); the others end their 3,000 steps with energy rates
+    # of 3.0e-4 - 1.3e-3 (e_tol 1e-4)
+    assert [r["status"] for r in out] == ["step budget", "stalled", "stalled", "step budget"]
+    assert [r["status"] for r in inn] == ["step budget", "step budget", "stalled"]
     for r in out + inn:
-        assert not r["status"].startswith("diverged"), r["status"]
         assert abs(r["chi"] - r["chi_target"]) < 0.05       # the bias holds each window near its chi*
     e_out = [round(r["E_total_norm"], 3) for r in out]
     e_in = [round(r["E_total_norm"], 3) for r in inn]

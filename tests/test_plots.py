@@ -36,9 +36,10 @@ def test_mesh_coloured_by_mean_curvature(sphere, tmp_path):
     ax3d, cbar = fig.axes
     assert ax3d.name == "3d" and ax3d.get_title() == "unit sphere"
     assert "mean curvature" in cbar.get_ylabel()
-    # H = +1/R on the unit sphere (SPEC sign convention): the bar spans ~1
+    # H = +1/R on the unit sphere (SPEC sign convention): the bar spans ~1 (measured 1 - 2e-15 to
+    # 1 + 1.4e-4 on the level-2 icosphere; margin 7x)
     lo, hi = cbar.get_ylim()
-    assert 0.9 < lo <= hi < 1.1
+    assert 1 - 1e-3 < lo <= hi < 1 + 1e-3
     assert len(_polygons(ax3d).get_paths()) == sphere.n_faces
     # equal aspect: a cube of limits
     spans = [np.ptp(lim) for lim in (ax3d.get_xlim(), ax3d.get_ylim(), ax3d.get_zlim())]

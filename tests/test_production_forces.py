@@ -33,7 +33,8 @@ def _state(n_particles):
 
     A smoothly deformed icosphere; the particles sit 0.08 into the membrane and the vertices under
     them are moved onto their surfaces at smoothly varying d in [-0.5, 1.5] rho, so that several
-    vertices are inside the Morse range of each particle (6 within 2 rho; chi 0.065 and 0.097).
+    vertices are inside the Morse range of each particle (6 within 2 rho; chi 0.065 and 0.097 by
+    the vertex rule, 0.041 and 0.077 by quad4).
     Two particles overlap by 0.050.
     """
     m = jv.icosphere(3)
@@ -58,21 +59,26 @@ def _rel(f, g):
     return float(jnp.max(jnp.abs(f - g)) / jnp.max(jnp.abs(g)))
 
 
-@pytest.mark.parametrize("frame", ["body", "space"])
-@pytest.mark.parametrize("bias", [False, True])
-@pytest.mark.parametrize("n_particles", [1, 2])
-@pytest.mark.parametrize("mode", ["autodiff", "analytic"])
-def test_compute_forces_is_minus_grad_of_total_energy(mode, n_particles, bias, frame):
+# every mode x P x bias x frame with the paper's vertex Morse sum (eq. 14); the equilibrium mode's
+# triangle quadrature ("quad4") in the space frame (the frame changes nothing in compute_forces)
+CASES = [(mode, P, bias, frame, "vertex") for mode in ("autodiff", "analytic") for P in (1, 2)
+         for bias in (False, True) for frame in ("body", "space")]
+CASES += [(mode, P, bias, "space", "quad4") for mode in ("autodiff", "analytic") for P in (1, 2)
+          for bias in (False, True)]
+
+
+@pytest.mark.parametrize("mode,n_particles,bias,frame,rule", CASES)
+def test_compute_forces_is_minus_grad_of_total_energy(mode, n_particles, bias, frame, rule):
     x, faces, c = _state(n_particles)
     t = D.Terms(bending=mode == "autodiff", area=True, volume=True, n_particles=n_particles, bias=bias,
-                excluded_volume=n_particles == 2, frame=frame, force_mode=mode)
+                excluded_volume=n_particles == 2, frame=frame, force_mode=mode, adhesion_rule=rule)
     p = D.make_params(A0=4 * np.pi * 1.02, kappa_v=2.0, V0=4.1, radius=[R_P] * n_particles, rho=RHO,
                       chi_target=[0.4] * n_particles, k_chi=10.0)
     e, chi = D.energy_terms(x, c, faces, p, t)
     d = np.linalg.norm(np.asarray(x)[None] - np.asarray(c)[:, None], axis=2) - R_P
     # each particle holds several vertices in its Morse range and is partly wrapped
     assert np.all(np.sum(np.abs(d) < 2 * RHO, axis=1) >= 5)
-    assert np.all((np.asarray(chi) > 0.05) & (np.asarray(chi) < 0.2)), chi
+    assert np.all((np.asarray(chi) > 0.03) & (np.asarray(chi) < 0.2)), chi   # vertex 0.065/0.097, quad4 0.041/0.077
     if bias:   # the bias factor is far from 1
         assert float(e[4]) > 0.01
     if n_particles == 2:   # they overlap: the excluded-volume force is not small beside the Morse one
@@ -86,9 +92,27 @@ def test_compute_forces_is_minus_grad_of_total_energy(mode, n_particles, bias, f
     gx, gc = -gx, -gc
     assert fx.shape == x.shape and fc.shape == c.shape
     assert float(jnp.max(jnp.abs(gx))) > 0.05 and float(jnp.min(jnp.linalg.norm(gc, axis=1))) > 0.05
-    print(mode, n_particles, bias, frame, "rel membrane", _rel(fx, gx), "rel particles", _rel(fc, gc))
+    print(mode, n_particles, bias, frame, rule, "rel membrane", _rel(fx, gx), "rel particles", _rel(fc, gc))
     assert _rel(fx, gx) < TOL
     assert _rel(fc, gc) < TOL
+
+
+@pytest.mark.parametrize("mode", ["autodiff", "analytic"])
+def test_normal_forces_are_the_projection_of_minus_grad(mode):
+    """The equilibrium mode's ``Terms(normal_forces=True)``: the membrane force is
+    ``(g_i . n_i) n_i`` of g = -grad E with the angle-weighted vertex normals; particles unprojected."""
+    x, faces, c = _state(2)
+    kw = dict(bending=mode == "autodiff", area=True, volume=True, n_particles=2, bias=True, excluded_volume=True,
+              frame="space", force_mode=mode, adhesion_rule="quad4")
+    p = D.make_params(A0=4 * np.pi * 1.02, kappa_v=2.0, V0=4.1, radius=[R_P] * 2, rho=RHO, chi_target=[0.4] * 2)
+    fx, fc = D.compute_forces(x, c, faces, p, D.Terms(normal_forces=True, **kw))
+    gx, gc = jax.grad(D.total_energy, argnums=(0, 1))(x, c, faces, p, D.Terms(**kw))
+    n = jv.compute_geometry(x, faces).vertex_normal
+    want = -jnp.sum(gx * n, axis=1, keepdims=True) * n
+    tangential = -gx - want
+    assert float(jnp.max(jnp.abs(tangential))) > 0.1 * float(jnp.max(jnp.abs(gx)))   # the projection matters
+    assert _rel(fx, want) < TOL
+    assert _rel(fc, -gc) < TOL
 
 
 @pytest.mark.slow   # 17-20 s CPU, nearly all of it compiling the autodiff blocks (the 500 steps take < 1 s)

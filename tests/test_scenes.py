@@ -220,6 +220,6 @@ def test_particles_touching_through_the_membrane_are_named():
     specs = [S.ParticleSpec(radius=0.3, site="top"), S.ParticleSpec(radius=0.3, site="bottom")]
     far = np.array([[0, 0, 0.0], [0, 0, 0.8]])
     near = np.array([[0, 0, 0.0], [0, 0, 0.62]])
-    assert S._touching_pair(far, specs) is None
-    (pair, dist, lim) = S._touching_pair(near, specs)
+    assert S.touching_pair(far, specs) is None
+    (pair, dist, lim) = S.touching_pair(near, specs)
     assert pair == (0, 1) and dist == pytest.approx(0.62) and lim == pytest.approx(0.64)

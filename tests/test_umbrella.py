@@ -199,7 +199,7 @@ def test_inverted_triangles_the_remesh_cannot_repair_stop_the_window(monkeypatch
     from jaxvesicle import remesh as R
 
     b = _window_with_a_folded_vertex()
-    monkeypatch.setattr(R, "regularize", lambda x, f, **kw: (x, f, {}))  # a remesh that repairs nothing
+    monkeypatch.setattr(R, "regularize", lambda x, f, **kw: (x, f, {"n_flipped": 0}))  # a remesh that repairs nothing
     out = U.run_windows(b, route="euler", block_steps=5, max_steps=10, remesh_every=0, repair_inverted=True)
     for r in out:
         assert r["status"] == "diverged: 2 triangles inverted, 2 left after a remesh (block 1)"
