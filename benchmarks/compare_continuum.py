@@ -51,7 +51,7 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=C.N_DEFAULT, help="continuum grid (default: its own)")
     ap.add_argument("--out", default="runs/compare_continuum.csv")
     a = ap.parse_args(argv)
-    C._keep_heap() if hasattr(C, "_keep_heap") else None
+    C.keep_heap()
     cases = read_cases(a.runs)
     if not cases:
         raise SystemExit(f"no R*_*_L*/landscape.csv under {a.runs}")

@@ -149,7 +149,7 @@ def make_grid(n: int, length: float, sc: float | None, width: float, peak: float
 # --------------------------------------------------------------------------------------------
 # energy, its gradient (hand-written reverse mode), complex-step Hessian
 
-def _forward(X, P: Params, G: Grid):
+def forward(X, P: Params, G: Grid):
     """X: (B, N+1) rows [psi_1..psi_{N-1}, L, z0]; real or complex (complex step)."""
     N = G.n
     B = X.shape[0]
@@ -228,7 +228,7 @@ def _backward(c, P: Params, G: Grid, wb, wa, wad, wg):
 def evaluate(x, P: Params, G: Grid, grads: bool = False):
     """Energies (E = E_b + E_a + E_ad), chi, r(L) (key "g") at one point x (real, (N+1,)); with
     grads, also the gradients of E, E_ad and r(L) (keys gE, gad, gg)."""
-    c = _forward(x[None, :], P, G)
+    c = forward(x[None, :], P, G)
     out = {k: float(c[k][0]) for k in ("Eb", "Ea", "Ead", "A", "g")}
     out["E"] = out["Eb"] + out["Ea"] + out["Ead"]
     out["chi"] = -out["Ead"] / P.chi_norm if P.chi_norm > 0 else 0.0
@@ -327,7 +327,7 @@ def regrid(x, G: Grid, n: int, sc: float, width: float):
 
 def contact_line(x, P: Params, G: Grid) -> float:
     """Arclength where d first exceeds rho, walking from the north pole (nan: no contact)."""
-    c = _forward(x[None, :], P, G)
+    c = forward(x[None, :], P, G)
     d = c["D"][0] - P.rp
     s_mid = 0.5 * (G.t[1:] + G.t[:-1]) * x[G.n - 1]
     idx = np.nonzero(d > P.rho)[0]
@@ -366,7 +366,7 @@ def _al_value(ev, chi_target, lam_g, lam_chi, closure):
 
 
 def al_gradient(x, P: Params, G: Grid, chi_target, lam_g=0.0, lam_chi=0.0, closure=True):
-    c = _forward(x[None, :], P, G)
+    c = forward(x[None, :], P, G)
     wad, wg = _al_weights(c, P, chi_target, lam_g, lam_chi, closure)
     return _backward(c, P, G, 1.0, 1.0, wad, wg)[0]
 
@@ -378,7 +378,7 @@ def al_hessian(x, P: Params, G: Grid, chi_target, lam_g=0.0, lam_chi=0.0, closur
     k = len(free)
     X = np.tile(x.astype(complex), (k, 1))
     X[np.arange(k), free] += 1j * CSTEP
-    c = _forward(X, P, G)
+    c = forward(X, P, G)
     wad, wg = _al_weights(c, P, chi_target, lam_g, lam_chi, closure)
     H = _backward(c, P, G, 1.0, 1.0, wad, wg).imag[:, free] / CSTEP
     return 0.5 * (H + H.T)
@@ -884,7 +884,7 @@ def run_sharp(args, radii):
         out = []
 
 
-def _keep_heap():
+def keep_heap():
     """glibc: serve the many short-lived ~1 MB temporaries from the heap instead of fresh mmaps
     (measured: half the wall time was page faults in the kernel). Script only; harmless where
     it does not apply."""
@@ -898,7 +898,7 @@ def _keep_heap():
 
 
 def main(argv=None):
-    _keep_heap()
+    keep_heap()
     ap = argparse.ArgumentParser(description="Axisymmetric continuum reference landscapes "
                                  "(independent of jaxvesicle's code).")
     ap.add_argument("--radius", type=float, default=0.3)

@@ -29,7 +29,7 @@ Parts (``--parts``; all by default), each printed as a markdown table:
     At ``--batch-level`` (4), a window-step in a vmapped batch of 8 windows
     (each with its own faces after a remesh) against a lone window-step
     (``run_block`` on one window), measured alternately in one process:
-    ``umbrella._batched_block`` with ``batching="vmap"`` (one vectorised
+    ``engine.batched_block`` with ``batching="vmap"`` (one vectorised
     program) and ``"map"`` (``lax.map``: the windows one after another, the
     CPU default), each on one device and sharded over the CPU cores as host
     devices (a subprocess with ``--xla_force_host_platform_device_count``;

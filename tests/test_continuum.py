@@ -50,7 +50,7 @@ def test_gradient_and_hessian_against_finite_differences(side):
     ev = C.evaluate(x, P, G, grads=True)
 
     def energy(xx, w):
-        c = C._forward(xx[None, :], P, G)
+        c = C.forward(xx[None, :], P, G)
         return w[0] * (c["Eb"][0] + c["Ea"][0]) + w[1] * c["Ead"][0] + w[2] * c["g"][0]
 
     eye = np.eye(len(x))
