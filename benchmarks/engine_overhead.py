@@ -52,8 +52,8 @@ def _ready(tree):
     return tree
 
 
-def cases(old, new, level, steps, blocks):
-    """name -> (before, after) zero-argument callables, each warmed up."""
+def cases(old, new, level, steps, blocks, only=None):
+    """name -> (before, after) zero-argument callables, each warmed up (``only``: these names)."""
     import importlib
 
     od, ou, odr = (importlib.import_module(f"jaxvesicle_before.{m}") for m in ("dynamics", "umbrella", "driver"))
@@ -90,6 +90,7 @@ def cases(old, new, level, steps, blocks):
         lambda: ndr.relax(nd.init_state(x), m.faces, nd.make_params(), mt, **kw))
     wkw = dict(route="fire", block_steps=steps, max_steps=steps * blocks, e_tol=0.0)
     out["window loop"] = (lambda: ou.run_windows(ob, **wkw), lambda: nu.run_windows(nb, **wkw))
+    out = {k: v for k, v in out.items() if only is None or k in only}
     for before, after in out.values():   # warm-up: compile both
         before(), after()
     return out
@@ -102,6 +103,8 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=100, help="steps per block")
     ap.add_argument("--blocks", type=int, default=10, help="blocks of the loop cases")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--cases", nargs="+", help="only these cases (kernel, 'euler block', 'fire block', "
+                                               "'relax loop', 'window loop')")
     ap.add_argument("--out", default="runs/engine_overhead.csv")
     a = ap.parse_args(argv)
     old = load_before(a.before)
@@ -109,7 +112,7 @@ def main(argv=None):
 
     rows = []
     for level in a.levels:
-        for name, (before, after) in cases(old, new, level, a.steps, a.blocks).items():
+        for name, (before, after) in cases(old, new, level, a.steps, a.blocks, a.cases).items():
             tb, ta = [], []
             for _ in range(a.repeats):          # paired: before and after alternate
                 t0 = time.perf_counter()
