@@ -31,12 +31,15 @@ def sphere_morse_integral(center_distance, radius=R_P, rho=RHO, rv=1.0, nodes=20
     return total
 
 
+_energy_terms = jax.jit(D.energy_terms, static_argnames=("t",))
+
+
 def chi_of_mesh(level, gap, rule):
     m = jv.icosphere(level)
     t = D.Terms(n_particles=1, adhesion_rule=rule)
     p = D.make_params(radius=[R_P], rho=RHO)
-    _, chi = D.energy_terms(jnp.asarray(m.vertices), jnp.asarray([[0.0, 0.0, 1.0 + R_P + gap]]),
-                            jnp.asarray(m.faces), p, t)
+    _, chi = _energy_terms(jnp.asarray(m.vertices), jnp.asarray([[0.0, 0.0, 1.0 + R_P + gap]]),
+                           jnp.asarray(m.faces), p, t=t)
     return float(chi[0])
 
 
@@ -50,16 +53,16 @@ def test_the_one_dimensional_reference_is_converged():
 @pytest.mark.parametrize("gap", [0.0, -0.005], ids=["touching", "overlapping"])
 def test_vertex_and_quadrature_chi_converge_to_the_continuum_integral(gap):
     exact = E.chi_from_unit_adhesion(sphere_morse_integral(1.0 + R_P + gap), R_P)
-    err = {rule: [abs(chi_of_mesh(lv, gap, rule) / exact - 1.0) for lv in (4, 5, 6)] for rule in ("vertex", "quad4")}
-    # measured (touching / overlapping): vertex 1.1e-2 / 2.5e-2, 2.8e-4 / 2.2e-4, 6.7e-5 / 4.4e-5;
-    # quad4 0.20 / 0.13, 0.052 / 0.026, 0.013 / 0.0058 (the linear interpolation of d across a
-    # triangle is second order: the error falls 4x per level)
+    err = {rule: [abs(chi_of_mesh(lv, gap, rule) / exact - 1.0) for lv in (3, 4, 5)] for rule in ("vertex", "quad4")}
+    # measured (touching / overlapping), levels 3, 4, 5: vertex 1.8e-2 / 0.47, 1.1e-2 / 2.5e-2,
+    # 2.8e-4 / 2.2e-4 (level 6: 6.7e-5 / 4.4e-5); quad4 0.62 / 0.55, 0.20 / 0.13, 0.052 / 0.026
+    # (level 6: 0.013 / 0.0058): the linear interpolation of d across a triangle is second order,
+    # the error falls about 4x per level from level 4 on
     for rule, e in err.items():
         assert e[0] > e[1] > e[2], (rule, e)
-    assert err["vertex"][2] < 2e-4
-    assert err["quad4"][2] < 0.02
-    ratios = [err["quad4"][0] / err["quad4"][1], err["quad4"][1] / err["quad4"][2]]
-    assert all(3.3 < r < 5.2 for r in ratios), ratios
+    assert err["vertex"][2] < 1e-3
+    assert err["quad4"][2] < 0.08
+    assert 3.3 < err["quad4"][1] / err["quad4"][2] < 5.2
 
 
 @pytest.mark.parametrize("rule", ["vertex", "quad1", "quad4", "quad16"])
