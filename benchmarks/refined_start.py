@@ -9,7 +9,7 @@ four (new vertices at the edge midpoints), and runs the window in the equilibriu
 """
 import csv, time, sys, dataclasses
 import numpy as np, jax.numpy as jnp, meshio
-import jaxvesicle as jv
+import jaxvesicle  # noqa: F401  (float64)
 from jaxvesicle import umbrella as U, dynamics as D
 t_idx = int(sys.argv[1]) if len(sys.argv) > 1 else 4
 side = sys.argv[2] if len(sys.argv) > 2 else "outside"
