@@ -82,8 +82,7 @@ def test_triangle_rules():
         assert bary.shape == (n, 3) and np.all(bary > 0) and abs(w.sum() - 1.0) < 1e-15
         np.testing.assert_allclose(bary.sum(axis=1), 1.0, rtol=0, atol=1e-15)
         np.testing.assert_allclose(w @ bary, [1 / 3, 1 / 3, 1 / 3], rtol=0, atol=1e-15)   # exact for linear
-        # a quadratic, lambda_1^2: exact mean over the triangle 1/6; the composite midpoint rule's
-        # error is 1/(36 n^2)... measured: 1/(12 n^2) - (1/6 - 1/9)... simply: it converges as 1/n^2
+    # a quadratic, lambda_1^2 (mean over the triangle 1/6): the error falls as 1/n^2 (4x per halving)
     errs = [abs(E.triangle_rule(n * n)[1] @ E.triangle_rule(n * n)[0][:, 1] ** 2 - 1 / 6) for n in (1, 2, 4)]
     assert errs[0] > 3.5 * errs[1] > 3.5 * 3.5 * errs[2] > 0
     for bad in (2, 5, 0):
@@ -93,49 +92,8 @@ def test_triangle_rules():
         D.Terms(n_particles=1, adhesion_rule="quad3")
 
 
-def _window_state(level=3, two=False):
-    m = jv.icosphere(level)
-    rng = np.random.default_rng(3)
-    x = m.vertices * (1.0 + 0.02 * rng.standard_normal((len(m.vertices), 1)))
-    top = x[np.argmax(x[:, 2])]
-    centers = [top * (1.0 + (R_P - 0.002) / np.linalg.norm(top))]
-    if two:
-        side = x[np.argmax(x[:, 0])]
-        centers.append(side * (1.0 + (R_P + 0.004) / np.linalg.norm(side)))
-    return jnp.asarray(x), jnp.asarray(np.array(centers)), jnp.asarray(m.faces)
-
-
-@pytest.mark.parametrize("bias", [False, True], ids=["free", "biased"])
-@pytest.mark.parametrize("mode", ["analytic", "autodiff"])
-def test_quadrature_adhesion_forces_are_minus_the_gradient(bias, mode):
-    """Membrane and particle forces of the quadrature adhesion (with the bias factor) equal
-    -grad of total_energy to round-off (bending off: eq. 8 is not a gradient)."""
-    x, c, f = _window_state(two=True)
-    t = D.Terms(bending=False, area=True, n_particles=2, bias=bias, excluded_volume=True, frame="space",
-                force_mode=mode, adhesion_rule="quad4")
-    p = D.make_params(radius=[R_P, R_P], rho=RHO, chi_target=0.3, k_chi=10.0)
-    fx, fc = D.compute_forces(x, c, f, p, t)
-    gx, gc = jax.grad(D.total_energy, argnums=(0, 1))(x, c, f, p, t)
-    assert float(jnp.max(jnp.abs(fc))) > 1e-3               # the Morse reaction is there
-    np.testing.assert_allclose(np.asarray(fx), -np.asarray(gx), rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(gx))))
-    np.testing.assert_allclose(np.asarray(fc), -np.asarray(gc), rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(gc))))
-
-
-@pytest.mark.parametrize("rule", ["vertex", "quad4"])
-def test_the_normal_projection_keeps_minus_grad_along_the_normals(rule):
-    x, c, f = _window_state()
-    kw = dict(bending=True, area=True, n_particles=1, bias=True, force_mode="autodiff", adhesion_rule=rule)
-    p = D.make_params(radius=[R_P], rho=RHO, chi_target=0.2)
-    full, fc_full = D.compute_forces(x, c, f, p, D.Terms(**kw))
-    proj, fc_proj = D.compute_forces(x, c, f, p, D.Terms(**kw, normal_forces=True))
-    n = jv.geometry.vertex_normals(x, f)
-    g = -jax.grad(D.total_energy)(x, c, f, p, D.Terms(**kw))
-    scale = float(jnp.max(jnp.abs(g)))
-    np.testing.assert_allclose(np.asarray(jnp.sum(proj * n, -1)), np.asarray(jnp.sum(g * n, -1)),
-                               rtol=0, atol=1e-10 * scale)                       # the normal part: -grad's
-    assert float(jnp.max(jnp.linalg.norm(jnp.cross(proj, n), axis=-1))) < 1e-12 * scale   # nothing else
-    assert float(jnp.max(jnp.linalg.norm(jnp.cross(full, n), axis=-1))) > 1e-3 * scale    # full had more
-    np.testing.assert_array_equal(np.asarray(fc_proj), np.asarray(fc_full))     # particles: not projected
+# The quadrature adhesion's forces against -grad and the normal projection against autodiff are
+# tested with the production path in tests/test_production_forces.py (every mode, P and bias).
 
 
 def test_the_default_job_converges_to_a_fixed_point_of_relax_then_remesh(tmp_path):

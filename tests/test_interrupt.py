@@ -19,9 +19,12 @@ import pytest
 from jaxvesicle import engine, io, landscape
 from jaxvesicle.config import LandscapeConfig
 
-OPTS = LandscapeConfig(level=2, targets="0.3,0.6", max_steps=600, block_steps=20, remesh_every=5)
+# the paper's discretisation with FIRE (its analytic forces compile in a fraction of the autodiff
+# ones); the equilibrium preset's resume is tested in test_landscape.py
+OPTS = LandscapeConfig(level=2, targets="0.3,0.6", max_steps=600, block_steps=20, remesh_every=5, preset="paper",
+                       route="fire")
 CLI = ["landscape", "--level", "2", "--targets", "0.3,0.6", "--max-steps", "600", "--block-steps", "20",
-       "--remesh-every", "5", "--quiet"]
+       "--remesh-every", "5", "--preset", "paper", "--route", "fire", "--quiet"]
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 

@@ -203,7 +203,10 @@ PAD_SCRIPT = r"""
 import csv, sys, jax
 from jaxvesicle import landscape
 assert len(jax.devices()) == 2
-kw = landscape.LandscapeConfig(level=2, targets="0.1,0.2,0.3", max_steps=60, block_steps=20, remesh_every=2)
+# the paper's discretisation with FIRE: padding and sharding do not depend on the preset, and its
+# analytic forces compile in a fraction of the autodiff ones (test time)
+kw = landscape.LandscapeConfig(level=2, targets="0.1,0.2,0.3", max_steps=60, block_steps=20, remesh_every=2,
+                               preset="paper", route="fire")
 sharded = landscape.run_landscape(sys.argv[1], kw, devices=jax.devices())
 one = landscape.run_landscape(sys.argv[2], kw)
 assert len(sharded) == 3 and len(list(csv.DictReader(open(sys.argv[1] + "/landscape.csv")))) == 3
@@ -231,8 +234,10 @@ def test_cli_devices_cores_splits_the_cpu_and_matches_one_device(tmp_path):
     import subprocess
     import sys
 
+    # the paper's discretisation with FIRE: the device split does not depend on the preset, and the
+    # analytic forces compile faster than the autodiff ones (test time)
     args = ["landscape", "--level", "2", "--targets", "0.1,0.2", "--max-steps", "120", "--block-steps", "20",
-            "--quiet"]
+            "--preset", "paper", "--route", "fire", "--quiet"]
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["JAX_PLATFORMS"] = "cpu"
     code = "import sys; from jaxvesicle.cli import main; sys.exit(main(sys.argv[1:]))"

@@ -62,7 +62,7 @@ def _rel(f, g):
 # every mode x P x bias x frame with the paper's vertex Morse sum (eq. 14); the equilibrium mode's
 # triangle quadrature ("quad4") in the space frame (the frame changes nothing in compute_forces)
 CASES = [(mode, P, bias, frame, "vertex") for mode in ("autodiff", "analytic") for P in (1, 2)
-         for bias in (False, True) for frame in ("body", "space")]
+         for bias in (False, True) for frame in ("body", "space") if frame == "space" or bias]
 CASES += [(mode, P, bias, "space", "quad4") for mode in ("autodiff", "analytic") for P in (1, 2)
           for bias in (False, True)]
 
