@@ -107,6 +107,7 @@ print("SHARDED-OK")
 """
 
 
+@pytest.mark.slow   # 32 s idle; sharding is also run by test_landscape (padding, --devices cores)
 def test_windows_sharded_over_two_host_devices():
     import os
     import subprocess
@@ -207,6 +208,7 @@ def test_inverted_triangles_the_remesh_cannot_repair_stop_the_window(monkeypatch
         np.testing.assert_array_equal(r["x"], np.asarray(b.state.x[0]))  # the block's start state
 
 
+@pytest.mark.slow   # 28 s idle: a smoke run of benchmarks/umbrella_batch.py
 def test_umbrella_batch_benchmark_runs_sharded_over_host_devices():
     # a smoke run of benchmarks/umbrella_batch.py: --host-devices sets the device count before JAX starts
     import os
