@@ -255,8 +255,6 @@ def test_cli_devices_cores_splits_the_cpu_and_matches_one_device(tmp_path):
         assert abs(float(ra["E_total"]) - float(rb["E_total"])) < 1e-10 and ra["steps"] == rb["steps"]
 
 
-@pytest.mark.slow   # 53 s idle: the paper discretisation's level-4 physics (the default preset's is tested in
-# test_equilibrium.py and benchmarked against the continuum in docs/landscapes_equilibrium.md)
 def test_level4_wrapped_windows_have_the_papers_barrier_outside_and_minimum_inside():
     """Fig. 3, R_p = 0.3, the default (wrapped) start, 3,000 FIRE steps a window.
 
