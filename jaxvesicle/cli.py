@@ -228,7 +228,8 @@ def _cmd_run(args) -> int:
         if bar is not None:
             bar.close()
     if not args.quiet:
-        keys = ("chi", "distance", "E_bending_norm", "E_total_norm", "reduced_volume", "converged", "stages")
+        keys = ("chi", "distance", "E_bending_norm", "E_total_norm", "reduced_volume", "converged", "stages",
+                "equilibrium")
         print(json.dumps({k: summary[k] for k in keys}, indent=2))
         print(f"wrote {out}/timeseries.csv, summary.json, final.vtu, snapshots/, run.h5")
     return 0

@@ -149,7 +149,8 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
           remesh_min_angle: float = 0.0,
           averaging: str | None = "tangential", flips: bool = True,
           f_tol: float = DEFAULT_F_TOL, e_tol: float = DEFAULT_E_TOL, patience: int = 2,
-          min_steps: int = 0, blowup: float = 100.0,
+          min_steps: int = 0, blowup: float = 100.0, test: str = "rate",
+          fixed_point_tol: float = 1e-4, fixed_point_cycles: int = 2,
           route="euler", bias_ramp: float | None = None, repair_inverted: bool = False,
           callback: Callable[[dict], None] | None = None,
           checkpoint: Callable[[dict], None] | None = None,
@@ -176,6 +177,11 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
       min_steps: do not stop before this many steps.
       blowup: a total energy above ``E0 + blowup * max(|E0|, 8 pi kappa_b)``
         is a divergence.
+      test: ``"rate"`` (the energy-rate test above) or ``"equilibrium"``: converged means
+        max |f.n|/A_i < ``f_tol`` and the energy just before each remesh unchanged, relative
+        ``fixed_point_tol``, over ``fixed_point_cycles`` remesh cycles; ``remesh_every`` is then
+        the most blocks between remeshes while not relaxed (`engine.LoopOptions`). Meant for
+        the equilibrium mode (``terms.normal_forces`` and a quadrature adhesion rule).
       route: a name of `integrators.ROUTES` or an integrator object:
         ``"euler"`` (the paper's forward Euler, physical time),
         ``"fire"`` (FIRE minimiser: the same forces and equilibria, many
@@ -228,7 +234,8 @@ def relax(state: D.State, faces, params: D.Params, terms: D.Terms, *,
     opts = engine.LoopOptions(block_steps=block_steps, max_steps=max_steps, remesh_every=remesh_every,
                               remesh_min_angle=remesh_min_angle, averaging=averaging, flips=flips,
                               repair_inverted=repair_inverted, f_tol=f_tol, e_tol=e_tol, patience=patience,
-                              min_steps=min_steps, blowup=blowup,
+                              min_steps=min_steps, blowup=blowup, test=test,
+                              fixed_point_tol=fixed_point_tol, fixed_point_cycles=fixed_point_cycles,
                               ramp=bias_ramp if terms.bias else None, rate_from_start=True)
     _check_start(state, faces, params, terms)
     one = lambda tree: jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], tree)  # noqa: E731

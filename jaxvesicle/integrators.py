@@ -146,6 +146,16 @@ class Fire:
       n_min: uphill-free steps before the step may grow.
       f_inc, f_dec: step growth and cut (at every uphill step, ``F . v <= 0``).
       alpha0, f_alpha: the velocity mixing and its decay.
+      cfl: the largest step is also at most ``cfl * l * sqrt(gamma / kappa_b)``, with ``l`` the
+        mean edge length at the block's start (None: no such cap). Forward steps of the bending
+        forces are stable below about ``0.22 l sqrt(gamma / kappa_b)`` (the stiffest bending
+        mode of one vertex: its stiffness ~ kappa_b / l^2), so a fixed ``dt_max`` that is safe
+        at one level is not at the next. Measured (R_p = 0.3 outside, chi* = 0.5, level 5,
+        equilibrium preset, l = 0.038): FIRE's step grew to 0.08-0.09, the mesh-scale modes
+        blew up (max |f.n|/A 5-11), every uphill event zeroed the velocity and the energy fell
+        by 1.8e-3 in 2,000 steps; capped at 0.05 the step never went uphill and the energy
+        fell by 1.65e-2 in the same 2,000 steps. 0.14 leaves levels 3 and 4 (l >= 0.075 on the
+        unit-area-4 pi sphere, cap >= 0.105) at ``dt_max_factor * dt = 0.1``.
       stall_fraction: a block that passes the convergence test with less fictitious time
         than this fraction of an Euler block (``block_steps * dt``) has *stalled* (`stalled`).
         FIRE halves its step at every uphill step; where the force field is discontinuous
@@ -162,6 +172,7 @@ class Fire:
     f_dec: float = 0.5
     alpha0: float = 0.1
     f_alpha: float = 0.99
+    cfl: float | None = 0.14
     stall_fraction: float = 0.1
     name = "fire"
     takes_particles = True
@@ -173,11 +184,16 @@ class Fire:
                          dt=jnp.asarray(params.dt, state.x.dtype),
                          alpha=jnp.asarray(self.alpha0, state.x.dtype), n_pos=jnp.asarray(0, jnp.int32))
 
-    def prepare(self, carry, faces, params):
-        return None
+    def prepare(self, carry: FireState, faces, params):
+        """The block's largest step (``dt_max_factor * dt``, capped by ``cfl``)."""
+        dt_max = self.dt_max_factor * params.dt
+        if self.cfl is not None:
+            l_mean = jnp.mean(jnp.sqrt(jnp.stack(face_data(carry.state.x, faces).l2)))
+            dt_max = jnp.minimum(dt_max, self.cfl * l_mean * jnp.sqrt(params.gamma / params.kappa_b))
+        return dt_max
 
     def step(self, fs: FireState, faces, p: D.Params, t: D.Terms, aux=None) -> FireState:
-        """One FIRE step."""
+        """One FIRE step; ``aux`` is `prepare`'s largest step."""
         s = fs.state
         fx, fc = D.compute_forces(s.x, s.centers, faces, p, t)
         fx = fx / p.gamma
@@ -187,7 +203,7 @@ class Fire:
         up = power > 0
         n_pos = jnp.where(up, fs.n_pos + 1, 0)
         grow = up & (n_pos > self.n_min)
-        dt_max = self.dt_max_factor * p.dt
+        dt_max = self.prepare(fs, faces, p) if aux is None else aux
         dt = jnp.where(grow, jnp.minimum(fs.dt * self.f_inc, dt_max),
                        jnp.where(up, fs.dt, fs.dt * self.f_dec))
         alpha = jnp.where(grow, fs.alpha * self.f_alpha, jnp.where(up, fs.alpha, self.alpha0))

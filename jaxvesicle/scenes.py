@@ -77,7 +77,7 @@ from .host_geometry import site_center as host_site_center
 
 __all__ = ["SceneError", "Scene", "ParticleSpec", "StageSpec", "load_scene", "parse_scene",
            "shipped_scenes", "scene_path", "site_center", "stage_terms", "run_scene",
-           "TIMESERIES_BASE_COLUMNS", "SITES", "touching_pair"]
+           "TIMESERIES_BASE_COLUMNS", "SITES", "touching_pair", "equilibrium_check", "EQUILIBRIUM_KEYS"]
 
 SCENE_DIR = pathlib.Path(__file__).resolve().parent / "scene_files"
 
@@ -191,7 +191,8 @@ limit; a ramp of 0.1 multiplies the Morse stiffness by 1 + k_chi 0.1 /
 (4 pi u kappa_b) = 5)."""
 _PARTICLE_KEYS = {f.name for f in dataclasses.fields(ParticleSpec)}
 _STAGE_KEYS = {"name", "max_time", "max_steps", "route"}
-_OUTPUT = {"snapshot_every": None, "snapshot_times": [], "png": True}
+_OUTPUT = {"snapshot_every": None, "snapshot_times": [], "png": True, "equilibrium": True,
+           "equilibrium_max_steps": 20_000}
 
 
 def _unknown(keys, allowed, where, source):
@@ -418,8 +419,11 @@ def _parse_output(data, source) -> dict:
         raise SceneError(f"{source}: [output] snapshot_times must be a list of times, e.g. [0.0, 50.0].")
     out["snapshot_times"] = [_number(t, "[output]", "snapshot_times", source, nonneg=True)
                              for t in out["snapshot_times"]]
-    if not isinstance(out["png"], bool):
-        raise SceneError(f"{source}: [output] png must be true or false.")
+    for key in ("png", "equilibrium"):
+        if not isinstance(out[key], bool):
+            raise SceneError(f"{source}: [output] {key} must be true or false.")
+    out["equilibrium_max_steps"] = _number(out["equilibrium_max_steps"], "[output]", "equilibrium_max_steps",
+                                           source, positive=True, integer=True)
     return out
 
 
@@ -797,8 +801,73 @@ def _summary(rec: _SceneRun, step0, time0, wall) -> dict:
     }
 
 
+EQUILIBRIUM_KEYS = ("status", "steps", "chi", "distance", "E_total_norm", "E_bending_norm",
+                    "max_normal_force_density", "wall_s")
+"""Keys of ``summary["equilibrium"]`` (`equilibrium_check`)."""
+
+
+def equilibrium_check(scene: Scene, x, faces, centers, A0: float, V0: float, *, dtype=None,
+                      max_steps: int = 20_000, progress: Callable[[dict], None] | None = None):
+    """The scene's end state relaxed in the equilibrium mode, with the particles held where they are.
+
+    The last stage's model (its terms, moduli, particles and bias) with the equilibrium
+    preset's discretisation (`umbrella.PRESETS` ``"equilibrium"``: forces projected on the
+    vertex normals, the Morse adhesion and chi by the 4-point triangle rule, the exact
+    gradient, FIRE and the equilibrium test: max |f.n|/A_i < 1e-3 and the energy before each
+    remesh flat to 1e-4 over two remesh cycles), in the body frame: the particles stay at the
+    scene's final positions, so the result is the membrane's equilibrium around them, the
+    state the scene's time series was heading to if the particles had stopped.
+
+    Args:
+      x ``(V, 3)``, faces ``(F, 3)``: the final membrane; centers ``(P, 3)``: every particle's
+        centre (all stages have run); A0, V0: the scene's reference area and volume.
+      max_steps: the step budget of the relaxation.
+
+    Returns:
+      ``(summary, x, faces)``: ``summary`` has `EQUILIBRIUM_KEYS` (``status`` a
+      `engine.WindowStatus` string: ``converged`` only when the test passed; ``chi`` and the
+      energies by the quadrature rule; ``distance`` between two particles, else None),
+      ``x, faces`` the relaxed membrane (the last good state if it diverged).
+    """
+    import jax.numpy as jnp
+
+    from . import driver
+    from .umbrella import PRESETS
+
+    pr, k = PRESETS["equilibrium"], len(scene.stages)
+    dtype = jnp.float64 if dtype is None else dtype
+    terms = dataclasses.replace(stage_terms(scene, k), frame="body", adhesion_rule=pr.adhesion_rule,
+                                normal_forces=pr.normal_forces, force_mode=pr.force_mode)
+    params = _stage_params(scene, k, A0, V0, dtype)
+    state = D.State(x=jnp.asarray(x, dtype), centers=jnp.asarray(np.asarray(centers).reshape(-1, 3), dtype),
+                    step=jnp.asarray(0, jnp.int64), time=jnp.asarray(0.0, dtype))
+    norm = float(E.energy_norm(scene.membrane["kappa_b"]))
+    t0 = _time.perf_counter()
+    cb = None if progress is None else (lambda row: progress({**row, "stage": k + 1, "stage_name": "equilibrium",
+                                                              "E_bending_norm": row["E_bending"] / norm}))
+    try:
+        res = driver.relax(state, faces, params, terms, block_steps=scene.dynamics["block_steps"],
+                           max_steps=max_steps, remesh_every=pr.remesh_every, f_tol=pr.f_tol, test=pr.test,
+                           route=pr.route, callback=cb)
+        status, st, faces_new, last = res.status, res.state, res.faces, res.last
+    except driver.DivergenceError as err:
+        status, st, faces_new = WindowStatus(Status.DIVERGED, str(err)), err.state, err.faces
+        last = err.history[-1] if err.history else None
+    c = np.asarray(st.centers)
+    summary = {
+        "status": str(status), "steps": int(st.step),
+        "chi": [float(last[f"chi_{i}"]) for i in range(len(c))] if last else None,
+        "distance": float(np.linalg.norm(c[0] - c[1])) if len(c) == 2 else None,
+        "E_total_norm": float(last["E_total"]) / norm if last else None,
+        "E_bending_norm": float(last["E_bending"]) / norm if last else None,
+        "max_normal_force_density": float(last["max_normal_force_density"]) if last else None,
+        "wall_s": _time.perf_counter() - t0,
+    }
+    return summary, np.asarray(st.x, np.float64), np.asarray(faces_new)
+
+
 def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int | None = None,
-              progress: Callable[[dict], None] | None = None) -> dict:
+              progress: Callable[[dict], None] | None = None, equilibrium: bool | None = None) -> dict:
     """Run a scene into the folder ``out``; returns the summary (also ``summary.json``).
 
     Writes ``timeseries.csv`` (one row per block: see `TIMESERIES_BASE_COLUMNS`),
@@ -815,11 +884,16 @@ def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int 
         gives the same result as an uninterrupted run.
       level: override the icosphere level of the scene (with ``resume``: must be the stored one).
       progress: called with each history row (plus ``stage`` and ``stage_name``).
+      equilibrium: relax the end state in the equilibrium mode (`equilibrium_check`, written
+        to ``equilibrium.vtu`` and ``summary["equilibrium"]``) when every stage ran without
+        failing; None: the scene's ``[output] equilibrium`` (default true). Not checkpointed:
+        a resumed run that had finished its stages runs it again from the same end state.
 
     Summary keys: ``chi`` (one per particle, file order), ``distance`` (two
     particles, else null), ``E_bending_norm``, ``E_total_norm``,
     ``reduced_volume``, ``converged`` (every stage converged), ``stages``
-    (per stage: name, status, steps, time), energies, ``centers``, ``level``.
+    (per stage: name, status, steps, time), energies, ``centers``, ``level``,
+    ``equilibrium`` (`EQUILIBRIUM_KEYS`, or None when not run).
     """
     import jax.numpy as jnp
 
@@ -871,6 +945,15 @@ def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int 
             break
     _write_outputs(rec, x, faces)
     summary = _summary(rec, step0, time0, _time.perf_counter() - t_wall)
+    want = scene.output["equilibrium"] if equilibrium is None else bool(equilibrium)
+    ran_all = len(rec.stage_status) == len(scene.stages) and not any(
+        WindowStatus.parse(ss).failed for ss in rec.stage_status)
+    summary["equilibrium"] = None
+    if want and ran_all and rec.placed.all():
+        summary["equilibrium"], xe, fe = equilibrium_check(
+            scene, x, faces, rec.centers, rec.A0, rec.V0, dtype=dtype,
+            max_steps=scene.output["equilibrium_max_steps"], progress=progress)
+        save(Mesh(xe, fe), os.path.join(out, "equilibrium.vtu"))
     io.write_json(os.path.join(out, "summary.json"), summary)
     return summary
 

@@ -41,6 +41,28 @@ max_steps = 300
 [output]
 snapshot_every = 2.0
 png = false
+equilibrium = false
+"""
+
+ONE_BIASED = """
+name = "one-biased"
+description = "a level-3 sphere, one particle outside held at chi* = 0.3 (the paper's Euler dynamics)"
+[vesicle]
+level = 3
+[dynamics]
+frame = "body"
+route = "euler"
+block_steps = 100
+[[particles]]
+radius = 0.3
+site = "top"
+target = 0.3
+[[stages]]
+name = "wrap"
+max_steps = 200
+[output]
+png = false
+equilibrium_max_steps = 8000
 """
 
 
@@ -179,6 +201,39 @@ def test_a_two_stage_scene_writes_every_output(tmp_path):
         assert not np.allclose(c[0, 0], c[-1, 0])  # frames hold their own time's centres (it moved)
         assert h["history/time"].shape[0] == len(rows)
         assert "jax_version" in h.attrs
+
+
+def test_an_end_state_is_relaxed_in_the_equilibrium_mode():
+    """`equilibrium_check` on the state a biased level-3 scene heads to (the membrane wrapped to
+    chi = 0.3 round the particle): the equilibrium test passes (measured: 3,500 steps, chi 0.2606,
+    E_b/8 pi kb 1.270, as the level-3 landscape window of test_equilibrium)."""
+    from jaxvesicle.shapes import wrapped_vesicle
+
+    sc = S.parse_scene(__import__("tomllib").loads(textwrap.dedent(ONE_BIASED)))
+    m, c = wrapped_vesicle(3, 0.3, "outside", 0.3)
+    eq, x, faces = S.equilibrium_check(sc, m.vertices, m.faces, c[None], 4 * np.pi, 4 * np.pi / 3,
+                                       max_steps=8000)
+    assert set(eq) == set(S.EQUILIBRIUM_KEYS)
+    assert eq["status"] == "converged", eq                    # the test can fail: 8,000 FIRE steps at most
+    assert eq["max_normal_force_density"] < 1e-3 and eq["steps"] < 8000
+    assert abs(eq["chi"][0] - 0.3) < 0.05                     # the bias holds it (k_chi = 10)
+    assert eq["distance"] is None and eq["E_bending_norm"] > 1.1  # more bending than the free sphere
+    assert x.shape == m.vertices.shape and faces.shape == m.faces.shape
+
+
+def test_a_scene_reports_its_equilibrium_beside_its_time_series(tmp_path):
+    """run_scene runs the check after the stages (when none failed) and writes it; off on request."""
+    text = ONE_BIASED.replace("equilibrium_max_steps = 8000", "equilibrium_max_steps = 300")
+    out = tmp_path / "run"
+    summary = S.run_scene(S.load_scene(write(tmp_path, text)), str(out))
+    eq = summary["equilibrium"]
+    assert summary["stages"][0]["status"] == "step budget"
+    assert eq["status"] == "step budget" and eq["steps"] == 300   # 300 steps from a touching start: not relaxed
+    assert json.loads((out / "summary.json").read_text())["equilibrium"] == eq
+    assert (out / "equilibrium.vtu").exists()
+    assert S.run_scene(S.load_scene(write(tmp_path, text)), str(tmp_path / "no"),
+                       equilibrium=False)["equilibrium"] is None
+    assert not (tmp_path / "no" / "equilibrium.vtu").exists()
 
 
 def test_a_crashed_scene_resumes_to_the_same_result(tmp_path):
