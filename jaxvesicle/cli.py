@@ -144,8 +144,8 @@ def _cmd_landscape(args) -> int:
         config = None
     else:
         config = LandscapeConfig(**opts)  # every option checked before anything is built
-    devices = umbrella.cpu_core_devices() if args.devices == "cores" else (
-        jax.devices() if args.devices == "all" else None)
+    devices = {"cores": umbrella.cpu_core_devices, "all": jax.devices, "one": lambda: None,
+               "auto": umbrella.auto_devices}[args.devices]()
     bar = None
     if not args.quiet:
         from tqdm import tqdm
@@ -320,9 +320,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "repairs them (default: the window stops; see the README)")
     pl.add_argument("--out", default="runs/landscape", help="output folder (default runs/landscape)")
     pl.add_argument("--resume", action="store_true", help="continue the run in --out from run.h5")
-    pl.add_argument("--devices", choices=["one", "all", "cores"], default="one",
-                    help="shard windows over all JAX devices, or over one CPU device per core ('cores': "
-                         "about 2x faster on a 2-core CPU; default: one device)")
+    pl.add_argument("--devices", choices=["auto", "one", "all", "cores"], default="auto",
+                    help="shard the windows over one CPU device per core ('cores'), all JAX devices "
+                         "('all') or none ('one'); 'auto' (default): 'cores' on the CPU, one device on "
+                         "an accelerator (the default job: 100 s against 154 s on one device, 2-core CPU)")
     pl.add_argument("--quiet", action="store_true")
     pl.set_defaults(func=_cmd_landscape)
 

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 
 from . import energies as E
 from . import forces as Fo
-from .geometry import Geometry, compute_geometry, face_areas
+from .geometry import Geometry, compute_geometry, face_areas, gradient_geometry
 
 __all__ = ["Terms", "Params", "State", "BlockStats", "make_params", "init_state",
            "energy_terms", "total_energy", "compute_forces", "euler_step", "block_stats", "count_inverted",
@@ -312,9 +312,18 @@ def energy_terms(x, centers, faces, p: Params, t: Terms, geom: Geometry | None =
 
 
 def total_energy(x, centers, faces, p: Params, t: Terms):
-    """Total energy including the bias (the function autodiff differentiates)."""
+    """Total energy including the bias: ``E_total + E_bias`` of `energy_terms`."""
     e, _ = energy_terms(x, centers, faces, p, t)
     return e[6] + e[4]
+
+
+def _energy_for_gradient(x, centers, faces, p: Params, t: Terms):
+    """`total_energy`, with the bending term of `energies.bending_for_gradient` (the same
+    value; its gradient is what the ``"autodiff"`` force mode takes)."""
+    g = gradient_geometry(x, faces)
+    eb = E.bending_for_gradient(g, x, faces, p.kappa_b, p.H0, p.kappa_G) if t.bending else jnp.zeros((), x.dtype)
+    e, _ = energy_terms(x, centers, faces, p, dataclasses.replace(t, bending=False), g)
+    return eb + e[6] + e[4]
 
 
 def _bias_scale(g, x, centers, faces, p: Params, t: Terms):
@@ -365,7 +374,7 @@ def compute_forces(x, centers, faces, p: Params, t: Terms, geom: Geometry | None
         f_particles = f_particles - jax.grad(E.excluded_volume)(centers, p.radius, p.k_ev)
 
     if t.force_mode == "autodiff":
-        fx = -jax.grad(total_energy)(x, centers, faces, p, t)
+        fx = -jax.grad(_energy_for_gradient)(x, centers, faces, p, t)
     else:
         # all membrane terms in one fused evaluation (one scatter for every per-corner term)
         w = (jnp.sum(E.morse(d, p.U[:, None], p.rho[:, None]) * scale[:, None], axis=0)   # (V,)

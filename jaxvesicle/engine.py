@@ -119,6 +119,7 @@ class WindowStatus:
 
 
 RUNNING = WindowStatus(Status.RUNNING)
+PADDING = WindowStatus(Status.STOPPED, "padding: a copy of another window that fills the devices' batch; not run")
 
 
 TESTS = ("rate", "equilibrium")
@@ -546,7 +547,8 @@ def _remesh(carry, faces, status, repair, request, n_inverted, integrator, param
 
 def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms, targets, opts: LoopOptions, *,
              batching: str | None = None, devices=None, on_block: Callable[[BlockReport], None] | None = None,
-             checkpoint: Callable[[dict], None] | None = None, resume: dict | None = None) -> LoopResult:
+             checkpoint: Callable[[dict], None] | None = None, resume: dict | None = None,
+             padding=None) -> LoopResult:
     """Run W windows to convergence, divergence or the step budget (module docstring).
 
     Args:
@@ -565,6 +567,9 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
         numbers ``streak, e_prev, t_prev, chi, rates, eff, repairs, e0, scale, n_flipped,
         fail_step``); ``resume=`` such a dict continues the run and gives the same result as an
         uninterrupted one (bit-identical on the same machine).
+      padding: ``(W,)`` bool, the windows that only fill the devices' batch (a copy of another
+        window): they start ``stopped`` and are never advanced (with the ``"map"`` batching
+        they cost nothing). None: no padding.
 
     Returns:
       a `LoopResult`.
@@ -593,7 +598,9 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
                 "e_pre": np.full((W, opts.fixed_point_cycles + 1), np.nan), "n_cycles": np.zeros(W, int),
                 "eff": (ramped_targets(targets, chi0, opts.ramp) if terms.bias and opts.ramp is not None
                         else targets.copy())}
-        stats, status, n_blocks = None, [RUNNING] * W, 0
+        pad = np.zeros(W, bool) if padding is None else np.asarray(padding, bool).reshape(W)
+        stats, n_blocks = None, 0
+        status = [PADDING if pad[w] else RUNNING for w in range(W)]
     carry = place(carry)
     t_start = _time.perf_counter()
     compile_s = 0.0

@@ -36,6 +36,7 @@ Vertex quantities are assembled from per-face quantities with one scatter
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -46,7 +47,7 @@ __all__ = [
     "mean_curvature", "gaussian_curvature", "laplace_beltrami", "total_area",
     "enclosed_volume", "cot_laplacian_apply", "area_gradient", "volume_gradient",
     "safe_norm", "weighted_area_gradient", "dot_last", "atan2_nonnegative",
-    "FaceData", "face_data", "scatter_face_columns", "cot_edge_terms",
+    "FaceData", "face_data", "scatter_face_columns", "cot_edge_terms", "GradientGeometry", "gradient_geometry",
     "weighted_area_gradient_from_face_data",
 ]
 
@@ -376,6 +377,33 @@ def compute_geometry(vertices, faces) -> Geometry:
                     corner_area=stk(corner_area), vertex_area=A_i, vertex_normal=n_i,
                     K=K, H=H, G=G, angle_defect=defect, area=jnp.sum(area_t),
                     volume=volume)
+
+
+class GradientGeometry(NamedTuple):
+    """The part of `Geometry` the energies need, and nothing else (`gradient_geometry`).
+
+    face_area ``(F,)``, vertex_area ``(V,)`` (mixed), K ``(V, 3)`` (``2 H_i n_i``), area and
+    volume (scalars): the `Geometry` values of the same names, bit for bit.
+    """
+
+    face_area: jax.Array
+    vertex_area: jax.Array
+    K: jax.Array
+    area: jax.Array
+    volume: jax.Array
+
+
+def gradient_geometry(vertices, faces) -> GradientGeometry:
+    """`GradientGeometry` of a mesh: no normals, angles or signs, so that the reverse-mode
+    gradient of an energy built on it is about three times cheaper than through
+    `compute_geometry` (`energies.bending_for_gradient`, the ``"autodiff"`` forces)."""
+    fc = face_data(vertices, faces)
+    lap = [cot_edge_terms(fc.cot, tuple(fc.P[k][c] for k in range(3))) for c in range(3)]
+    vs = scatter_face_columns([_mixed_corner_soa(fc), *lap], faces, vertices.shape[0])
+    A_i = vs[:, 0]
+    area_t = 0.5 * fc.dbl
+    return GradientGeometry(face_area=area_t, vertex_area=A_i, K=vs[:, 1:4] / (2.0 * A_i[:, None]),
+                            area=jnp.sum(area_t), volume=_volume_soa(fc))
 
 
 def vertex_areas(vertices, faces):

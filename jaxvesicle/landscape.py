@@ -20,7 +20,7 @@ from .config import LandscapeConfig, parse_targets
 from .dynamics import ENERGY_NAMES
 from .mesh import Mesh, save
 
-__all__ = ["LANDSCAPE_COLUMNS", "TWO_PARTICLE_COLUMNS", "ONE_PARTICLE_COLUMNS", "DEFAULTS", "LandscapeConfig",
+__all__ = ["device_slots", "LANDSCAPE_COLUMNS", "TWO_PARTICLE_COLUMNS", "ONE_PARTICLE_COLUMNS", "DEFAULTS", "LandscapeConfig",
            "parse_targets", "run_landscape"]
 
 LANDSCAPE_COLUMNS = ["chi_target", "chi", "E_total", "E_bending", "E_area", "E_volume", "E_adhesion",
@@ -46,6 +46,33 @@ one per window with the wrapped start."""
 def _params_dict(params) -> dict:
     """The `dynamics.Params` of the first window as JSON-ready lists/floats."""
     return {f.name: np.asarray(getattr(params, f.name))[0].tolist() for f in dataclasses.fields(params)}
+
+
+def device_slots(n_windows: int, n_devices: int) -> np.ndarray:
+    """``(n_windows,)`` the batch slot of each window (target order) when the batch is split into
+    ``n_devices`` equal contiguous shares: round robin, window i on device ``i % n_devices``, so
+    that every device gets low and high chi* alike (the high-chi windows take the most steps:
+    1,500-2,900 FIRE steps at chi* <= 0.8 against 6,100 at 0.9 in the default job) and the
+    padding windows, last, are spread too. One device: the identity."""
+    if n_windows % max(n_devices, 1):
+        raise ValueError(f"{n_windows} windows do not split over {n_devices} devices")
+    per = n_windows // max(n_devices, 1)
+    i = np.arange(n_windows)
+    return (i % max(n_devices, 1)) * per + i // max(n_devices, 1)
+
+
+def _in_target_order(info: dict, slot_of) -> dict:
+    """A progress report of `umbrella.run_windows` with its per-window entries in target order."""
+    W = len(slot_of)
+    out = {}
+    for k, v in info.items():
+        if isinstance(v, (list, tuple)) and len(v) == W:
+            out[k] = [v[j] for j in slot_of]
+        elif isinstance(v, np.ndarray) and v.ndim >= 1 and v.shape[0] == W:
+            out[k] = v[slot_of]
+        else:
+            out[k] = v
+    return out
 
 
 def run_landscape(out: str, config: LandscapeConfig | None = None, *, resume: bool = False, devices=None,
@@ -81,7 +108,9 @@ def run_landscape(out: str, config: LandscapeConfig | None = None, *, resume: bo
     make = umbrella.single_particle_windows if n_part == 1 else umbrella.two_particle_windows
     n_dev = len(list(devices)) if devices is not None else 1
     pad = (-len(targets)) % max(n_dev, 1)  # sharding needs a multiple of the devices: repeat the last
-    run_targets = list(targets) + [targets[-1]] * pad
+    slot_of = device_slots(len(targets) + pad, n_dev)
+    order = np.argsort(slot_of)            # the window (target index) in each slot of the batch
+    run_targets = [(list(targets) + [targets[-1]] * pad)[i] for i in order]
     if resume and pad != stored_pad:
         raise ValueError(f"--resume: {h5} was run with {stored_pad} padding windows for its devices, this "
                          f"call needs {pad}: resume on the same number of devices (--devices)")
@@ -99,11 +128,12 @@ def run_landscape(out: str, config: LandscapeConfig | None = None, *, resume: bo
     t0 = time.perf_counter()
 
     def checkpoint(arrays):
-        # chi is (W, P): the history keeps the mean over the particles (W,); E_total excludes the bias
-        history.append({"block": int(arrays["n_blocks"]), "chi": arrays["chi"].astype(float).mean(axis=1),
-                        "E_total": np.asarray(arrays["stats_energies"])[:, ENERGY_NAMES.index("E_total")]
+        # chi is (W, P): the history keeps the mean over the particles (W,), in target order (the
+        # batch holds the windows in device slots); E_total excludes the bias
+        history.append({"block": int(arrays["n_blocks"]), "chi": arrays["chi"].astype(float).mean(axis=1)[slot_of],
+                        "E_total": np.asarray(arrays["stats_energies"])[slot_of, ENERGY_NAMES.index("E_total")]
                         .astype(float),
-                        "energy_rate": arrays["rates"].astype(float),
+                        "energy_rate": arrays["rates"].astype(float)[slot_of],
                         "wall_s": time.perf_counter() - t0})
         io.write_run(h5, meta, arrays, history, columns=energy_columns)
         last["arrays"] = arrays
@@ -112,9 +142,10 @@ def run_landscape(out: str, config: LandscapeConfig | None = None, *, resume: bo
         batch, route=config.route, block_steps=config.block_steps, max_steps=config.max_steps,
         remesh_every=config.remesh_every, e_tol=config.e_tol, ramp=config.ramp, test=config.test,
         f_tol=config.f_tol,
-        repair_inverted=config.repair_inverted, devices=devices, callback=progress, checkpoint=checkpoint,
-        resume=state)
-    rows = rows[:len(targets)]  # drop the padding windows
+        repair_inverted=config.repair_inverted, devices=devices,
+        callback=None if progress is None else (lambda info: progress(_in_target_order(info, slot_of))),
+        checkpoint=checkpoint, resume=state, padding=order >= len(targets))
+    rows = [rows[slot_of[i]] for i in range(len(targets))]  # target order, without the padding windows
     if n_part == 1:
         for r in rows:
             r.update(zip(ONE_PARTICLE_COLUMNS, map(float, np.asarray(r["centers"])[0])))

@@ -482,7 +482,7 @@ def mesh_quality(vertices, faces) -> dict:
 
 
 def regularize(vertices, faces, *, flips: bool = True, averaging: str | None = "tangential",
-               averaging_passes: int = 1, relax: float = 1.0, max_passes: int = 50):
+               averaging_passes: int = 1, relax: float = 1.0, max_passes: int = 50, quality: bool = True):
     """One host regularisation step: flips, vertex averaging, flips again.
 
     Args:
@@ -494,6 +494,9 @@ def regularize(vertices, faces, *, flips: bool = True, averaging: str | None = "
       averaging_passes: number of averaging sweeps (>= 0).
       relax: averaging step fraction in (0, 1].
       max_passes: flip passes per `equiangulate` call.
+      quality: report the mesh quality and the shape change (False: those entries of ``info``
+        are None, and the two `mesh_quality` evaluations, half the time of a level-4 call,
+        are skipped).
 
     Returns:
       ``(new_vertices, new_faces, info)``: ``(V, 3)`` (input dtype), ``(F, 3)``
@@ -508,7 +511,7 @@ def regularize(vertices, faces, *, flips: bool = True, averaging: str | None = "
         raise ValueError(f"averaging_passes must be a non-negative integer, got {averaging_passes!r}")
     v = check_vertices(vertices)
     f = check_faces(faces, v.shape[0])
-    q0 = mesh_quality(v, f)
+    q0 = mesh_quality(v, f) if quality else None
     n_flipped, n_refused, converged = 0, 0, True
 
     def flip(v, f):
@@ -526,15 +529,15 @@ def regularize(vertices, faces, *, flips: bool = True, averaging: str | None = "
             v = vertex_averaging(v, f, mode=averaging, relax=relax)
         if flips:
             f = flip(v, f)
-    q1 = mesh_quality(v, f)
+    q1 = mesh_quality(v, f) if quality else None
     info = {
         "n_flipped": n_flipped,
         "n_refused": n_refused,
         "flips_converged": converged,
         "quality_before": q0,
         "quality_after": q1,
-        "rel_area_change": (q1["area"] - q0["area"]) / q0["area"],
-        "rel_volume_change": (q1["volume"] - q0["volume"]) / q0["volume"],
+        "rel_area_change": (q1["area"] - q0["area"]) / q0["area"] if quality else None,
+        "rel_volume_change": (q1["volume"] - q0["volume"]) / q0["volume"] if quality else None,
     }
     return v, np.asarray(f, dtype=np.int32), info
 

@@ -364,18 +364,26 @@ def wrapped_profile(radius: float, side: str, chi: float, *, fillet: float | Non
                 f *= 0.8
         raise ValueError(f"no wrapped shape with R_p = {radius} reaches chi = {chi}")
 
+    def small(rv, angle):
+        g = _wrapped_arcs(radius, side, angle, fillet, rv)
+        return g is None or _profile_reduced_volume(*_arc_points(g[0]).T)[1] < area
+
+    last = []   # the previous angle's vesicle radius: the next one is near it
+
     def for_angle(angle):
         lo, hi = 0.3, 3.0
-        for _ in range(34):  # the vesicle radius that gives the area (to 2e-10)
+        if last and small(last[0] - 0.02, angle) and not small(last[0] + 0.02, angle):
+            lo, hi = last[0] - 0.02, last[0] + 0.02
+        while hi - lo > 1e-8:  # the vesicle radius that gives the area (the area to ~3e-8)
             rv = 0.5 * (lo + hi)
-            g = _wrapped_arcs(radius, side, angle, fillet, rv)
-            if g is None or _profile_reduced_volume(*_arc_points(g[0]).T)[1] < area:
+            if small(rv, angle):
                 lo = rv
             else:
                 hi = rv
         g = _wrapped_arcs(radius, side, angle, fillet, hi)
         if g is None or abs(_profile_reduced_volume(*_arc_points(g[0]).T)[1] / area - 1.0) > 1e-6:
             return None  # no vesicle radius gives the area with this rim
+        last[:] = [hi]
         return g[0], g[1], hi
 
     def chi_of(angle):
@@ -389,7 +397,7 @@ def wrapped_profile(radius: float, side: str, chi: float, *, fillet: float | Non
     if not c_lo < chi < c_hi:
         raise ValueError(f"no wrapped shape with R_p = {radius}, fillet = {fillet} reaches chi = {chi} "
                          f"(range {c_lo:.3f} - {c_hi:.3f}): use a smaller fillet")
-    for _ in range(32):  # the wrap angle, to 1e-9 rad
+    while hi - lo > 1e-7:  # the wrap angle, to 1e-7 rad (chi to ~1e-7)
         angle = 0.5 * (lo + hi)
         c = chi_of(angle)
         if not np.isfinite(c):
@@ -435,7 +443,7 @@ def _wrapped_mesh(level, arcs, passes):
     r = np.interp(sv, s, p[:, 0])
     x = _project_to_arcs(np.stack([r * np.cos(ph), r * np.sin(ph), np.interp(sv, s, p[:, 1])], 1), arcs)
     for _ in range(passes):
-        x, f, _ = regularize(x, f)
+        x, f, _ = regularize(x, f, quality=False)
         x = _project_to_arcs(x, arcs)
     return x, f
 

@@ -280,6 +280,24 @@ def xla_flags_with_host_devices(flags: str, n: int) -> str:
     return (rest + f" --xla_force_host_platform_device_count={int(n)}").strip()
 
 
+def auto_devices():
+    """The devices of ``jaxvesicle landscape --devices auto`` (the default): one XLA CPU device
+    per core when JAX runs on the CPU (``"cores"``), None (the one default device) on an
+    accelerator or where JAX's CPU backend had already started with one device.
+
+    Measured (the default job, level 4, 9 windows, idle 2-core CPU): 154 s on one device,
+    100 s on two.
+    """
+    cores = cpu_core_count()
+    flags = os.environ.get("XLA_FLAGS", "")
+    if cores > 1 and "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = xla_flags_with_host_devices(flags, cores)
+    if jax.default_backend() != "cpu":
+        return None
+    devs = jax.devices("cpu")
+    return devs if len(devs) > 1 else None
+
+
 def cpu_core_devices():
     """One XLA CPU device per core (``jaxvesicle landscape --devices cores``).
 
@@ -326,8 +344,11 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                 flips=True, ramp=None, repair_inverted=False,
                 f_tol=math.inf, e_tol=1e-4, chi_tol=2e-3, patience=2, test="rate", fixed_point_tol=1e-4,
                 fixed_point_cycles=2,
-                devices=None, batching=None, callback=None, checkpoint=None, resume=None):
+                devices=None, batching=None, callback=None, checkpoint=None, resume=None, padding=None):
     """Run every window to convergence (or the step budget) in one batch.
+
+    ``padding``: ``(W,)`` bool, windows that only fill the devices' batch: never run, their
+    rows are those of their start (`engine.run_loop`).
 
     ``devices``: None (default device) or a sequence of JAX devices (e.g.
     ``jax.devices()``); the window axis is then sharded over a
@@ -422,7 +443,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
 
     res = engine.run_loop(integrator, batch.state, np.asarray(batch.faces), params, terms, batch.targets, opts,
                           batching=batching, devices=devices, on_block=None if callback is None else on_block,
-                          checkpoint=checkpoint, resume=resume)
+                          checkpoint=checkpoint, resume=resume, padding=padding)
     final, faces, status = res.state, res.faces, res.status
     P = batch.targets.shape[1]
     out = []

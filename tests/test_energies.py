@@ -124,3 +124,17 @@ def test_parameters_are_traced_not_static():
         for c in ([0, 0, 1.3], [0.0, 0.2, 1.31]):
             total(x, kb, 1.0 + kb, 4 * np.pi, jnp.asarray(c), 0.2 + kb).block_until_ready()
     assert len(traces) == 1
+
+
+@pytest.mark.parametrize("H0, kappa_G", [(0.0, 0.0), (0.7, 0.0), (-0.4, 0.02)])
+def test_the_gradient_form_of_the_bending_energy_is_the_same_function(H0, kappa_G):
+    """`bending_for_gradient` (what the autodiff forces differentiate) against `bending`: the same
+    value and the same gradient on a rough ellipsoid, with and without H0 and kappa_G (the
+    ``lax.cond`` branch); measured: equal to 1e-17 (value) and 6e-17 (gradient, H0 = 0)."""
+    x, f = ellipsoid(3, (1.0, 0.8, 0.6))
+    x = x + 0.01 * jnp.asarray(np.random.default_rng(0).standard_normal(x.shape))
+    ref = lambda y: energies.bending(y, f, 0.01, H0, kappa_G)  # noqa: E731
+    new = lambda y: energies.bending_for_gradient(geometry.gradient_geometry(y, f), y, f, 0.01, H0, kappa_G)  # noqa: E731
+    assert abs(float(new(x)) - float(ref(x))) <= 1e-14 * abs(float(ref(x)))
+    g_ref, g_new = jax.grad(ref)(x), jax.grad(new)(x)
+    assert float(jnp.max(jnp.abs(g_new - g_ref))) <= 1e-12 * float(jnp.max(jnp.abs(g_ref)))

@@ -241,7 +241,7 @@ def test_cli_devices_cores_splits_the_cpu_and_matches_one_device(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["JAX_PLATFORMS"] = "cpu"
     code = "import sys; from jaxvesicle.cli import main; sys.exit(main(sys.argv[1:]))"
-    for name, extra in (("cores", ["--devices", "cores"]), ("one", [])):
+    for name, extra in (("cores", ["--devices", "cores"]), ("one", ["--devices", "one"])):
         out = subprocess.run([sys.executable, "-c", code, *args, "--out", str(tmp_path / name), *extra],
                              env=env, capture_output=True, text=True, timeout=300)
         assert out.returncode == 0, out.stderr[-2000:]
