@@ -9,6 +9,10 @@ difference, and, for two levels of the same case, the level-to-level difference 
 correction). Prints markdown tables and writes a CSV.
 
     python benchmarks/compare_continuum.py --runs runs/landscapes_eq --out runs/compare_continuum.csv
+    python benchmarks/compare_continuum.py --runs runs/levels --plot docs/landscapes_levels.png
+
+``--plot``: one panel per (radius, side), E_total/8 pi kb against chi: the continuum through the
+windows' chi (line), each level's windows (markers; hollow where a window did not converge).
 """
 
 from __future__ import annotations
@@ -50,6 +54,7 @@ def main(argv=None):
     ap.add_argument("--runs", default="runs/landscapes_eq")
     ap.add_argument("--n", type=int, default=C.N_DEFAULT, help="continuum grid (default: its own)")
     ap.add_argument("--out", default="runs/compare_continuum.csv")
+    ap.add_argument("--plot", default=None, help="write the comparison figure here (PNG)")
     a = ap.parse_args(argv)
     C.keep_heap()
     cases = read_cases(a.runs)
@@ -98,6 +103,41 @@ def main(argv=None):
         w.writeheader()
         w.writerows(table)
     print(f"\nwrote {a.out}")
+    if a.plot:
+        plot(table, a.plot)
+        print(f"wrote {a.plot}")
+
+
+def plot(table, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cases = sorted({(t["radius"], t["side"]) for t in table})
+    fig, axes = plt.subplots(1, len(cases), figsize=(4.2 * len(cases), 3.6), squeeze=False)
+    markers = {3: "^", 4: "o", 5: "s", 6: "D"}
+    for ax, (radius, side) in zip(axes[0], cases):
+        rows = [t for t in table if (t["radius"], t["side"]) == (radius, side)]
+        cc = sorted((t["chi"], t["E_continuum_norm"]) for t in rows)
+        ax.plot([c for c, _ in cc], [e for _, e in cc], "-", color="0.3", lw=1.2, label="continuum")
+        for level in sorted({t["level"] for t in rows}):
+            lv = [t for t in rows if t["level"] == level]
+            conv = [t["status"] == "converged" for t in lv]
+            for ok in (True, False):
+                pts = [t for t, c in zip(lv, conv) if c == ok]
+                if pts:
+                    ax.plot([t["chi"] for t in pts], [t["E_total_norm"] for t in pts], markers.get(level, "x"),
+                            ms=6, mfc=None if ok else "none", color=f"C{level - 3}",
+                            label=f"level {level}" + ("" if ok else " (not converged)"))
+        ax.set_title(f"R_p = {radius} {side}")
+        ax.set_xlabel("chi")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("E_total / 8 pi kappa_b")
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    fig.savefig(path, dpi=120)
 
 
 if __name__ == "__main__":
