@@ -117,3 +117,29 @@ def test_loop_options_are_checked_before_anything_compiles():
                        (dict(blowup=0.0), "blowup")]:
         with pytest.raises(ValueError, match=match):
             engine.LoopOptions(**bad)
+
+
+@pytest.mark.parametrize("level, expect", [(3, 0.1), (4, 0.1), (5, 0.14 * 0.0377664 * 10.0), (6, 0.14 * 0.0188853 * 10.0)])
+def test_fires_largest_step_follows_the_mesh(level, expect):
+    """`Fire.prepare`: ``min(dt_max_factor dt, cfl l sqrt(gamma / kappa_b))`` with l the mean edge
+    length (unit icosphere: 0.1507, 0.0755, 0.0378, 0.0189 at levels 3-6), so levels 3-4 keep
+    0.1 and the cap binds from level 5 on (kappa_b = 0.01, gamma = 1, dt = 0.01)."""
+    m = jv.icosphere(level)
+    p = D.make_params()
+    carry = I.FIRE.init(D.init_state(m.vertices), p)
+    got = float(I.FIRE.prepare(carry, jnp.asarray(m.faces), p))
+    assert abs(got - expect) < 1e-6 * expect, got
+    assert float(I.Fire(cfl=None).prepare(carry, jnp.asarray(m.faces), p)) == pytest.approx(0.1)
+
+
+def test_padding_windows_never_run_and_windows_are_spread_over_the_devices():
+    from jaxvesicle.landscape import device_slots
+
+    assert device_slots(10, 2).tolist() == [0, 5, 1, 6, 2, 7, 3, 8, 4, 9]   # window i -> device i % 2
+    assert device_slots(9, 1).tolist() == list(range(9))
+    with pytest.raises(ValueError, match="do not split"):
+        device_slots(9, 2)
+    b = U.single_particle_windows([0.3, 0.3], radius=0.3, level=2, start="touching")
+    rows = U.run_windows(b, route="fire", max_steps=200, block_steps=50, padding=[False, True])
+    assert rows[1]["steps"] == 0 and rows[1]["status"].startswith("stopped: padding")
+    assert rows[0]["steps"] == 200
