@@ -24,7 +24,7 @@ from jaxvesicle.config import LandscapeConfig
 OPTS = LandscapeConfig(level=2, targets="0.3,0.6", max_steps=600, block_steps=20, remesh_every=5, preset="paper",
                        route="fire")
 CLI = ["landscape", "--level", "2", "--targets", "0.3,0.6", "--max-steps", "600", "--block-steps", "20",
-       "--remesh-every", "5", "--preset", "paper", "--route", "fire", "--quiet"]
+       "--remesh-every", "5", "--preset", "paper", "--route", "fire", "--devices", "one", "--quiet"]
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
