@@ -114,11 +114,16 @@ def plot(table, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cases = sorted({(t["radius"], t["side"]) for t in table})
-    fig, axes = plt.subplots(1, len(cases), figsize=(4.2 * len(cases), 3.6), squeeze=False)
+    radii = sorted({t["radius"] for t in table})
+    sides = [s for s in ("outside", "inside") if any(t["side"] == s for t in table)]
+    fig, axes = plt.subplots(len(sides), len(radii), figsize=(4.2 * len(radii), 3.4 * len(sides)), squeeze=False)
     markers = {3: "^", 4: "o", 5: "s", 6: "D"}
-    for ax, (radius, side) in zip(axes[0], cases):
+    for (i, side), (j, radius) in ((a, b) for a in enumerate(sides) for b in enumerate(radii)):
+        ax = axes[i][j]
         rows = [t for t in table if (t["radius"], t["side"]) == (radius, side)]
+        if not rows:
+            ax.set_visible(False)
+            continue
         cc = sorted((t["chi"], t["E_continuum_norm"]) for t in rows)
         ax.plot([c for c, _ in cc], [e for _, e in cc], "-", color="0.3", lw=1.2, label="continuum")
         for level in sorted({t["level"] for t in rows}):
@@ -133,8 +138,10 @@ def plot(table, path):
         ax.set_title(f"R_p = {radius} {side}")
         ax.set_xlabel("chi")
         ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel("E_total / 8 pi kappa_b")
-    axes[0][0].legend(fontsize=8)
+        if j == 0:
+            ax.set_ylabel("E_total / 8 pi kappa_b")
+        if rows:
+            ax.legend(fontsize=7)
     fig.tight_layout()
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     fig.savefig(path, dpi=120)
