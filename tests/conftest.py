@@ -1,9 +1,19 @@
+import os
+import tempfile
+
 import jax
 import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+# One XLA compilation cache for the run, shared by the pytest-xdist workers (they run different
+# modules that compile many of the same programs: a program compiled by one is loaded by the
+# other). A fresh folder per run (PYTEST_XDIST_TESTRUNUID is the run's id), so nothing carries
+# over between runs; in the system's temporary folder.
+_run = os.environ.get("PYTEST_XDIST_TESTRUNUID", f"solo-{os.getpid()}")
+jax.config.update("jax_compilation_cache_dir", os.path.join(tempfile.gettempdir(), f"jaxvesicle-tests-{_run}"))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def pytest_addoption(parser):
