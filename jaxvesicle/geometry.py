@@ -47,7 +47,7 @@ __all__ = [
     "mean_curvature", "gaussian_curvature", "laplace_beltrami", "total_area",
     "enclosed_volume", "cot_laplacian_apply", "area_gradient", "volume_gradient",
     "safe_norm", "weighted_area_gradient", "dot_last", "atan2_nonnegative",
-    "FaceData", "face_data", "scatter_face_columns", "cot_edge_terms", "GradientGeometry", "gradient_geometry",
+    "FaceData", "face_data", "scatter_face_columns", "cot_edge_terms", "GradientGeometry", "gradient_geometry", "mean_edge_length",
     "weighted_area_gradient_from_face_data",
 ]
 
@@ -340,6 +340,17 @@ class Geometry:
         return cls(*children)
 
 
+def _laplacian_columns(fc: FaceData):
+    """Per-corner columns of ``sum_j (cot a + cot b)(x_i - x_j)``, one 3-tuple per coordinate:
+    the edge to corner k+1 is opposite corner k+2 (weight cot_{k+2}), the edge to k+2 opposite k+1."""
+    return [cot_edge_terms(fc.cot, tuple(fc.P[k][c] for k in range(3))) for c in range(3)]
+
+
+def _curvature_vector(lap_sum, A_i):
+    """``K_i = sum_j (cot a + cot b)(x_i - x_j) / (2 A_i)`` from the scattered Laplacian ``(V, 3)``."""
+    return lap_sum / (2.0 * A_i[:, None])
+
+
 def compute_geometry(vertices, faces) -> Geometry:
     """Every per-step geometric quantity, computed once (see `Geometry`).
 
@@ -349,12 +360,10 @@ def compute_geometry(vertices, faces) -> Geometry:
     """
     nv = vertices.shape[0]
     fc = face_data(vertices, faces)
-    P, cot, ang = fc.P, fc.cot, fc.ang
+    cot, ang = fc.cot, fc.ang
     corner_area = _mixed_corner_soa(fc)
     n_t = tuple(fc.n[c] / fc.dbl for c in range(3))
-    # sum_j (cot a+cot b)(x_i-x_j) per corner: the edge to corner k+1 is opposite
-    # corner k+2 (weight cot_{k+2}), the edge to k+2 is opposite k+1
-    lap = [cot_edge_terms(cot, tuple(P[k][c] for k in range(3))) for c in range(3)]
+    lap = _laplacian_columns(fc)
     # one scatter for every per-corner scalar and vector we need
     cols = [corner_area,                                          # 0: A_i
             ang,                                                  # 1: sum of angles
@@ -365,7 +374,7 @@ def compute_geometry(vertices, faces) -> Geometry:
     angle_sum = vs[:, 1]
     n_i = vs[:, 2:5]
     n_i = n_i / safe_norm(n_i, keepdims=True)
-    K = vs[:, 5:8] / (2.0 * A_i[:, None])
+    K = _curvature_vector(vs[:, 5:8], A_i)
     kn = dot_last(K, n_i)
     H = 0.5 * jnp.sign(kn) * safe_norm(K)
     defect = 2.0 * jnp.pi - angle_sum
@@ -398,12 +407,16 @@ def gradient_geometry(vertices, faces) -> GradientGeometry:
     gradient of an energy built on it is about three times cheaper than through
     `compute_geometry` (`energies.bending_for_gradient`, the ``"autodiff"`` forces)."""
     fc = face_data(vertices, faces)
-    lap = [cot_edge_terms(fc.cot, tuple(fc.P[k][c] for k in range(3))) for c in range(3)]
-    vs = scatter_face_columns([_mixed_corner_soa(fc), *lap], faces, vertices.shape[0])
+    vs = scatter_face_columns([_mixed_corner_soa(fc), *_laplacian_columns(fc)], faces, vertices.shape[0])
     A_i = vs[:, 0]
     area_t = 0.5 * fc.dbl
-    return GradientGeometry(face_area=area_t, vertex_area=A_i, K=vs[:, 1:4] / (2.0 * A_i[:, None]),
+    return GradientGeometry(face_area=area_t, vertex_area=A_i, K=_curvature_vector(vs[:, 1:4], A_i),
                             area=jnp.sum(area_t), volume=_volume_soa(fc))
+
+
+def mean_edge_length(vertices, faces):
+    """Mean length of the ``3F`` face edges (each interior edge counted twice: the same mean)."""
+    return jnp.mean(jnp.sqrt(jnp.stack(face_data(vertices, faces).l2)))
 
 
 def vertex_areas(vertices, faces):

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import dynamics as D
-from .geometry import dot_last, face_data
+from .geometry import dot_last, mean_edge_length
 
 __all__ = ["Euler", "Fire", "FireState", "SmoothedHeavyBall", "PrecondState", "ROUTES", "PARTICLE_ROUTES",
            "route", "run_block", "graph_smoother", "EULER", "FIRE", "PRECOND"]
@@ -188,8 +188,8 @@ class Fire:
         """The block's largest step (``dt_max_factor * dt``, capped by ``cfl``)."""
         dt_max = self.dt_max_factor * params.dt
         if self.cfl is not None:
-            l_mean = jnp.mean(jnp.sqrt(jnp.stack(face_data(carry.state.x, faces).l2)))
-            dt_max = jnp.minimum(dt_max, self.cfl * l_mean * jnp.sqrt(params.gamma / params.kappa_b))
+            dt_max = jnp.minimum(dt_max, self.cfl * mean_edge_length(carry.state.x, faces)
+                                 * jnp.sqrt(params.gamma / params.kappa_b))
         return dt_max
 
     def step(self, fs: FireState, faces, p: D.Params, t: D.Terms, aux=None) -> FireState:
@@ -354,7 +354,7 @@ class SmoothedHeavyBall:
         smooth = graph_smoother(faces, x0.shape[0], sweeps=self.sweeps, omega=self.omega, dtype=x0.dtype)
         max_len = None
         if self.max_move is not None:   # the mean edge length, from the kernel's squared edge lengths
-            max_len = self.max_move * jnp.mean(jnp.sqrt(jnp.stack(face_data(x0, faces).l2)))
+            max_len = self.max_move * mean_edge_length(x0, faces)
         return smooth, max_len
 
     def step(self, ps: PrecondState, faces, p: D.Params, t: D.Terms, aux=None) -> PrecondState:
