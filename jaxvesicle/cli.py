@@ -183,7 +183,7 @@ def _cmd_landscape(args) -> int:
         if stalled:
             print(f"{stalled} of {len(rows)} windows stalled: FIRE's step collapsed (at a contact line the "
                   f"force field is discontinuous), so their energies are constrained states, not equilibria "
-                  f"(README: \"FIRE stalls at the contact line\")")
+                  f"(docs/speed.md: \"FIRE stalls at the contact line\")")
         print(f"wrote {args.out}/landscape.csv, landscape.png, window_*.vtu, run.h5")
     return 0
 
