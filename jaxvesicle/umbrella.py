@@ -237,7 +237,7 @@ def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separa
         "initially distant").
       mobility: particle mobility 1/gamma_p (Table 1: 1/100). Space frame
         (the particles move, paper §2.5) with excluded volume ``k_ev``.
-      Other keywords go to `dynamics.make_params`.
+      **param_kw: other keywords, passed to `dynamics.make_params`.
 
     The centres are placed by `host_geometry.site_center` so that each particle's
     nearest vertex sits at the Morse minimum.
