@@ -305,7 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--max-steps", type=int, help=f"step budget per window (default {LD['max_steps']})")
     pl.add_argument("--block-steps", type=int, help="steps per jitted block (default 100)")
     pl.add_argument("--remesh-every", type=int, help="blocks between remeshes (rate test; paper: 5), or the most "
-                                                     "blocks a window goes unrelaxed (equilibrium: 10)")
+                                                     "blocks a window goes unrelaxed (equilibrium: 10 up to level 4, x4 per "
+                                                     "level above)")
     pl.add_argument("--k-chi", type=float, help=f"umbrella stiffness (default {LD['k_chi']})")
     pl.add_argument("--e-tol", type=float, help="energy-rate tolerance (default 1e-4)")
     pl.add_argument("--ramp", type=float, help="largest change of a window's effective target per block "

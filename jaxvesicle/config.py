@@ -141,7 +141,8 @@ class LandscapeConfig:
     """Steps per jitted block; the host checks, remeshes and checkpoints between blocks (steps)."""
     remesh_every: int | None = None
     """Blocks between remeshes (rate test; 0: never), or the most blocks a window goes unrelaxed
-    between remeshes (equilibrium test). None: the preset's (5 / 10)."""
+    between remeshes (equilibrium test). None: the preset's (5 / 10, the latter times 4 per level
+    above 4: `umbrella.Preset.remesh_blocks`)."""
     k_chi: float = DEFAULT_K_CHI
     """Umbrella stiffness k_chi of E_bias = k_chi/2 (chi - chi*)^2 (energy)."""
     u: float = 2.0
@@ -180,7 +181,7 @@ class LandscapeConfig:
         pre = PRESETS[self.preset]
         for name, value in (("adhesion", pre.adhesion_rule), ("forces", "normal" if pre.normal_forces else "full"),
                             ("test", pre.test), ("f_tol", pre.f_tol), ("force_mode", pre.force_mode),
-                            ("route", pre.route), ("remesh_every", pre.remesh_every)):
+                            ("route", pre.route), ("remesh_every", pre.remesh_blocks(20 * 4 ** self.level))):
             if getattr(self, name) is None:
                 object.__setattr__(self, name, value)
         _choice(self, "adhesion", ADHESION_RULES)

@@ -847,7 +847,7 @@ def equilibrium_check(scene: Scene, x, faces, centers, A0: float, V0: float, *, 
                                                               "E_bending_norm": row["E_bending"] / norm}))
     try:
         res = driver.relax(state, faces, params, terms, block_steps=scene.dynamics["block_steps"],
-                           max_steps=max_steps, remesh_every=pr.remesh_every, f_tol=pr.f_tol, test=pr.test,
+                           max_steps=max_steps, remesh_every=pr.remesh_blocks(len(faces)), f_tol=pr.f_tol, test=pr.test,
                            route=pr.route, callback=cb)
         status, st, faces_new, last = res.status, res.state, res.faces, res.last
     except driver.DivergenceError as err:

@@ -54,7 +54,8 @@ class Preset:
       test: the loop's convergence test (`engine.LoopOptions.test`).
       f_tol: the normal force density a converged window is below (energy / length^3).
       remesh_every: blocks between remeshes (``"rate"``), or the most blocks between remeshes
-        while a window is not relaxed (``"equilibrium"``).
+        while a window is not relaxed (``"equilibrium"``) on a mesh of at most
+        `UNRELAXED_REFERENCE_FACES` triangles; finer meshes get more (`remesh_blocks`).
     """
 
     name: str
@@ -65,6 +66,27 @@ class Preset:
     test: str
     f_tol: float
     remesh_every: int
+
+    def remesh_blocks(self, n_faces: int) -> int:
+        """The preset's ``remesh_every`` for a mesh of ``n_faces`` triangles.
+
+        With the rate test, ``remesh_every`` as it is. With the equilibrium test, the longest
+        unrelaxed cycle grows with the number of triangles, ``remesh_every * max(1, F / F_ref)``
+        (rounded up; ``F_ref`` = `UNRELAXED_REFERENCE_FACES`, the level-4 icosphere): FIRE's
+        steps to relax the mesh-scale bending modes grow as ``1 / l^2`` (``l`` the edge length,
+        ``l^2 ~ 1 / F``). Measured at level 5 (R_p = 0.3, 20,000-step budget): with 10 blocks
+        (1,000 steps) every cycle was cut before max |f.n|/A_i fell below 1e-3 (it takes
+        3,000-4,000 steps there without remeshing) and the windows used their whole budget
+        (outside chi* = 0.3, inside 0.5); with 40 they converged in 6,000 and 8,700 steps.
+        """
+        if self.test != "equilibrium" or not self.remesh_every:
+            return int(self.remesh_every)
+        return int(self.remesh_every * max(1, math.ceil(int(n_faces) / UNRELAXED_REFERENCE_FACES)))
+
+
+UNRELAXED_REFERENCE_FACES = 5120
+"""Triangles of the level-4 icosphere: meshes up to this size get the equilibrium preset's
+``remesh_every`` as it is (`Preset.remesh_blocks`)."""
 
 
 PRESETS = {

@@ -117,3 +117,19 @@ def test_the_default_job_converges_to_a_fixed_point_of_relax_then_remesh(tmp_pat
     assert abs(rows[0]["chi"] - 0.3) < 0.05                    # measured 0.2606 (k_chi = 10 holds it there)
     # eq. (14) on the same mesh reads 0.3195: at level 3 (edge 0.1) the two rules differ by 0.06
     assert 0.3 < rows[0]["chi_vertex"] < 0.34
+
+
+def test_the_unrelaxed_cycle_grows_with_the_mesh():
+    """Equilibrium preset: 10 blocks up to the level-4 icosphere (5,120 triangles), then in
+    proportion to the triangles (FIRE's relaxation of the mesh-scale modes ~ 1 / l^2); the paper
+    preset's rate-test schedule does not depend on the mesh; an explicit value is kept."""
+    from jaxvesicle.config import LandscapeConfig
+    from jaxvesicle.umbrella import PRESETS
+
+    eq, paper = PRESETS["equilibrium"], PRESETS["paper"]
+    assert [eq.remesh_blocks(20 * 4 ** lv) for lv in (2, 3, 4, 5, 6)] == [10, 10, 10, 40, 160]
+    assert eq.remesh_blocks(5121) == 20                       # rounded up
+    assert [paper.remesh_blocks(20 * 4 ** lv) for lv in (3, 5)] == [5, 5]
+    assert [LandscapeConfig(level=lv).remesh_every for lv in (4, 5)] == [10, 40]
+    assert LandscapeConfig(level=5, remesh_every=7).remesh_every == 7
+    assert LandscapeConfig(level=5, preset="paper").remesh_every == 5
