@@ -280,8 +280,12 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--radius", type=float, help=f"particle radius R_p (default {LD['radius']})")
     pl.add_argument("--side", choices=["outside", "inside"], help="particle outside (C_r > 0) or inside")
     pl.add_argument("--particles", type=int, choices=[1, 2],
-                    help="1 (default) or 2: two free particles with the same target (Figs. 4-5; adds "
+                    help="1 (default) or 2: two particles with the same target (Figs. 4-5; adds "
                          "the column distance)")
+    pl.add_argument("--particle-frame", dest="particle_frame", choices=["body", "space"],
+                    help="two particles: body (held at their start, 90 degrees apart: a constrained "
+                         "equilibrium; equilibrium preset's default) or space (free, with excluded volume: "
+                         "the paper's; paper preset's default)")
     pl.add_argument("--level", type=int, help=f"icosphere level (default {LD['level']})")
     pl.add_argument("--targets", help="chi* list '0.1,0.5' or range 'start:stop:step' "
                                       f"(default {LD['targets']})")

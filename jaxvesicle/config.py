@@ -164,6 +164,13 @@ class LandscapeConfig:
     """``"wrapped"`` (each window starts wrapped to its chi*; one particle only) or ``"touching"``
     (the unit sphere touching the particle), see `umbrella.single_particle_windows`. None: wrapped
     for one particle, touching for two."""
+    particle_frame: str | None = None
+    """Two-particle windows only: ``"body"`` (both centres held where they start, 90 degrees apart:
+    each window is the membrane's equilibrium at that separation) or ``"space"`` (the particles
+    move, paper section 2.5, with excluded volume). None: the preset's (equilibrium: body, paper:
+    space). Free particles have no constrained equilibrium to converge to: measured (level 4,
+    R_p = 0.3 outside, 20,000 steps) all 9 space-frame windows used their whole budget while the
+    particles drifted together (distance 0.58-0.64 at chi* >= 0.5, touching at 0.6)."""
     dt: float | None = None
     """Time step (time; None: `dynamics.make_params`' Table 1 default 0.01; FIRE's starting step,
     which it grows up to 10 dt)."""
@@ -238,6 +245,13 @@ class LandscapeConfig:
         if self.particles == 2 and self.start != "touching":
             raise ValueError(f"--start {self.start} is for one particle; two-particle windows start touching. "
                              f"Fix: drop --start")
+        if self.particle_frame is None:
+            object.__setattr__(self, "particle_frame", "body" if self.particles == 1 or self.preset == "equilibrium"
+                               else "space")
+        _choice(self, "particle_frame", ("body", "space"))
+        if self.particles == 1 and self.particle_frame != "body":
+            raise ValueError("--particle-frame space is for two particles; a single particle's windows are run in "
+                             "the body frame (the particle fixed). Fix: drop --particle-frame")
 
 
 @dataclasses.dataclass(frozen=True)

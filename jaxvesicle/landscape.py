@@ -117,7 +117,8 @@ def run_landscape(out: str, config: LandscapeConfig | None = None, *, resume: bo
     batch = make(run_targets, radius=config.radius, side=config.side, level=config.level, u=config.u,
                  rho=config.rho, k_chi=config.k_chi, force_mode=config.force_mode, dtype=dtype,
                  adhesion_rule=config.adhesion, normal_forces=config.forces == "normal",
-                 kappa_a=config.kappa_a, **({"start": config.start} if n_part == 1 else {}),
+                 kappa_a=config.kappa_a,
+                 **({"start": config.start} if n_part == 1 else {"frame": config.particle_frame}),
                  **({} if config.dt is None else {"dt": config.dt}))
     columns = LANDSCAPE_COLUMNS + (TWO_PARTICLE_COLUMNS if n_part == 2 else ONE_PARTICLE_COLUMNS)
     meta = {"job": "landscape", "options": dataclasses.asdict(config), "targets": targets, "padded_windows": pad,

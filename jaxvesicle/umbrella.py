@@ -248,7 +248,7 @@ def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2
 def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separation_deg=90.0, u=2.0,
                          rho=0.01, k_chi=D.DEFAULT_K_CHI, k_ev=D.DEFAULT_K_EV, mobility=0.01,
                          force_mode="analytic", dtype=jnp.float64, adhesion_rule="vertex", normal_forces=False,
-                         **param_kw) -> WindowBatch:
+                         frame="space", **param_kw) -> WindowBatch:
     """Two particles touching a unit spherical vesicle, both biased to the same chi* (Figs. 4-5).
 
     Args:
@@ -257,8 +257,10 @@ def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separa
       separation_deg: angle between the two contact points, seen from the
         vesicle centre, in the xz plane symmetric about +z (default 90:
         "initially distant").
-      mobility: particle mobility 1/gamma_p (Table 1: 1/100). Space frame
-        (the particles move, paper §2.5) with excluded volume ``k_ev``.
+      mobility: particle mobility 1/gamma_p (Table 1: 1/100), with excluded volume ``k_ev``.
+      frame: ``"space"`` (default: the particles move, paper §2.5) or ``"body"`` (both
+        centres held at their start: the window is a constrained equilibrium at that
+        separation, which free particles do not have: they drift together).
       **param_kw: other keywords, passed to `dynamics.make_params`.
 
     The centres are placed by `host_geometry.site_center` so that each particle's
@@ -268,6 +270,8 @@ def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separa
     from .host_geometry import site_center
 
     targets = _check_window_args(targets, side, radius)
+    if frame not in ("space", "body"):
+        raise ValueError(f"frame must be 'space' or 'body', got {frame!r}")
     if not 0.0 < separation_deg <= 180.0:
         raise ValueError(f"separation_deg must lie in (0, 180], got {separation_deg!r}")
     mesh = icosphere(level)
@@ -284,7 +288,7 @@ def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separa
     p1 = D.make_params(radius=[radius, radius], u=u, rho=rho, k_chi=k_chi, k_ev=k_ev, mobility=mobility,
                        dtype=dtype, **param_kw)
     terms = D.Terms(bending=True, area=True, n_particles=2, bias=True, excluded_volume=k_ev > 0,
-                    frame="space", force_mode=force_mode, adhesion_rule=adhesion_rule,
+                    frame=frame, force_mode=force_mode, adhesion_rule=adhesion_rule,
                     normal_forces=normal_forces)
     return _window_batch(mesh, centers, p1, terms, targets, dtype)
 
