@@ -1,6 +1,7 @@
 """Host remesh cost per pass against the cost of one jitted step block.
 
 Run:  python benchmarks/remesh.py [--levels 4 5] [--block-steps 100] [--repeats 7]
+      python benchmarks/remesh.py --averaging   # what one averaging pass does to the shape
 
 For each level it relaxes a prolate (1:1:1.3) vesicle for a few blocks so the
 mesh is realistic, then times (medians, after a warm-up; compile time apart):
@@ -38,12 +39,32 @@ def _cpu():
     return platform.processor() or "unknown"
 
 
+def averaging_table(level: int = 4) -> None:
+    """One vertex-averaging pass of each mode on the 1:1:1.5 ellipsoid: relative change of
+    area, volume and bending energy (docs/numerics.md, "Remeshing")."""
+    from jaxvesicle import energies
+    from jaxvesicle import host_geometry as hg
+
+    m = jv.icosphere(level)
+    v, f = m.vertices * np.array([1.0, 1.0, 1.5]), m.faces
+    eb = lambda x: float(energies.bending(x, f, 0.01))  # noqa: E731
+    print(f"averaging,dA/A,dV/V,dE_b/E_b  (level {level}, 1:1:1.5 ellipsoid, one pass)")
+    for mode in ("paper", "tangential"):
+        w = R.vertex_averaging(v, f, mode=mode)
+        print(f"{mode},{hg.total_area(w, f) / hg.total_area(v, f) - 1:+.1e},"
+              f"{hg.enclosed_volume(w, f) / hg.enclosed_volume(v, f) - 1:+.1e},{eb(w) / eb(v) - 1:+.1e}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--levels", type=int, nargs="+", default=[4, 5])
     ap.add_argument("--block-steps", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--averaging", action="store_true", help="only the averaging table (shape change of one pass)")
     a = ap.parse_args(argv)
+    if a.averaging:
+        averaging_table()
+        return
     import os
     print(f"CPU: {_cpu()}  cores: {os.cpu_count()}  jax {jax.__version__}  backend {jax.default_backend()}")
     print()

@@ -183,7 +183,7 @@ def _cmd_landscape(args) -> int:
         if stalled:
             print(f"{stalled} of {len(rows)} windows stalled: FIRE's step collapsed (at a contact line the "
                   f"force field is discontinuous), so their energies are constrained states, not equilibria "
-                  f"(docs/speed.md: \"FIRE stalls at the contact line\")")
+                  f"(docs/numerics.md: \"FIRE stalls at the contact line\")")
         print(f"wrote {args.out}/landscape.csv, landscape.png, window_*.vtu, run.h5")
     return 0
 
@@ -319,10 +319,10 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--dt", type=float, help="time step (default 0.01, Table 1; FIRE starts there)")
     pl.add_argument("--start", choices=["touching", "wrapped"],
                     help="wrapped (default, one particle): each window starts wrapped to its chi*; touching: "
-                         "the unit sphere touching the particle, the bias wraps it (see the README)")
+                         "the unit sphere touching the particle, the bias wraps it (docs/landscapes_paper_discretisation.md)")
     pl.add_argument("--repair-inverted", action="store_true", default=None,
                     help="remesh a window whose block ended with inverted triangles and go on if that "
-                         "repairs them (default: the window stops; see the README)")
+                         "repairs them (default: the window stops; docs/numerics.md)")
     pl.add_argument("--out", default="runs/landscape", help="output folder (default runs/landscape)")
     pl.add_argument("--resume", action="store_true", help="continue the run in --out from run.h5")
     pl.add_argument("--devices", choices=["auto", "one", "all", "cores"], default="auto",
