@@ -35,7 +35,7 @@ RELAX_STARTS = ("sphere", "prolate", "oblate")
 RELAX_DEFAULT_DT = {"euler": 0.01, "fire": 0.01, "precond": 0.05}
 """``jaxvesicle relax --dt`` when it is not given: Table 1's 0.01, and for the
 smoothed flow 0.05 (measured stable on the v = 0.65 vesicle at levels 3 and 4,
-where Euler's limit is 0.024 and 0.0048; README: Speed and accuracy)."""
+where Euler's limit is 0.024 and 0.0048; docs/performance.md: Speed against accuracy)."""
 
 
 def parse_targets(text) -> list:
@@ -156,7 +156,7 @@ class LandscapeConfig:
     `umbrella.DEFAULT_RAMP` of the route)."""
     kappa_a: float = 1.0
     """Area modulus kappa_a (energy; Table 1: 1; the windows stretch the membrane by up to
-    several per cent with it, see the README)."""
+    several per cent with it, see docs/landscapes_paper_discretisation.md)."""
     repair_inverted: bool = False
     """Remesh a window whose block ended with inverted triangles and go on if that repairs them
     (default: the window stops; see `umbrella.run_windows`)."""

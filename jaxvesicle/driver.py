@@ -55,8 +55,8 @@ DEFAULT_E_TOL = 1e-5
 FIRE_STALL_FRACTION = I.Fire.stall_fraction
 """The default `integrators.Fire.stall_fraction` (0.1): a FIRE block that advanced less
 fictitious time than this fraction of an Euler block (``block_steps * dt``) has stalled, and
-its small energy change says nothing about convergence (see `integrators.Fire`; README: "FIRE
-stalls at the contact line")."""
+its small energy change says nothing about convergence (see `integrators.Fire`; docs/numerics.md:
+"FIRE stalls at the contact line")."""
 
 
 class DivergenceError(RuntimeError):
@@ -134,8 +134,8 @@ def _divergence(res, history, params, terms, block_steps):
     state = engine.window(res.state, 0)
     start = int(state.step)
     advice = (f"Try a smaller dt (now {float(params.dt):g}); with particles the Morse well and "
-              f"the contact line set the limit, and a coarser mesh does not raise it (README: "
-              f"largest stable dt)." if terms.n_particles else
+              f"the contact line set the limit, and a coarser mesh does not raise it (docs/numerics.md: "
+              f"Stability limits)." if terms.n_particles else
               f"Try a smaller dt (now {float(params.dt):g}) or a coarser mesh.")
     return DivergenceError(
         f"diverged in block {res.n_blocks - 1} (steps {start}..{start + block_steps}): {res.status[0].cause}. "

@@ -230,7 +230,7 @@ class Fire:
 
     def restart(self, carry: FireState, mask) -> FireState:
         """The vertex velocity to rest and the mixing to ``alpha0`` where ``mask``; the step
-        ``dt`` and the particle velocity are kept (as the runs measured in the README)."""
+        ``dt`` and the particle velocity are kept (as the runs measured in docs/numerics.md)."""
         return dataclasses.replace(carry, v=_masked(mask, jnp.zeros_like(carry.v), carry.v),
                                    alpha=_masked(mask, jnp.full_like(carry.alpha, self.alpha0), carry.alpha))
 
@@ -318,8 +318,8 @@ class SmoothedHeavyBall:
     Its fixed points are those of Euler (f = 0), but the mesh-scale bending modes are damped,
     so a much larger dt is stable. Measured on the biconcave vesicle (v = 0.65,
     kappa_a = kappa_v = 100, level 4): with the defaults the flow is stable at dt = 0.05, ten
-    times the largest stable Euler dt (0.00475), and reaches Euler's equilibrium (README:
-    Speed and accuracy). Particle-free membranes only: with particles it lost the contact
+    times the largest stable Euler dt (0.00475), and reaches Euler's equilibrium (docs/performance.md:
+    Speed against accuracy). Particle-free membranes only: with particles it lost the contact
     again and again (R_p = 0.3 outside, chi* = 0.5, level 4, dt = 0.05 / 0.02 / 0.01).
 
     Attributes:

@@ -206,7 +206,7 @@ def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2
         sphere with the particle touching it
         (centre at (0, 0, 1 + R_p) outside, (0, 0, 1 - R_p) inside); the bias
         has to drive the contact line all the way to chi*, and at levels 4
-        and 5 the mesh pins it first (README). ``"wrapped"``:
+        and 5 the mesh pins it first (docs/landscapes_paper_discretisation.md). ``"wrapped"``:
         window w starts from `shapes.wrapped_vesicle` at chi = targets[w] (the
         membrane on the particle over a cap, joined to the vesicle by a rim of
         radius ``fillet``, default R_p (`shapes.wrapped_profile`); the particle
@@ -395,8 +395,8 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     ``jaxvesicle landscape --devices cores``) and ``devices=jax.devices()``,
     the mapped batch runs at 0.5x a lone window-step, the vmapped one at 1.0x.
     A block's results agree to round-off between the batchings and device
-    counts; over a long run the remesh can amplify that difference (README:
-    "The windows are sensitive to round-off").
+    counts; over a long run the remesh can amplify that difference (docs/numerics.md:
+    "Wrapping targets chi* = 0.05 and 0.95").
 
     ``averaging``/``flips`` configure the host remesh (`remesh.regularize`).
     ``repair_inverted`` (default False: any inverted triangle stops the
