@@ -5,8 +5,8 @@ Run:  python benchmarks/extremes.py dt      [--levels 3 4 5 6] [--steps 2000]
       python benchmarks/extremes.py dtype   [--level 4] [--max-steps 10000] [--targets 0.05 0.5 0.9]
       python benchmarks/extremes.py all     (the three, with their defaults)
 
-Every umbrella window here starts touching (``start="touching"``, the set-up the tables in the
-README were measured with; the landscape job's default is the wrapped start).
+Every umbrella window here starts touching (``start="touching"``, the set-up the tables in
+docs/numerics.md were measured with; the landscape job's default is the wrapped start).
 
 ``dt``: the largest stable forward-Euler dt per mesh level, for two scenes
 with Table 1 moduli (kappa_b = 0.01, kappa_a = 1, gamma = 1):

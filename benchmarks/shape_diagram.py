@@ -82,7 +82,7 @@ def centre_to_rim(x) -> float:
 
 PRECOND_DT = {3: 0.05, 4: 0.05, 5: 0.02}
 """dt of ``--route precond`` by level when ``--dt`` is not given (measured stable on the
-v = 0.65 vesicle; README: Speed and accuracy)."""
+v = 0.65 vesicle; docs/performance.md: Speed against accuracy)."""
 
 
 def default_dt(route, level, start=None):

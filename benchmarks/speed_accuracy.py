@@ -85,7 +85,7 @@ equilibrium are single runs (the step counts beside them are noise-free).
 
 Run from the repository root::
 
-    python benchmarks/speed_accuracy.py --quick          # levels 3-4 (see the README for its time)
+    python benchmarks/speed_accuracy.py --quick          # levels 3-4 (see docs/performance.md for its time)
     python benchmarks/speed_accuracy.py                  # full: levels 3-6 (hours; see --help)
     python benchmarks/speed_accuracy.py --parts kernel compile --levels 3 4 5 6
     python benchmarks/speed_accuracy.py --make-reference --ref-level 4 --ref-scenes window biconcave
@@ -147,13 +147,13 @@ BICONCAVE_KAPPA = 100.0          # kappa_a = kappa_v for (c); see the module doc
 WINDOW_TARGET = 0.5
 WINDOW_RADIUS = 0.3
 WINDOW_START = {"start": "wrapped"}
-"""How the umbrella-window scene starts (``--window-start``; tables in the README measured
-before the wrapped start existed used "touching")."""
+"""How the umbrella-window scene starts (``--window-start``; tables in docs/performance.md
+measured before the wrapped start existed used "touching")."""
 MATCH_E_REL = 1e-3               # a fast route matches Euler: E_total within 0.1 %
 MATCH_CHI = 5e-3                 # and chi within 0.005
 SCENES = ("sphere", "window", "biconcave")
 ROUTES = ("euler", "fire", "precond")
-WINDOW_ROUTES = ("euler", "fire")   # precond windows lose contact (README: Routes); not timed for windows
+WINDOW_ROUTES = ("euler", "fire")   # precond windows lose contact (docs/numerics.md: Routes); not timed for windows
 PRECOND_DT = {2: 0.05, 3: 0.05, 4: 0.05, 5: 0.02, 6: 0.005}
 """dt of the precond route per level (measured stable on the v = 0.65 vesicle at levels 3-5: 0.07
 diverges at level 3 and 0.1 at level 4; levels 2 and 6 are not measured)."""

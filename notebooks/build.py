@@ -233,7 +233,7 @@ GEOMETRY = [
         ### Convergence of eq. (8) towards the exact gradient
 
         The relative L2 distance between the analytic and the autodiff bending force on the
-        ellipsoid falls with the level (README: 0.134 / 0.0553 / 0.0259 / 0.0110 / 0.0043 at
+        ellipsoid falls with the level (docs/numerics.md: 0.134 / 0.0553 / 0.0259 / 0.0110 / 0.0043 at
         levels 2-6 for 1:1:1.5).
     """),
     ("code", """
@@ -292,14 +292,14 @@ LANDSCAPE = [
     ("md", """
         **For paper quality** set `LEVEL = 4`, `N_WINDOWS = 9` (χ* = 0.1, 0.2, ..., 0.9),
         `MAX_STEPS = 10000` and `BLOCK_STEPS = 100` (the defaults of `jaxvesicle landscape`,
-        about 2 minutes on 2 cores; see the README for its table: the outside landscape has its
+        about 2 minutes on 2 cores; see docs/validation.md for its table: the outside landscape has its
         maximum near χ = 0.6–0.7).
 
         Windows that start from the sphere merely touching the particle
         (`start="touching"`) have to be wrapped by the bias, and on these meshes the Morse
         well (ρ = 0.01, a fraction of an edge) pins the contact line first: at level 3 χ
-        stayed at 0.06 for every target. The wrapped start avoids that; the README compares
-        the two.
+        stayed at 0.06 for every target. The wrapped start avoids that; docs/landscapes_paper_discretisation.md
+        compares the two.
     """),
     ("code", """
         %matplotlib inline
@@ -338,7 +338,7 @@ LANDSCAPE = [
     ("md", """
         The landscape as the job plots it (filled markers: converged windows; open: step budget,
         stalled or diverged; a `stalled` window passed the energy test only because FIRE's step
-        had collapsed at the contact line, see the README). E_b/8πκ_b starts at 1 (the free sphere) and grows as the membrane bends
+        had collapsed at the contact line, see docs/numerics.md). E_b/8πκ_b starts at 1 (the free sphere) and grows as the membrane bends
         around the particle.
     """),
     ("code", """
@@ -435,7 +435,7 @@ BICONCAVE = [
 
         Built with FIRE (the equilibrium fast, not the dynamics) from an oblate spheroid with
         v = 0.65. Table 1's moduli (κ_a = 1, κ_v = 2) are penalties, not constraints: the
-        reached reduced volume is about 0.70, not 0.65 (README, "Penalties are not constraints").
+        reached reduced volume is about 0.70, not 0.65 (docs/numerics.md, "Penalties are not constraints").
     """),
     ("code", """
         V_TARGET = 0.65

@@ -1,4 +1,4 @@
-"""Render the README's pictures into docs/ (the biconcave tour of notebook 03, longer).
+"""Render the pictures of docs/validation.md into docs/ (the biconcave tour of notebook 03, longer).
 
     python notebooks/pictures.py                       # level 4, 30,000 Euler steps: ~5 min on 2 cores
     python notebooks/pictures.py --level 3 --steps 4000 --out /tmp/pics   # a quick look
@@ -6,7 +6,7 @@
 Writes ``mesh_curvature.png`` (the discocyte with a particle in its top dimple
 after the run, coloured by mean curvature) and ``chi_timeseries.png`` (chi of
 the particle against time, Fig. 8 style) into ``--out`` (default: docs/), and
-prints the numbers the README quotes.
+prints the numbers docs/validation.md quotes.
 """
 
 from __future__ import annotations

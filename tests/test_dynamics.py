@@ -53,7 +53,7 @@ def test_fire_and_euler_reach_the_same_sphere():
 COLLAPSED_FIRE = I.Fire(dt_max_factor=1e-9, f_dec=1e-9)
 """FIRE whose step falls to 1e-11 at once and stays there: a stall, as at a discontinuity of
 the force field (the first step has zero power, which FIRE treats as uphill: dt * f_dec).
-(In umbrella windows the step collapses by itself, measured down to 5e-9; README: "FIRE stalls
+(In umbrella windows the step collapses by itself, measured down to 5e-9; docs/numerics.md: "FIRE stalls
 at the contact line".)"""
 
 
@@ -156,7 +156,7 @@ def test_make_params_rejects_bad_input(kw, msg):
 
 
 def test_deflation_reaches_reduced_volume_and_is_biconcave():
-    # stiff penalties: Table 1's kappa_a = 1, kappa_v = 2 reach v = 0.703 instead (see README)
+    # stiff penalties: Table 1's kappa_a = 1, kappa_v = 2 reach v = 0.703 instead (README, docs/numerics.md)
     res = driver.reduced_volume_vesicle(0.65, level=3, kappa_a=100.0, kappa_v=100.0)
     assert res.converged
     assert abs(res.last["reduced_volume"] - 0.65) / 0.65 < 5e-3   # measured v = 0.65072 (1.1e-3), margin 4.5x
@@ -393,7 +393,7 @@ def test_precond_refuses_particles_before_compiling():
 def test_cli_relax_precond_uses_its_own_default_dt(tmp_path):
     from jaxvesicle.cli import main
 
-    # level 3: on level 2 the stiff penalties limit the smoothed flow below dt = 0.05 (README)
+    # level 3: on level 2 the stiff penalties limit the smoothed flow below dt = 0.05 (docs/numerics.md)
     rc = main(["relax", "--reduced-volume", "0.9", "--level", "3", "--from", "prolate", "--route", "precond",
                "--out", str(tmp_path), "--quiet", "--max-steps", "6000", "--kappa-a", "100", "--kappa-v", "100"])
     assert rc == 0

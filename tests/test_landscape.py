@@ -277,8 +277,8 @@ def test_level4_wrapped_windows_have_the_papers_barrier_outside_and_minimum_insi
     """Fig. 3, R_p = 0.3, the default (wrapped) start, 3,000 FIRE steps a window.
 
     E_b/(8 pi kb) -> 1 as chi -> 0 and grows towards 2 outside; outside E_total has a
-    maximum above chi = 0.5, inside a minimum near 0.6. The full landscapes are in the
-    README (benchmarks/landscapes.py); the measured values of this test are in its
+    maximum above chi = 0.5, inside a minimum near 0.6. The full landscapes are in
+    docs/landscapes_paper_discretisation.md (benchmarks/landscapes.py); the measured values of this test are in its
     assertion messages when it fails.
     """
     from jaxvesicle import umbrella as U
@@ -287,7 +287,7 @@ def test_level4_wrapped_windows_have_the_papers_barrier_outside_and_minimum_insi
                                                   level=4), max_steps=3000)
     inn = U.run_windows(U.single_particle_windows([0.3, 0.65, 0.9], radius=0.3, side="inside", level=4),
                         max_steps=3000)
-    # measured: FIRE stalls at the contact line (README) in the outside chi* = 0.3 and 0.65 windows (steps
+    # measured: FIRE stalls at the contact line (docs/numerics.md) in the outside chi* = 0.3 and 0.65 windows (steps
     # 1,500 and 2,400) and the inside 0.9 one (step 900); the others end their 3,000 steps with energy rates
     # of 3.0e-4 - 1.3e-3 (e_tol 1e-4)
     assert [r["status"] for r in out] == ["step budget", "stalled", "stalled", "step budget"]
