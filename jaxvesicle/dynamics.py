@@ -40,7 +40,7 @@ from . import forces as Fo
 from .geometry import Geometry, compute_geometry, face_areas, gradient_geometry
 
 __all__ = ["Terms", "Params", "State", "BlockStats", "make_params", "init_state",
-           "energy_terms", "total_energy", "compute_forces", "euler_step", "block_stats", "count_inverted",
+           "energy_terms", "total_energy", "gradient_energy", "compute_forces", "euler_step", "block_stats", "count_inverted",
            "frozen_scan", "pytree", "ENERGY_NAMES", "DEFAULT_K_CHI", "DEFAULT_K_EV"]
 
 DEFAULT_K_CHI = 10.0
@@ -317,9 +317,11 @@ def total_energy(x, centers, faces, p: Params, t: Terms):
     return e[6] + e[4]
 
 
-def _energy_for_gradient(x, centers, faces, p: Params, t: Terms):
-    """`total_energy`, with the bending term of `energies.bending_for_gradient` (the same
-    value; its gradient is what the ``"autodiff"`` force mode takes)."""
+def gradient_energy(x, centers, faces, p: Params, t: Terms):
+    """`total_energy` (``E_total + E_bias``, a scalar) with the bending term of
+    `energies.bending_for_gradient`: the same value, written so that its derivatives (the
+    ``"autodiff"`` force mode's gradient, `equilibrium`'s Hessian-vector products) are those of
+    the sign-free discrete energy. ``x (V, 3)``, ``centers (P, 3)``, ``faces (F, 3)``."""
     g = gradient_geometry(x, faces)
     eb = E.bending_for_gradient(g, x, faces, p.kappa_b, p.H0, p.kappa_G) if t.bending else jnp.zeros((), x.dtype)
     e, _ = energy_terms(x, centers, faces, p, dataclasses.replace(t, bending=False), g)
@@ -374,7 +376,7 @@ def compute_forces(x, centers, faces, p: Params, t: Terms, geom: Geometry | None
         f_particles = f_particles - jax.grad(E.excluded_volume)(centers, p.radius, p.k_ev)
 
     if t.force_mode == "autodiff":
-        fx = -jax.grad(_energy_for_gradient)(x, centers, faces, p, t)
+        fx = -jax.grad(gradient_energy)(x, centers, faces, p, t)
     else:
         # all membrane terms in one fused evaluation (one scatter for every per-corner term)
         w = (jnp.sum(E.morse(d, p.U[:, None], p.rho[:, None]) * scale[:, None], axis=0)   # (V,)
