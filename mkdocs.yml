@@ -82,6 +82,8 @@ nav:
       - shapes: api/shapes.md
       - remesh: api/remesh.md
       - io: api/io.md
+      - paraview: api/paraview.md
+      - sidecar: api/sidecar.md
       - plots: api/plots.md
       - checks: api/checks.md
       - config: api/config.md

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 
 
@@ -39,26 +40,49 @@ def _cmd_info(args) -> int:
     return 0
 
 
-def _progress(quiet: bool, total: int, desc: str):
-    """A tqdm progress bar over steps (or a no-op when quiet)."""
-    if quiet:
-        return None, (lambda row: None)
+COMPILING = "compiling the first block"
+"""What a progress bar's postfix says until the first block has run (it compiles the jitted step)."""
+
+
+def _bar(total: int | None, desc: str, unit: str = "step"):
+    """A tqdm bar on stderr: with a ``total`` it shows the fraction and an ETA; until its first
+    update it says `COMPILING`."""
     from tqdm import tqdm
 
-    bar = tqdm(total=total, desc=desc, unit="step", dynamic_ncols=True, file=sys.stderr)
+    bar = tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True, file=sys.stderr)
+    bar.set_postfix_str(COMPILING)
+    return bar
+
+
+def _progress(quiet: bool, total: int | None, desc: str, equilibrium_total: int | None = None):
+    """A tqdm progress bar over steps (or a no-op when quiet); ``total``: the step budget (None:
+    unknown, no ETA). The first row of a scene's equilibrium check (``stage_name ==
+    "equilibrium"``, whose steps start at 0) restarts the bar with ``equilibrium_total``."""
+    if quiet:
+        return None, (lambda row: None)
+    bar = _bar(total, desc)
+    seen = {"equilibrium": False}
 
     def cb(row):
-        bar.update(row["step"] - bar.n)
+        if row.get("stage_name") == "equilibrium" and not seen["equilibrium"]:
+            seen["equilibrium"] = True
+            bar.reset(total=equilibrium_total)
+            bar.set_description(f"{desc}: equilibrium check")
         bar.set_postfix(_postfix(row), refresh=False)
+        bar.update(row["step"] - bar.n)
 
     return bar, cb
 
 
 def _postfix(row: dict) -> dict:
-    """Progress-bar fields of a history row: stage, block, time, E_b, v, max normal force, chi, distance."""
+    """Progress-bar fields of a history row: stage, block, time, E_total, E_b, v (and its target),
+    max normal force, chi, distance."""
     post = {"stage": row["stage"]} if "stage" in row else {}
-    post.update({"block": row["block"], "t": f"{row['time']:.4g}", "E_b/8pi kb": f"{row['E_bending_norm']:.4f}",
-                 "v": f"{row['reduced_volume']:.4f}", "|f.n|/A": f"{row['max_normal_force_density']:.2e}"})
+    post.update({"block": row["block"], "t": f"{row['time']:.4g}", "E": f"{row['E_total']:.5g}",
+                 "E_b/8pi kb": f"{row['E_bending_norm']:.4f}", "v": f"{row['reduced_volume']:.4f}"})
+    if "v_target" in row:
+        post["v"] += f" (target {row['v_target']:g})"
+    post["|f.n|/A"] = f"{row['max_normal_force_density']:.2e}"
     for k in row:
         if k.startswith("chi_") and k != "chi_target_eff":
             post[k] = f"{row[k]:.3f}"
@@ -82,9 +106,9 @@ def _cmd_relax(args) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from . import driver, energies, io
+    from . import driver, energies, io, paraview
     from .config import RELAX_STARTS
-    from .mesh import Mesh, load, save
+    from .mesh import load
 
     cfg = _relax_config(args)
     dtype = {"float64": jnp.float64, "float32": jnp.float32}[cfg.dtype]
@@ -95,7 +119,7 @@ def _cmd_relax(args) -> int:
 
     def callback(row):
         row["E_bending_norm"] = row["E_bending"] / float(energies.energy_norm(kb))
-        cb(row)
+        cb({**row, "v_target": cfg.reduced_volume})
 
     t0 = time.perf_counter()
     try:
@@ -111,6 +135,7 @@ def _cmd_relax(args) -> int:
     x = np.asarray(res.state.x, dtype=np.float64)
     summary = {
         "reduced_volume": last["reduced_volume"], "reduced_volume_target": cfg.reduced_volume,
+        "reduced_volume_error": last["reduced_volume"] / cfg.reduced_volume - 1.0, "preset": cfg.preset,
         "E_bending_norm": last["E_bending"] / float(energies.energy_norm(kb)),
         "E_total": last["E_total"], "E_bending": last["E_bending"], "E_area": last["E_area"],
         "E_volume": last["E_volume"], "area": last["area"], "volume": last["volume"],
@@ -122,12 +147,36 @@ def _cmd_relax(args) -> int:
         "max_normal_force_density": last["max_normal_force_density"],
         "energy_rate": last["energy_rate"],
     }
-    save(Mesh(x, res.faces), os.path.join(args.out, "final.vtu"))
+    model = driver.reduced_volume_model(cfg.reduced_volume, kappa_b=kb, kappa_a=cfg.kappa_a, kappa_v=cfg.kappa_v,
+                                        force_mode=cfg.force_mode, dt=cfg.dt, dtype=dtype)
+    paraview.save_membrane(os.path.join(args.out, "final.vtu"), x, res.faces, model=model)
     io.write_json(os.path.join(args.out, "summary.json"), summary)
     if not args.quiet:
-        print(json.dumps({k: summary[k] for k in ("reduced_volume", "E_bending_norm", "steps",
-                                                  "converged", "wall_time_s")}, indent=2))
+        print(json.dumps({k: summary[k] for k in ("reduced_volume", "reduced_volume_target", "E_bending_norm",
+                                                  "steps", "converged", "wall_time_s")}, indent=2))
+        print(f"reached v = {summary['reduced_volume']:.5f}, target {cfg.reduced_volume:g} "
+              f"({100 * summary['reduced_volume_error']:+.2f}%; preset {cfg.preset}: kappa_a = {cfg.kappa_a:g}, "
+              f"kappa_v = {cfg.kappa_v:g})")
     return 0
+
+
+def _landscape_postfix(info: dict) -> dict:
+    """Progress-bar fields of a landscape block report (`umbrella.run_windows`' ``callback``, in
+    target order): block, windows converged of all, still running, the largest normal force
+    density, each window's chi and E_total / 8 pi kappa_b."""
+    import numpy as np
+
+    from .dynamics import ENERGY_NAMES, make_params
+    from .energies import energy_norm
+
+    status = [s.partition(":")[0] for s in info["status"]]
+    norm = float(energy_norm(make_params().kappa_b))  # the windows' kappa_b: Table 1's
+    e = np.asarray(info["energies"])[:, ENERGY_NAMES.index("E_total")] / norm
+    return {"block": info["block"], "converged": f"{status.count('converged')}/{len(status)}",
+            "running": status.count("running"),
+            "max|f.n|/A": f"{float(np.max(info['max_normal_force_density'])):.2g}",
+            "chi": " ".join(f"{c:.2f}" for c in info["chi"]),
+            "E_tot/8pi kb": " ".join(f"{v:.3f}" for v in e)}
 
 
 def _cmd_landscape(args) -> int:
@@ -140,28 +189,24 @@ def _cmd_landscape(args) -> int:
 
     opts = {k: getattr(args, k) for k in landscape.DEFAULTS if getattr(args, k, None) is not None}
     if args.resume:  # options given with --resume must be the stored ones
-        io.check_resume(os.path.join(args.out, "run.h5"), "landscape", opts)
+        stored = io.check_resume(os.path.join(args.out, "run.h5"), "landscape", opts)["options"]
         config = None
     else:
         config = LandscapeConfig(**opts)  # every option checked before anything is built
+        stored = dataclasses.asdict(config)
     devices = {"cores": umbrella.cpu_core_devices, "all": jax.devices, "one": lambda: None,
                "auto": umbrella.auto_devices}[args.devices]()
-    bar = None
-    if not args.quiet:
-        from tqdm import tqdm
-
-        bar = tqdm(desc="landscape", unit="block", dynamic_ncols=True, file=sys.stderr)
+    # the bar counts the steps of the furthest window against the per-window budget (the
+    # windows run side by side in one batch), so its ETA is that of the step budget
+    bar = None if args.quiet else _bar(stored["max_steps"], "landscape")
 
     def progress(info):
         if bar is None:
             return
         import numpy as np
 
-        bar.update(1)
-        running = sum(s == "running" for s in info["status"])
-        bar.set_postfix({"block": info["block"], "step": int(np.max(info["step"])), "running": running,
-                         "max|f.n|/A": f"{float(np.max(info['max_normal_force_density'])):.2g}",
-                         "chi": " ".join(f"{c:.2f}" for c in info["chi"])}, refresh=False)
+        bar.set_postfix(_landscape_postfix(info), refresh=False)
+        bar.update(int(np.max(info["step"])) - bar.n)
 
     try:
         rows = landscape.run_landscape(args.out, config, resume=args.resume, devices=devices, progress=progress)
@@ -184,7 +229,7 @@ def _cmd_landscape(args) -> int:
             print(f"{stalled} of {len(rows)} windows stalled: FIRE's step collapsed (at a contact line the "
                   f"force field is discontinuous), so their energies are constrained states, not equilibria "
                   f"(docs/numerics.md: \"FIRE stalls at the contact line\")")
-        print(f"wrote {args.out}/landscape.csv, landscape.png, window_*.vtu, run.h5")
+        print(f"wrote {args.out}/landscape.csv, landscape.json, landscape.png, window_*.vtu, windows.pvd, run.h5")
     return 0
 
 
@@ -219,7 +264,17 @@ def _cmd_run(args) -> int:
         if args.max_time is not None:
             scene = scene.with_max_time(args.max_time)
         out = args.out or os.path.join("runs", scene.name)
-    bar, progress = _progress(args.quiet, None, "run")
+    movie_path = None
+    if args.movie is not None:
+        from .movie import check_movie_path
+
+        movie_path = os.path.join(out, f"snapshots.{args.movie}")
+        check_movie_path(movie_path)  # an MP4 without ffmpeg is refused before the run
+    # the bar's total: the stages' step budgets (a stage that converges early ends below it; a
+    # resumed run's scene is read only later, so its bar has no total)
+    total = sum(st.max_steps for st in scene.stages) if scene is not None else None
+    eq_total = scene.output["equilibrium_max_steps"] if scene is not None else None
+    bar, progress = _progress(args.quiet, total, "run", equilibrium_total=eq_total)
 
     try:
         summary = scenes.run_scene(scene if scene is not None else args.scene, out, resume=args.resume,
@@ -231,118 +286,196 @@ def _cmd_run(args) -> int:
         keys = ("chi", "distance", "E_bending_norm", "E_total_norm", "reduced_volume", "converged", "stages",
                 "equilibrium")
         print(json.dumps({k: summary[k] for k in keys}, indent=2))
-        print(f"wrote {out}/timeseries.csv, summary.json, final.vtu, snapshots/, run.h5")
-    return 0
+        print(f"wrote {out}/timeseries.csv, timeseries.json, summary.json, final.vtu, snapshots/, "
+              f"snapshots.pvd, run.h5")
+    if movie_path is not None:
+        from .movie import frames_from_run, write_movie
+
+        n = write_movie(frames_from_run(os.path.join(out, "run.h5")), movie_path)
+        if not args.quiet:
+            print(f"wrote {movie_path} ({n} frames)")
+    return _run_exit_status(summary, out)
+
+
+def _run_exit_status(summary: dict, out: str) -> int:
+    """3 with a line on stderr for each stage that failed (diverged, or stopped with two particles in
+    contact through the membrane), else 0. An equilibrium check that failed after stages that all
+    ran is reported on stderr too, but the scene's own result stands (0)."""
+    from .engine import WindowStatus
+
+    failed = [(i, st) for i, st in enumerate(summary["stages"])
+              if st["status"] != "not run" and WindowStatus.parse(st["status"]).failed]
+    for i, st in failed:
+        print(f"jaxvesicle: stage {i + 1} ({st['name']}) {st['status']}; the outputs in {out} hold the run up "
+              f"to its last good state", file=sys.stderr)
+    eq = summary.get("equilibrium")
+    if eq is not None and WindowStatus.parse(eq["status"]).failed:
+        print(f"jaxvesicle: the equilibrium check of the end state {eq['status']} (summary.json: equilibrium); "
+              f"the scene's stages ran", file=sys.stderr)
+    return 3 if failed else 0
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` with every option's default: argparse's ``(default: X)`` appended where the help
+    text does not state the default itself (``default ...``); a flag reads ``(default: off)``. An
+    option whose default is resolved later (None: a preset's, a route's) says so in its text."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text or action.default is argparse.SUPPRESS or not action.option_strings:
+            return text
+        if action.nargs == 0:  # a flag
+            return f"{text} (default: {'on' if action.default else 'off'})"
+        if action.default is None:
+            raise ValueError(f"{action.option_strings[0]}: its help must say what the default is")
+        return f"{text} (default: %(default)s)"
+
+
+def _version() -> str:
+    from . import __version__
+
+    return __version__
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="jaxvesicle", description=__doc__)
+    """The argument parser of the ``jaxvesicle`` command. Units are the model's reduced units
+    (lengths in R_v = 1, energies in the units of the moduli, time in the units of dt)."""
+    fmt = HelpFormatter
+    p = argparse.ArgumentParser(prog="jaxvesicle", description=__doc__, formatter_class=fmt)
+    p.add_argument("--version", action="version", version=f"%(prog)s {_version()}",
+                   help="print the package version and exit")
     sub = p.add_subparsers(dest="command", required=True)
-    pi = sub.add_parser("info", help="geometry report of an icosphere (V, F, area, volume, E_b)")
-    pi.add_argument("--level", type=int, default=4, help="icosphere subdivision level (default 4)")
-    pi.add_argument("--radius", type=float, default=1.0, help="sphere radius (default 1)")
-    pi.add_argument("--kappa-b", type=float, default=0.01, help="bending modulus (default 0.01)")
-    pi.add_argument("--dtype", choices=["float64", "float32"], default="float64")
+    pi = sub.add_parser("info", help="geometry report of an icosphere (V, F, area, volume, E_b)", formatter_class=fmt)
+    pi.add_argument("--level", type=int, default=4, help="icosphere subdivision level")
+    pi.add_argument("--radius", type=float, default=1.0, help="sphere radius [length]")
+    pi.add_argument("--kappa-b", type=float, default=0.01, help="bending modulus [energy]")
+    pi.add_argument("--dtype", choices=["float64", "float32"], default="float64", help="float dtype")
     pi.add_argument("--json", action="store_true", help="print JSON")
     pi.set_defaults(func=_cmd_info)
 
-    from .config import DTYPES, RelaxConfig
+    from .config import DTYPES, RELAX_DEFAULT_DT, RELAX_PRESETS, RelaxConfig
     from .forces import FORCE_MODES
     from .energies import ADHESION_RULES
     from .integrators import PARTICLE_ROUTES, ROUTES
 
     RD = {f.name: f.default for f in dataclasses.fields(RelaxConfig)}  # option not given: RelaxConfig's default
-    pr = sub.add_parser("relax", help="relax a particle-free vesicle at a reduced volume")
+    pr = sub.add_parser("relax", help="relax a particle-free vesicle at a reduced volume", formatter_class=fmt)
     pr.add_argument("--reduced-volume", type=float, required=True,
-                    help="target reduced volume v = 6 sqrt(pi) V / A^1.5 in (0, 1]")
-    pr.add_argument("--level", type=int, help=f"icosphere level (default {RD['level']})")
+                    help="target reduced volume v = 6 sqrt(pi) V / A^1.5 in (0, 1] [dimensionless]; required, "
+                         "no default")
+    presets = "; ".join(f"{k}: kappa_a = {v['kappa_a']:g}, kappa_v = {v['kappa_v']:g}" for k, v in RELAX_PRESETS.items())
+    pr.add_argument("--preset", choices=list(RELAX_PRESETS),
+                    help=f"penalty moduli ({presets}): stiff holds the target v (0.65 -> 0.6507), paper is "
+                         f"Table 1's soft penalties (0.65 -> 0.703); default {RD['preset']}")
+    pr.add_argument("--level", type=int, help=f"icosphere level; default {RD['level']}, as the landscape's")
     pr.add_argument("--from", dest="start",
-                    help="start shape: sphere, prolate, oblate (default) or a mesh file")
-    pr.add_argument("--out", default="runs/relax", help="output folder (default runs/relax)")
+                    help=f"start shape: sphere, prolate, oblate or a mesh file; default {RD['start']}")
+    pr.add_argument("--out", default="runs/relax", help="output folder")
     pr.add_argument("--route", choices=list(ROUTES),
-                    help="fire (fast equilibrium, default), precond (smoothed gradient flow: the same "
-                         "equilibrium at a larger dt) or euler (the paper's dynamics)")
-    pr.add_argument("--force-mode", choices=list(FORCE_MODES))
-    pr.add_argument("--dtype", choices=list(DTYPES))
-    pr.add_argument("--kappa-b", type=float)
-    pr.add_argument("--kappa-a", type=float, help="area modulus (Table 1: 1.0)")
-    pr.add_argument("--kappa-v", type=float,
-                    help="volume modulus (default 2.0 when v < 1, as in the paper)")
+                    help=f"precond (smoothed gradient flow: 5x FIRE's dt with the stiff penalties), fire (the same "
+                         f"equilibrium) or euler (the paper's dynamics); default {RD['route']}")
+    pr.add_argument("--force-mode", choices=list(FORCE_MODES), help=f"membrane forces; default {RD['force_mode']}")
+    pr.add_argument("--dtype", choices=list(DTYPES), help=f"float dtype; default {RD['dtype']}")
+    pr.add_argument("--kappa-b", type=float, help=f"bending modulus [energy]; default {RD['kappa_b']} (Table 1)")
+    pr.add_argument("--kappa-a", type=float, help="area modulus [energy]; default: the preset's")
+    pr.add_argument("--kappa-v", type=float, help="volume modulus [energy]; default: the preset's when v < 1, "
+                                                  "else 0")
     pr.add_argument("--dt", type=float,
-                    help="time step (default: 0.01 for euler and fire, Table 1; 0.05 for precond)")
-    pr.add_argument("--max-steps", type=int)
+                    help="time step [time]; default by route: " + ", ".join(f"{k} {v:g}" for k, v in
+                                                                        RELAX_DEFAULT_DT.items()))
+    pr.add_argument("--max-steps", type=int, help=f"step budget [steps]; default {RD['max_steps']}")
     pr.add_argument("--quiet", action="store_true", help="no progress bar")
     pr.set_defaults(func=_cmd_relax)
 
     from .landscape import DEFAULTS as LD
+    from .umbrella import DEFAULT_RAMP, PRESETS
 
-    pl = sub.add_parser("landscape", help="umbrella windows over chi: the energy landscape (Fig. 3)")
-    pl.add_argument("--radius", type=float, help=f"particle radius R_p (default {LD['radius']})")
-    pl.add_argument("--side", choices=["outside", "inside"], help="particle outside (C_r > 0) or inside")
+    def by_preset(get) -> str:
+        return "default: the preset's (" + ", ".join(f"{n}: {get(pr)}" for n, pr in PRESETS.items()) + ")"
+
+    pl = sub.add_parser("landscape", help="umbrella windows over chi: the energy landscape (Fig. 3)",
+                        formatter_class=fmt)
+    pl.add_argument("--radius", type=float, help=f"particle radius R_p [length]; default {LD['radius']}")
+    pl.add_argument("--side", choices=["outside", "inside"],
+                    help=f"particle outside (C_r > 0) or inside; default {LD['side']}")
     pl.add_argument("--particles", type=int, choices=[1, 2],
-                    help="1 (default) or 2: two particles with the same target (Figs. 4-5; adds "
-                         "the column distance)")
+                    help=f"1 or 2: two particles with the same target (Figs. 4-5; adds the column distance); "
+                         f"default {LD['particles']}")
     pl.add_argument("--particle-frame", dest="particle_frame", choices=["body", "space"],
                     help="two particles: body (held at their start, 90 degrees apart: a constrained "
-                         "equilibrium; equilibrium preset's default) or space (free, with excluded volume: "
-                         "the paper's; paper preset's default)")
-    pl.add_argument("--level", type=int, help=f"icosphere level (default {LD['level']})")
-    pl.add_argument("--targets", help="chi* list '0.1,0.5' or range 'start:stop:step' "
-                                      f"(default {LD['targets']})")
-    pl.add_argument("--dtype", choices=["float64", "float32"])
+                         "equilibrium) or space (free, with excluded volume: the paper's); default: the "
+                         "preset's (equilibrium: body, paper: space)")
+    pl.add_argument("--level", type=int, help=f"icosphere level; default {LD['level']}")
+    pl.add_argument("--targets", help="chi* list '0.1,0.5' or range 'start:stop:step' [dimensionless]; "
+                                      f"default {LD['targets']}")
+    pl.add_argument("--dtype", choices=["float64", "float32"], help=f"float dtype; default {LD['dtype']}")
     pl.add_argument("--preset", choices=["equilibrium", "paper"],
-                    help="equilibrium (default): normal forces, triangle-quadrature adhesion, exact gradient, "
+                    help="equilibrium: normal forces, triangle-quadrature adhesion, exact gradient, "
                          "FIRE, converged = |f.n|/A < f-tol and the pre-remesh energy flat over two remeshes; "
                          "paper: vertex Morse (eq. 14), full 3-D analytic forces, forward Euler, energy-rate "
-                         "test (the paper's dynamics, not an equilibrium). The options below default to the "
-                         "preset's")
+                         "test (the paper's dynamics, not an equilibrium). The options that say so default to "
+                         f"the preset's; default {LD['preset']}")
     pl.add_argument("--adhesion", choices=list(ADHESION_RULES),
-                    help="vertex (eq. 14) or quadN: each triangle by an N-point rule (equilibrium: quad4)")
+                    help="vertex (eq. 14) or quadN: each triangle by an N-point rule; "
+                         + by_preset(lambda pr: pr.adhesion_rule))
     pl.add_argument("--forces", choices=["normal", "full"],
-                    help="membrane forces projected on the vertex normals, or full 3-D (paper)")
-    pl.add_argument("--test", choices=["equilibrium", "rate"], help="the convergence test")
+                    help="membrane forces projected on the vertex normals, or full 3-D; "
+                         + by_preset(lambda pr: "normal" if pr.normal_forces else "full"))
+    pl.add_argument("--test", choices=["equilibrium", "rate"],
+                    help="the convergence test; " + by_preset(lambda pr: pr.test))
     pl.add_argument("--f-tol", type=float,
-                    help="normal force density max|f.n|/A of a converged window (equilibrium: 1e-3)")
+                    help="normal force density max|f.n|/A of a converged window [energy/length^3]; "
+                         + by_preset(lambda pr: f"{pr.f_tol:g}" if math.isfinite(pr.f_tol) else "not tested"))
     pl.add_argument("--force-mode", choices=["analytic", "autodiff"],
-                    help="analytic (eqs. 8-16) or autodiff (exact gradient; equilibrium preset)")
-    pl.add_argument("--route", choices=list(PARTICLE_ROUTES), help="fire (equilibrium) or euler (paper)")
-    pl.add_argument("--max-steps", type=int, help=f"step budget per window (default {LD['max_steps']})")
-    pl.add_argument("--block-steps", type=int, help="steps per jitted block (default 100)")
-    pl.add_argument("--remesh-every", type=int, help="blocks between remeshes (rate test; paper: 5), or the most "
-                                                     "blocks a window goes unrelaxed (equilibrium: 10 up to level 4, x4 per "
-                                                     "level above)")
-    pl.add_argument("--k-chi", type=float, help=f"umbrella stiffness (default {LD['k_chi']})")
-    pl.add_argument("--e-tol", type=float, help="energy-rate tolerance (default 1e-4)")
-    pl.add_argument("--ramp", type=float, help="largest change of a window's effective target per block "
-                                               "(default: 0.1 for fire, 0.02 for euler)")
-    pl.add_argument("--kappa-a", type=float, help="area modulus kappa_a (default 1.0, Table 1)")
-    pl.add_argument("--dt", type=float, help="time step (default 0.01, Table 1; FIRE starts there)")
+                    help="analytic (eqs. 8-16) or autodiff (exact gradient); " + by_preset(lambda pr: pr.force_mode))
+    pl.add_argument("--route", choices=list(PARTICLE_ROUTES),
+                    help="fire or euler; " + by_preset(lambda pr: pr.route))
+    pl.add_argument("--max-steps", type=int, help=f"step budget per window [steps]; default {LD['max_steps']}")
+    pl.add_argument("--block-steps", type=int, help=f"steps per jitted block [steps]; default {LD['block_steps']}")
+    pl.add_argument("--remesh-every", type=int,
+                    help="blocks between remeshes (rate test), or the most blocks a window goes unrelaxed "
+                         "(equilibrium test) [blocks]; "
+                         + by_preset(lambda pr: f"{pr.remesh_every}" + (", x4 per level above 4" if pr.test ==
+                                                                        "equilibrium" else "")))
+    pl.add_argument("--k-chi", type=float, help=f"umbrella stiffness [energy]; default {LD['k_chi']}")
+    pl.add_argument("--e-tol", type=float, help=f"energy-rate tolerance [1/time]; default {LD['e_tol']}")
+    pl.add_argument("--ramp", type=float,
+                    help="largest change of a window's effective target per block [dimensionless]; default "
+                         "by route: " + ", ".join(f"{k} {v:g}" for k, v in DEFAULT_RAMP.items()))
+    pl.add_argument("--kappa-a", type=float, help=f"area modulus kappa_a [energy]; default {LD['kappa_a']} (Table 1)")
+    pl.add_argument("--dt", type=float,
+                    help="time step [time]; default 0.01 (Table 1; FIRE starts there and grows it)")
     pl.add_argument("--start", choices=["touching", "wrapped"],
-                    help="wrapped (default, one particle): each window starts wrapped to its chi*; touching: "
-                         "the unit sphere touching the particle, the bias wraps it (docs/landscapes_paper_discretisation.md)")
+                    help="wrapped: each window starts wrapped to its chi*; touching: the unit sphere touching "
+                         "the particle, the bias wraps it (docs/landscapes_paper_discretisation.md); default: "
+                         "wrapped for one particle, touching for two")
     pl.add_argument("--repair-inverted", action="store_true", default=None,
                     help="remesh a window whose block ended with inverted triangles and go on if that "
-                         "repairs them (default: the window stops; docs/numerics.md)")
-    pl.add_argument("--out", default="runs/landscape", help="output folder (default runs/landscape)")
+                         "repairs them (default off: the window stops; docs/numerics.md)")
+    pl.add_argument("--out", default="runs/landscape", help="output folder")
     pl.add_argument("--resume", action="store_true", help="continue the run in --out from run.h5")
     pl.add_argument("--devices", choices=["auto", "one", "all", "cores"], default="auto",
                     help="shard the windows over one CPU device per core ('cores'), all JAX devices "
-                         "('all') or none ('one'); 'auto' (default): 'cores' on the CPU, one device on "
+                         "('all') or none ('one'); 'auto': 'cores' on the CPU, one device on "
                          "an accelerator (the default job: 100 s against 154 s on one device, 2-core CPU)")
-    pl.add_argument("--quiet", action="store_true")
+    pl.add_argument("--quiet", action="store_true", help="no progress bar and no table")
     pl.set_defaults(func=_cmd_landscape)
 
-    prun = sub.add_parser("run", help="run a scene file or a shipped scene (see `jaxvesicle scenes`)")
+    prun = sub.add_parser("run", help="run a scene file or a shipped scene (see `jaxvesicle scenes`)",
+                          formatter_class=fmt)
     prun.add_argument("scene", help="a scene file (TOML) or the name of a shipped scene")
-    prun.add_argument("--out", help="output folder (default runs/<scene name>)")
-    prun.add_argument("--level", type=int, help="override the icosphere level of the scene")
+    prun.add_argument("--out", help="output folder; default runs/<scene name>")
+    prun.add_argument("--level", type=int, help="override the icosphere level of the scene; default: the scene's")
     prun.add_argument("--max-time", type=float,
-                      help="override every stage's time budget (time units; dt = 0.01 per step)")
+                      help="override every stage's time budget [time; dt = 0.01 per step]; default: the scene's")
+    prun.add_argument("--movie", choices=["gif", "mp4"],
+                      help="also write the snapshots as a movie, OUT/snapshots.gif or .mp4 (mp4 needs ffmpeg); "
+                           "default: none")
     prun.add_argument("--resume", action="store_true", help="continue the run in --out from run.h5")
     prun.add_argument("--quiet", action="store_true", help="no progress bar")
     prun.set_defaults(func=_cmd_run)
 
-    psc = sub.add_parser("scenes", help="list the shipped scenes, one line each")
+    psc = sub.add_parser("scenes", help="list the shipped scenes, one line each", formatter_class=fmt)
     psc.add_argument("--quiet", action="store_true", help="names and descriptions only")
     psc.set_defaults(func=_cmd_scenes)
     return p

@@ -24,13 +24,22 @@ from .dynamics import DEFAULT_K_CHI
 from .forces import FORCE_MODES
 from .integrators import PARTICLE_ROUTES, ROUTES
 
-__all__ = ["LandscapeConfig", "RelaxConfig", "parse_targets", "DTYPES", "RELAX_STARTS", "RELAX_DEFAULT_DT"]
+__all__ = ["LandscapeConfig", "RelaxConfig", "parse_targets", "DTYPES", "RELAX_STARTS", "RELAX_DEFAULT_DT",
+           "RELAX_PRESETS"]
 
 DTYPES = ("float64", "float32")
 """The float dtypes a job runs in (by name)."""
 
 RELAX_STARTS = ("sphere", "prolate", "oblate")
 """Named start shapes of ``jaxvesicle relax`` (or a mesh file)."""
+
+RELAX_PRESETS = {"stiff": {"kappa_a": 100.0, "kappa_v": 100.0}, "paper": {"kappa_a": 1.0, "kappa_v": 2.0}}
+"""The penalty moduli of ``jaxvesicle relax --preset`` (energy). ``"stiff"`` (the default) holds the
+target: measured at v = 0.65 from an oblate start, v = 0.65074 at level 4 (+0.11%, precond, 1,300
+steps) and 0.65073 at level 3 (+0.11%, 800 steps). ``"paper"`` is Table 1's (kappa_a = 1, kappa_v =
+2): soft penalties, not constraints, so the vesicle trades area and volume for bending energy and
+v = 0.65 reaches 0.7035 at level 4 (+8.2%; 0.7029 at level 3). ``kappa_v`` is 0 at v = 1 in both
+(a sphere needs no volume term)."""
 
 RELAX_DEFAULT_DT = {"euler": 0.01, "fire": 0.01, "precond": 0.05}
 """``jaxvesicle relax --dt`` when it is not given: Table 1's 0.01, and for the
@@ -261,23 +270,28 @@ class RelaxConfig:
 
     reduced_volume: float
     """Target reduced volume v = 6 sqrt(pi) V / A^1.5 (dimensionless, in (0, 1]; 1: the sphere)."""
-    level: int = 3
-    """Icosphere level of the mesh."""
+    preset: str = "stiff"
+    """The penalty moduli when ``kappa_a``/``kappa_v`` are not given (`RELAX_PRESETS`): ``"stiff"``
+    (100, 100: the target v is reached within 0.2%) or ``"paper"`` (Table 1's 1, 2: v = 0.65
+    reaches 0.703)."""
+    level: int = 4
+    """Icosphere level of the mesh (4, the landscape's: 2,562 vertices, 5,120 triangles)."""
     start: str = "oblate"
     """Start shape: ``"sphere"``, ``"prolate"``, ``"oblate"`` (the discocyte at v = 0.65) or a mesh file."""
-    route: str = "fire"
-    """``"fire"`` (fast equilibrium), ``"precond"`` (smoothed gradient flow: the same equilibrium at
-    a larger dt) or ``"euler"`` (the paper's dynamics)."""
+    route: str = "precond"
+    """``"precond"`` (default: the smoothed gradient flow, stable at 5x FIRE's dt with the stiff
+    penalties: 1,300 steps at level 4 and v = 0.65 against FIRE's 13,000), ``"fire"`` (the same
+    equilibrium) or ``"euler"`` (the paper's dynamics)."""
     force_mode: str = "analytic"
     """``"analytic"`` or ``"autodiff"``."""
     dtype: str = "float64"
     """``"float64"`` or ``"float32"``."""
     kappa_b: float = 0.01
     """Bending modulus kappa_b (energy; Table 1: 0.01)."""
-    kappa_a: float = 1.0
-    """Area modulus kappa_a (energy; Table 1: 1.0)."""
+    kappa_a: float | None = None
+    """Area modulus kappa_a (energy; None: the preset's, 100 or Table 1's 1)."""
     kappa_v: float | None = None
-    """Volume modulus kappa_v (energy; None: 2.0 when v < 1, as in the paper, else 0)."""
+    """Volume modulus kappa_v (energy; None: the preset's, 100 or Table 1's 2, when v < 1, else 0)."""
     dt: float | None = None
     """Time step (time; None: `RELAX_DEFAULT_DT` of the route)."""
     max_steps: int = 20000
@@ -287,7 +301,7 @@ class RelaxConfig:
         self.validate()
 
     def validate(self) -> None:
-        """Check every option (run once, by ``__post_init__``); resolve ``kappa_v`` and ``dt``.
+        """Check every option (run once, by ``__post_init__``); resolve ``kappa_a``, ``kappa_v`` and ``dt``.
 
         Raises:
           ValueError: naming the option, its value and the fix.
@@ -303,9 +317,13 @@ class RelaxConfig:
         _choice(self, "force_mode", FORCE_MODES)
         _choice(self, "dtype", DTYPES)
         _number(self, "kappa_b")
-        _number(self, "kappa_a")
+        _choice(self, "preset", tuple(RELAX_PRESETS))
+        pre = RELAX_PRESETS[self.preset]
+        if self.kappa_a is None:
+            object.__setattr__(self, "kappa_a", pre["kappa_a"])
+        _number(self, "kappa_a", example=pre["kappa_a"])
         if self.kappa_v is None:
-            object.__setattr__(self, "kappa_v", 2.0 if self.reduced_volume < 1.0 else 0.0)
+            object.__setattr__(self, "kappa_v", pre["kappa_v"] if self.reduced_volume < 1.0 else 0.0)
         _number(self, "kappa_v", strict=False)
         if self.dt is None:
             object.__setattr__(self, "dt", RELAX_DEFAULT_DT[self.route])

@@ -39,8 +39,8 @@ from .engine import push_out_of_particles, ramped_targets
 from .mesh import validate_mesh
 
 __all__ = ["DivergenceError", "RelaxResult", "relax", "DEFAULT_F_TOL", "DEFAULT_E_TOL", "FIRE_STALL_FRACTION",
-           "reduced_volume_vesicle", "volume_for_reduced_volume", "push_out_of_particles", "ramped_targets",
-           "relax_checkpoint_keys"]
+           "reduced_volume_vesicle", "reduced_volume_model", "volume_for_reduced_volume", "push_out_of_particles",
+           "ramped_targets", "relax_checkpoint_keys"]
 
 DEFAULT_F_TOL = 0.05
 """Default tolerance on the normal force density (energy / length^3), 5 kappa_b / R_v^3
@@ -283,6 +283,18 @@ def volume_for_reduced_volume(v, area=4.0 * np.pi):
     return float(v) * float(area) ** 1.5 / (6.0 * np.sqrt(np.pi))
 
 
+def reduced_volume_model(v: float, *, kappa_b: float = 0.01, kappa_a: float = 1.0, kappa_v: float = 2.0,
+                         A0: float = 4.0 * np.pi, force_mode: str = "analytic", dt: float = 0.01,
+                         dtype=jnp.float64) -> tuple[D.Params, D.Terms]:
+    """``(params, terms)`` of the particle-free vesicle `reduced_volume_vesicle` relaxes: bending,
+    the area penalty around ``A0`` and (``kappa_v > 0``) the volume penalty around
+    ``V0 = v A0^(3/2) / (6 sqrt pi)`` (`volume_for_reduced_volume`)."""
+    terms = D.Terms(bending=True, area=True, volume=kappa_v > 0, force_mode=force_mode)
+    params = D.make_params(kappa_b=kappa_b, kappa_a=kappa_a, A0=A0, kappa_v=kappa_v,
+                           V0=volume_for_reduced_volume(v, A0), dt=dt, dtype=dtype)
+    return params, terms
+
+
 def reduced_volume_vesicle(v: float, *, level: int = 3, start="oblate", kappa_b: float = 0.01,
                            kappa_a: float = 1.0, kappa_v: float = 2.0, A0: float = 4.0 * np.pi,
                            route: str = "fire", force_mode: str = "analytic", dt: float = 0.01,
@@ -330,10 +342,8 @@ def reduced_volume_vesicle(v: float, *, level: int = 3, start="oblate", kappa_b:
     else:
         raise ValueError("start must be 'sphere', 'oblate', 'prolate', 'stomatocyte', 'cup' or a Mesh, "
                          f"got {start!r}")
-    V0 = volume_for_reduced_volume(v, A0)
-    terms = D.Terms(bending=True, area=True, volume=kappa_v > 0, force_mode=force_mode)
-    params = D.make_params(kappa_b=kappa_b, kappa_a=kappa_a, A0=A0, kappa_v=kappa_v, V0=V0, dt=dt,
-                           dtype=dtype)
+    params, terms = reduced_volume_model(v, kappa_b=kappa_b, kappa_a=kappa_a, kappa_v=kappa_v, A0=A0,
+                                         force_mode=force_mode, dt=dt, dtype=dtype)
     state = D.init_state(np.asarray(mesh.vertices), dtype=dtype)
     return relax(state, mesh.faces, params, terms, route=route, max_steps=max_steps,
                  block_steps=block_steps, **relax_kw)

@@ -1,4 +1,4 @@
-"""The landscape job: umbrella windows -> landscape.csv, landscape.png, meshes, run.h5.
+"""The landscape job: umbrella windows -> landscape.csv (+ landscape.json), landscape.png, meshes, run.h5.
 
 Host side: it builds the windows (`umbrella`) from a `config.LandscapeConfig`,
 runs them with checkpoints after every block into ``OUT/run.h5`` (`io`: the
@@ -15,10 +15,9 @@ import time
 
 import numpy as np
 
-from . import io, umbrella
+from . import io, paraview, sidecar, umbrella
 from .config import LandscapeConfig, parse_targets
 from .dynamics import ENERGY_NAMES
-from .mesh import Mesh, save
 
 __all__ = ["device_slots", "LANDSCAPE_COLUMNS", "TWO_PARTICLE_COLUMNS", "ONE_PARTICLE_COLUMNS", "DEFAULTS", "LandscapeConfig",
            "parse_targets", "run_landscape"]
@@ -150,10 +149,11 @@ def run_landscape(out: str, config: LandscapeConfig | None = None, *, resume: bo
     if n_part == 1:
         for r in rows:
             r.update(zip(ONE_PARTICLE_COLUMNS, map(float, np.asarray(r["centers"])[0])))
-    for i, r in enumerate(rows):
-        save(Mesh(np.asarray(r["x"], np.float64), r["faces"]), os.path.join(out, f"window_{i:02d}.vtu"))
+    paraview.save_windows(out, rows, batch.params, batch.terms, slots=slot_of)
     table = [{k: r[k] for k in columns} for r in rows]
     io.write_csv(os.path.join(out, "landscape.csv"), table, columns)
+    sidecar.write_sidecar(os.path.join(out, "landscape.csv"), job="landscape", columns=columns,
+                          parameters={k: meta[k] for k in ("options", "targets", "params")})
     if last["arrays"] is not None:  # the final landscape beside the last checkpoint
         io.write_run(h5, meta, last["arrays"], history, table=table, columns=energy_columns)
     from .plots import plot_landscape

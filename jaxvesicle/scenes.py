@@ -77,7 +77,8 @@ from .host_geometry import site_center as host_site_center
 
 __all__ = ["SceneError", "Scene", "ParticleSpec", "StageSpec", "load_scene", "parse_scene",
            "shipped_scenes", "scene_path", "site_center", "stage_terms", "run_scene",
-           "TIMESERIES_BASE_COLUMNS", "SITES", "touching_pair", "equilibrium_check", "EQUILIBRIUM_KEYS"]
+           "TIMESERIES_BASE_COLUMNS", "SITES", "touching_pair", "equilibrium_check", "equilibrium_terms",
+           "EQUILIBRIUM_KEYS"]
 
 SCENE_DIR = pathlib.Path(__file__).resolve().parent / "scene_files"
 
@@ -758,21 +759,52 @@ def _run_stage(rec: _SceneRun, k, x, faces, step0, time0, dtype, relax_ck, stage
     return status, st, faces_new
 
 
-def _write_outputs(rec: _SceneRun, x, faces):
-    """timeseries.csv, final.vtu and the snapshots (VTU, and PNG when ``[output] png``)."""
-    from . import io
-    from .mesh import Mesh, save
+def _save_vtu(rec: _SceneRun, name: str, x, faces, centers, stage: int, dtype, *, terms=None,
+              field_data=None) -> bool:
+    """``name.vtu`` (`paraview.save_membrane` with stage ``stage``'s model, or ``terms`` in its
+    place; stage 0: the membrane alone) and ``name_particles.vtu``; True if the latter was written."""
+    from . import paraview
+
+    scene = rec.scene
+    active = [i for i, p in enumerate(scene.particles) if p.stage <= stage]
+    model = (_stage_params(scene, stage, rec.A0, rec.V0, dtype), terms or stage_terms(scene, stage))
+    radii, rho = [p.radius for p in scene.particles], [p.rho for p in scene.particles]
+    c = np.asarray(centers, np.float64).reshape(-1, 3)
+    base = os.path.join(rec.out, name)
+    paraview.save_membrane(base + ".vtu", x, faces, model=model, centers=c, radii=radii, rho=rho, active=active,
+                           field_data=field_data)
+    return paraview.save_particles(base + "_particles.vtu", c, radii, field_data=field_data)
+
+
+def _write_outputs(rec: _SceneRun, x, faces, dtype):
+    """timeseries.csv (+ timeseries.json), final.vtu and the snapshots (VTU, and PNG when ``[output]
+    png``) with their particle files and the collections ``snapshots.pvd`` / ``snapshots_particles.pvd``
+    (time: each snapshot's time)."""
+    from . import io, paraview, sidecar
 
     blank = lambda v: "" if isinstance(v, float) and math.isnan(v) else v  # noqa: E731
-    io.write_csv(os.path.join(rec.out, "timeseries.csv"),
-                 [{kk: blank(v) for kk, v in r.items()} for r in rec.ts_rows],
-                 _timeseries_columns(len(rec.scene.particles)))
-    save(Mesh(x, faces), os.path.join(rec.out, "final.vtu"))
-    snapdir = os.path.join(rec.out, "snapshots")
-    for j in range(len(rec.frames["time"])):
-        save(Mesh(rec.frames["x"][j], rec.frames["faces"][j]), os.path.join(snapdir, f"snap_{j:04d}.vtu"))
+    columns = _timeseries_columns(len(rec.scene.particles))
+    csv_path = os.path.join(rec.out, "timeseries.csv")
+    io.write_csv(csv_path, [{kk: blank(v) for kk, v in r.items()} for r in rec.ts_rows], columns)
+    sidecar.write_sidecar(csv_path, job="scene", columns=columns,
+                          parameters={"scene": rec.scene.to_dict(), "A0": rec.A0, "V0": rec.V0,
+                                      "prepared_vesicle": rec.prep})
+    fr = rec.frames
+    end = {"time": fr["time"][-1], "step": fr["step"][-1]} if fr["time"] else None  # the last frame: the end
+    _save_vtu(rec, "final", x, faces, rec.centers, max(len(rec.stage_status), 1), dtype, field_data=end)
+    meshes, particles = [], []
+    for j in range(len(fr["time"])):
+        name = f"snapshots/snap_{j:04d}"
+        fd = {"time": fr["time"][j], "step": fr["step"][j], "stage": fr["stage"][j]}
+        if _save_vtu(rec, name, fr["x"][j], fr["faces"][j], fr["centers"][j], int(fr["stage"][j]), dtype,
+                     field_data=fd):
+            particles.append((fr["time"][j], name + "_particles.vtu"))
+        meshes.append((fr["time"][j], name + ".vtu"))
+    paraview.write_pvd(os.path.join(rec.out, "snapshots.pvd"), meshes)
+    if particles:
+        paraview.write_pvd(os.path.join(rec.out, "snapshots_particles.pvd"), particles)
     if rec.scene.output["png"]:
-        _render_pngs(rec.scene, rec.frames, snapdir)
+        _render_pngs(rec.scene, rec.frames, os.path.join(rec.out, "snapshots"))
 
 
 def _summary(rec: _SceneRun, step0, time0, wall) -> dict:
@@ -806,6 +838,16 @@ EQUILIBRIUM_KEYS = ("status", "steps", "chi", "distance", "E_total_norm", "E_ben
 """Keys of ``summary["equilibrium"]`` (`equilibrium_check`)."""
 
 
+def equilibrium_terms(scene: Scene) -> D.Terms:
+    """The `dynamics.Terms` of `equilibrium_check`: the last stage's terms in the body frame with the
+    equilibrium preset's discretisation (`umbrella.PRESETS` ``"equilibrium"``)."""
+    from .umbrella import PRESETS
+
+    pr = PRESETS["equilibrium"]
+    return dataclasses.replace(stage_terms(scene, len(scene.stages)), frame="body", adhesion_rule=pr.adhesion_rule,
+                               normal_forces=pr.normal_forces, force_mode=pr.force_mode)
+
+
 def equilibrium_check(scene: Scene, x, faces, centers, A0: float, V0: float, *, dtype=None,
                       max_steps: int = 20_000, progress: Callable[[dict], None] | None = None):
     """The scene's end state relaxed in the equilibrium mode, with the particles held where they are.
@@ -836,8 +878,7 @@ def equilibrium_check(scene: Scene, x, faces, centers, A0: float, V0: float, *, 
 
     pr, k = PRESETS["equilibrium"], len(scene.stages)
     dtype = jnp.float64 if dtype is None else dtype
-    terms = dataclasses.replace(stage_terms(scene, k), frame="body", adhesion_rule=pr.adhesion_rule,
-                                normal_forces=pr.normal_forces, force_mode=pr.force_mode)
+    terms = equilibrium_terms(scene)
     params = _stage_params(scene, k, A0, V0, dtype)
     state = D.State(x=jnp.asarray(x, dtype), centers=jnp.asarray(np.asarray(centers).reshape(-1, 3), dtype),
                     step=jnp.asarray(0, jnp.int64), time=jnp.asarray(0.0, dtype))
@@ -898,7 +939,6 @@ def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int 
     import jax.numpy as jnp
 
     from . import io
-    from .mesh import Mesh, save
 
     os.makedirs(os.path.join(out, "snapshots"), exist_ok=True)
     h5 = os.path.join(out, "run.h5")
@@ -928,7 +968,7 @@ def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int 
             start_stage, relax_ck = start_stage + 1, None
     else:
         rec.x0, rec.f0, rec.A0, rec.V0, rec.prep = _prepare_vesicle(scene, dtype)
-        save(Mesh(rec.x0, rec.f0), os.path.join(out, "vesicle.vtu"))
+        _save_vtu(rec, "vesicle", rec.x0, rec.f0, np.full((len(scene.particles), 3), np.nan), 0, dtype)
         x, faces, step0, time0, start_stage, relax_ck = rec.x0, rec.f0, 0, 0.0, 1, None
     t_wall = _time.perf_counter()
     for k in range(start_stage, len(scene.stages) + 1):
@@ -943,7 +983,7 @@ def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int 
                   "x": x, "faces": faces, "step": np.asarray(step0), "time": np.asarray(time0)})
         if status.failed:
             break
-    _write_outputs(rec, x, faces)
+    _write_outputs(rec, x, faces, dtype)
     summary = _summary(rec, step0, time0, _time.perf_counter() - t_wall)
     want = scene.output["equilibrium"] if equilibrium is None else bool(equilibrium)
     ran_all = len(rec.stage_status) == len(scene.stages) and not any(
@@ -953,7 +993,7 @@ def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int 
         summary["equilibrium"], xe, fe = equilibrium_check(
             scene, x, faces, rec.centers, rec.A0, rec.V0, dtype=dtype,
             max_steps=scene.output["equilibrium_max_steps"], progress=progress)
-        save(Mesh(xe, fe), os.path.join(out, "equilibrium.vtu"))
+        _save_vtu(rec, "equilibrium", xe, fe, rec.centers, len(scene.stages), dtype, terms=equilibrium_terms(scene))
     io.write_json(os.path.join(out, "summary.json"), summary)
     return summary
 

@@ -54,8 +54,15 @@ def test_landscape_config_is_frozen_typed_and_survives_the_run_file():
 def test_relax_config_resolves_its_defaults():
     from jaxvesicle.config import RELAX_DEFAULT_DT, RelaxConfig
 
-    assert RelaxConfig(0.65).kappa_v == 2.0 and RelaxConfig(1.0).kappa_v == 0.0
-    assert RelaxConfig(0.65, route="precond").dt == RELAX_DEFAULT_DT["precond"] == 0.05
+    # the default preset holds the target (stiff penalties); --preset paper is Table 1's; a sphere
+    # (v = 1) needs no volume term; a modulus given beats the preset's
+    assert (RelaxConfig(0.65).kappa_a, RelaxConfig(0.65).kappa_v) == (100.0, 100.0)
+    assert (RelaxConfig(0.65, preset="paper").kappa_a, RelaxConfig(0.65, preset="paper").kappa_v) == (1.0, 2.0)
+    assert RelaxConfig(1.0).kappa_v == 0.0 and RelaxConfig(0.65, preset="paper", kappa_v=5).kappa_v == 5.0
+    with pytest.raises(ValueError, match=r"preset must be one of 'stiff', 'paper', got 'soft'"):
+        RelaxConfig(0.65, preset="soft")
+    assert RelaxConfig(0.65).route == "precond" and RelaxConfig(0.65).dt == RELAX_DEFAULT_DT["precond"] == 0.05
+    assert RelaxConfig(0.65, route="fire").dt == 0.01
     with pytest.raises(ValueError, match=r"--from 'nowhere\.vtu': not 'sphere', 'prolate', 'oblate'"):
         RelaxConfig(0.65, start="nowhere.vtu")
 
@@ -77,6 +84,22 @@ def test_cli_landscape_writes_every_output(tmp_path):
     assert (tmp_path / "landscape.png").stat().st_size > 1000
     m = jv.load(tmp_path / "window_01.vtu")
     assert m.n_faces == 320
+    # ParaView: point data on every window, its particle beside it, the windows as one series
+    # (time = window index); tests/test_paraview.py checks the values
+    import meshio
+
+    from jaxvesicle import paraview, sidecar
+
+    pd = meshio.read(tmp_path / "window_01.vtu").point_data
+    assert set(paraview.POINT_DATA) | {"d_0", "contact_0"} == set(pd)
+    assert paraview.read_pvd(tmp_path / "windows.pvd") == [(0.0, "window_00.vtu"), (1.0, "window_01.vtu")]
+    assert paraview.read_pvd(tmp_path / "windows_particles.pvd")[1] == (1.0, "window_01_particles.vtu")
+    # the sidecar: every column in the CSV's order with its unit, the run's options and the version
+    side = sidecar.read_sidecar(tmp_path / "landscape.csv")
+    assert [c["name"] for c in side["columns"]] == list(rows[0])
+    assert {c["name"]: c["unit"] for c in side["columns"]}["E_total"] == "energy"
+    assert side["parameters"]["options"]["level"] == 2 and side["parameters"]["targets"] == [0.1, 0.2]
+    assert side["jaxvesicle_version"] == jv.__version__ and side["job"] == "landscape"
     meta, arrays, hist, attrs = io.read_run(tmp_path / "run.h5")
     assert meta["options"]["level"] == 2 and meta["targets"] == [0.1, 0.2]
     for k in ("jaxvesicle_version", "jax_version", "device"):

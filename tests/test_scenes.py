@@ -191,7 +191,8 @@ def test_a_two_stage_scene_writes_every_output(tmp_path):
     assert len(js["chi"]) == 2 and js["distance"] > 0.8 and js == json.loads(json.dumps(summary))
     assert [s["status"] for s in js["stages"]] == ["step budget", "step budget"]
     assert (out / "final.vtu").exists() and (out / "vesicle.vtu").exists()
-    assert len(list((out / "snapshots").glob("snap_*.vtu"))) == js["snapshots"] >= 4
+    assert len(list((out / "snapshots").glob("snap_[0-9][0-9][0-9][0-9].vtu"))) == js["snapshots"] >= 4
+    assert len(list((out / "snapshots").glob("snap_*_particles.vtu"))) == js["snapshots"]   # a particle each
     import h5py
 
     with h5py.File(out / "run.h5") as h:
@@ -265,6 +266,26 @@ def test_run_command_on_a_file_and_resume_errors(tmp_path, capsys):
     out = tmp_path / "o"
     assert main(["run", str(p), "--out", str(out), "--quiet"]) == 0
     assert (out / "summary.json").exists()
+    # ParaView: the snapshots as a series at their times (the trajectory's in run.h5), each with its
+    # particles (the second enters in stage 2); the time series' sidecar
+    import meshio
+
+    from jaxvesicle import io, paraview, sidecar
+
+    _, ck, _, _ = io.read_run(out / "run.h5")
+    times = [float(t) for t in ck["traj_time"]]
+    listed = paraview.read_pvd(out / "snapshots.pvd")
+    assert [t for t, _ in listed] == sorted(set(times))             # one dataset per time
+    for t, f in listed:
+        j = max(k for k, tk in enumerate(times) if tk == t)            # of equal times, the later
+        assert f == f"snapshots/snap_{j:04d}.vtu"
+        pd = meshio.read(out / f).point_data
+        assert np.isnan(pd["d_1"]).all() == (int(ck["traj_stage"][j]) == 1)   # particle 2 from stage 2 on
+    pm = meshio.read(out / "final_particles.vtu").point_data
+    assert sorted(set(pm["particle"].tolist())) == [0, 1] and set(pm["radius"].tolist()) == {0.4}
+    side = sidecar.read_sidecar(out / "timeseries.csv")
+    assert [c["name"] for c in side["columns"]] == list(read_csv(out / "timeseries.csv")[0])
+    assert side["parameters"]["scene"]["name"] == "tiny"
     assert main(["run", "x", "--resume", "--out", str(tmp_path / "none"), "--quiet"]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert main(["run", str(p), "--level", "9", "--quiet"]) == 2
