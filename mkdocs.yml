@@ -84,6 +84,7 @@ nav:
       - io: api/io.md
       - paraview: api/paraview.md
       - sidecar: api/sidecar.md
+      - movie: api/movie.md
       - plots: api/plots.md
       - checks: api/checks.md
       - config: api/config.md

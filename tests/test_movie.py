@@ -34,3 +34,16 @@ def test_movie_formats_are_checked_before_rendering(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match=r"an MP4 needs the ffmpeg program.*or write a GIF \(--movie gif\)"):
         movie.check_movie_path(tmp_path / "m.mp4")
     assert not (tmp_path / "m.mp4").exists()
+
+
+def test_the_docs_movie_scene_parses():
+    """docs/scene-files.md's movie comes from docs/scenes/biconcave-sequential-movie.toml: a frame
+    every 10 time units over 400 (with the stage ends: 42 frames, one GIF frame each)."""
+    import pathlib
+
+    from jaxvesicle import scenes
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "docs" / "scenes" / "biconcave-sequential-movie.toml"
+    sc = scenes.load_scene(str(path))
+    assert sc.vesicle["level"] == 3 and sc.output["snapshot_every"] == 10.0
+    assert sum(st.max_steps for st in sc.stages) == 40_000
