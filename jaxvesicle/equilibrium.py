@@ -119,6 +119,7 @@ class SolveOptions:
 # the problem in normal coordinates
 
 
+@partial(jax.jit, static_argnames=("terms",))
 def stationarity(s, x0, centers, faces, params: D.Params, terms: D.Terms):
     """``g (V,)``: the gradient of ``E_total + E_bias`` along the start's normals at ``x0 + s n0``.
 
@@ -131,6 +132,7 @@ def stationarity(s, x0, centers, faces, params: D.Params, terms: D.Terms):
     return jnp.sum(grad * n0, axis=-1)
 
 
+@partial(jax.jit, static_argnames=("terms",))
 def hessian_vector_product(s, v, x0, centers, faces, params: D.Params, terms: D.Terms):
     """``H v`` with ``H = dg/ds`` (`stationarity`): one forward-over-reverse product, ``(V,)``."""
     return jax.jvp(lambda ss: stationarity(ss, x0, centers, faces, params, terms), (s,), (v,))[1]
@@ -146,15 +148,16 @@ def symmetry_modes(x, n0, centers):
     """
     P = centers.shape[0]
     eye = jnp.eye(3, dtype=x.dtype)
+    turn = lambda axis, r: jnp.cross(jnp.broadcast_to(axis[None, :], r.shape), r)  # noqa: E731
     if P == 0:
-        r = x - jnp.mean(x, axis=0)
-        gens = [jnp.broadcast_to(e, x.shape) for e in eye] + [jnp.cross(e, r) for e in eye]
+        r = x - jnp.mean(x, axis=0)[None, :]
+        gens = [jnp.broadcast_to(e[None, :], x.shape) for e in eye] + [turn(e, r) for e in eye]
     elif P == 1:
-        r = x - centers[0]
-        gens = [jnp.cross(e, r) for e in eye]
+        r = x - centers[0][None, :]
+        gens = [turn(e, r) for e in eye]
     elif P == 2:
         a = centers[1] - centers[0]
-        gens = [jnp.cross(a / jnp.linalg.norm(a), x - centers[0])]
+        gens = [turn(a / jnp.linalg.norm(a), x - centers[0][None, :])]
     else:
         return jnp.zeros((x.shape[0], 0), x.dtype)
     m = jnp.stack([jnp.sum(gv * n0, axis=-1) for gv in gens], axis=1)     # (V, k)
@@ -163,19 +166,40 @@ def symmetry_modes(x, n0, centers):
 
 
 def _projected_cg(matvec, b, q, opts: SolveOptions):
-    """Solve ``P A P y = P b`` (``P = I - q q^T``) by CG; returns ``(y, relative residual)``."""
+    """Solve ``P A P y = P b`` (``P = I - q q^T``, ``A`` symmetric) by conjugate gradients.
+
+    Returns ``(y, relative residual)`` (``(0, 0)`` where ``b`` lies in the modes, to round-off,
+    ``|P b| <= 1e-12 |b|``): the residual is CG's recursively updated one,
+    ``|P b - P A P y| / |P b|`` up to round-off; a direction of non-positive curvature
+    (``A`` not positive definite on the complement of the modes) stops the iteration and
+    leaves the residual where it was (so the solve reads as failed).
+    """
     proj = (lambda v: v - q @ (q.T @ v)) if q.shape[1] else (lambda v: v)
-
-    def op(v):
-        pv = proj(v)
-        return proj(matvec(pv)) + (v - pv)      # identity on the modes: the operator is invertible
-
     pb = proj(b)
-    y, _ = jax.scipy.sparse.linalg.cg(op, pb, tol=opts.linear_tol, atol=0.0, maxiter=opts.linear_maxiter)
-    y = proj(y)
     nb = jnp.linalg.norm(pb)
-    res = jnp.linalg.norm(op(y) - pb) / jnp.where(nb > 0, nb, 1.0)
-    return y, res
+    stop = opts.linear_tol * nb
+    trivial = nb <= 1e-12 * jnp.linalg.norm(b)   # b lies in the modes: the solution is 0
+
+    def cond(c):
+        _, r, _, rs, k, ok = c
+        return (k < opts.linear_maxiter) & (jnp.sqrt(rs) > stop) & ok & ~trivial
+
+    def body(c):
+        y, r, d, rs, k, _ = c
+        ad = proj(matvec(d))
+        curv = jnp.vdot(d, ad)
+        ok = curv > 0
+        a = jnp.where(ok, rs / jnp.where(ok, curv, 1.0), 0.0)
+        y = y + a * d
+        r = r - a * ad
+        rs_new = jnp.vdot(r, r)
+        d = r + (rs_new / rs) * d
+        return y, r, d, jnp.where(ok, rs_new, rs), k + 1, ok
+
+    zero = jnp.zeros_like(pb)
+    y, r, _, rs, _, _ = jax.lax.while_loop(
+        cond, body, (zero, pb, pb, jnp.vdot(pb, pb), jnp.asarray(0), jnp.asarray(True)))
+    return jnp.where(trivial, 0.0, y), jnp.where(trivial, 0.0, jnp.sqrt(rs) / jnp.where(nb > 0, nb, 1.0))
 
 
 def _modes(s, x0, centers, faces, opts):
@@ -189,7 +213,9 @@ def _modes(s, x0, centers, faces, opts):
 # the forward solve: FIRE in the normal coordinates, then Newton
 
 
+@partial(jax.jit, static_argnames=("terms",))
 def _density(s, x0, centers, faces, params, terms):
+    """``(g, max_i |g_i| / A_i)`` at ``x0 + s n0``."""
     x = x0 + s[:, None] * vertex_normals(x0, faces)
     g = stationarity(s, x0, centers, faces, params, terms)
     return g, jnp.max(jnp.abs(g) / vertex_areas(x, faces))
@@ -231,26 +257,31 @@ def _forward(x0, centers, faces, params, terms, opts: SolveOptions):
     s0 = jnp.zeros((V,), dtype)
     _, dens0 = _density(s0, x0, centers, faces, params, terms)
     inner0 = (s0, jnp.zeros((V,), dtype), params.dt.astype(dtype), jnp.asarray(0.1, dtype), jnp.asarray(0))
-    inner, steps, dens = jax.lax.while_loop(fire_cond, fire_body, (inner0, jnp.asarray(0), dens0))
+    if opts.max_steps:
+        inner, steps, dens = jax.lax.while_loop(fire_cond, fire_body, (inner0, jnp.asarray(0), dens0))
+    else:                                 # no FIRE stage (a start that is already close)
+        inner, steps, dens = inner0, jnp.asarray(0), dens0
     s = inner[0]
 
+    near = dens < fire_to             # Newton only from where FIRE got close
+
     def newton_cond(c):
-        _, it, dens, _ = c
-        return (it < opts.newton_steps) & (dens >= opts.tol)
+        _, _, it, dens, _ = c
+        return near & (it < opts.newton_steps) & (dens >= opts.tol)
 
     def newton_body(c):
-        s, it, _, _ = c
-        g = stationarity(s, x0, centers, faces, params, terms)
+        s, g, it, _, _ = c
         q = _modes(s, x0, centers, faces, opts)
         ds, res = _projected_cg(lambda v: hessian_vector_product(s, v, x0, centers, faces, params, terms), -g, q,
                                 opts)
         s = s + ds
-        _, dens = _density(s, x0, centers, faces, params, terms)
-        return s, it + 1, dens, res
+        g, dens = _density(s, x0, centers, faces, params, terms)
+        return s, g, it + 1, dens, res
 
     if opts.newton_steps:
-        s, n_newton, dens, res = jax.lax.while_loop(
-            newton_cond, newton_body, (s, jnp.asarray(0), dens, jnp.asarray(0.0, dtype)))
+        g, dens = _density(s, x0, centers, faces, params, terms)
+        s, _, n_newton, dens, res = jax.lax.while_loop(
+            newton_cond, newton_body, (s, g, jnp.asarray(0), dens, jnp.asarray(0.0, dtype)))
     else:
         n_newton, res = jnp.asarray(0), jnp.asarray(0.0, dtype)
     info = {"fire_steps": steps, "newton_steps": n_newton, "max_normal_force_density": dens,
