@@ -402,9 +402,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"1 or 2: two particles with the same target (Figs. 4-5; adds the column distance); "
                          f"default {LD['particles']}")
     pl.add_argument("--particle-frame", dest="particle_frame", choices=["body", "space"],
-                    help="two particles: body (held at their start, 90 degrees apart: a constrained "
-                         "equilibrium) or space (free, with excluded volume: the paper's); default: the "
-                         "preset's (equilibrium: body, paper: space)")
+                    help="two particles: space (free, with excluded volume: the paper's) or body (held at "
+                         "their start, 90 degrees apart); default: space")
     pl.add_argument("--level", type=int, help=f"icosphere level; default {LD['level']}")
     pl.add_argument("--targets", help="chi* list '0.1,0.5' or range 'start:stop:step' [dimensionless]; "
                                       f"default {LD['targets']}")

@@ -174,12 +174,13 @@ class LandscapeConfig:
     (the unit sphere touching the particle), see `umbrella.single_particle_windows`. None: wrapped
     for one particle, touching for two."""
     particle_frame: str | None = None
-    """Two-particle windows only: ``"body"`` (both centres held where they start, 90 degrees apart:
-    each window is the membrane's equilibrium at that separation) or ``"space"`` (the particles
-    move, paper section 2.5, with excluded volume). None: the preset's (equilibrium: body, paper:
-    space). Free particles have no constrained equilibrium to converge to: measured (level 4,
-    R_p = 0.3 outside, 20,000 steps) all 9 space-frame windows used their whole budget while the
-    particles drifted together (distance 0.58-0.64 at chi* >= 0.5, touching at 0.6)."""
+    """Two-particle windows only: ``"space"`` (default: the particles move, paper section 2.5,
+    with excluded volume) or ``"body"`` (both centres held where they start, 90 degrees apart:
+    each window the membrane's equilibrium at that separation). Neither converges yet, measured
+    at level 4 (R_p = 0.3 outside, equilibrium preset, 20,000 steps): space, 0 of 9 (step budget:
+    the free particles drift together, distance 0.58-0.64 at chi* >= 0.5, touching at 0.6); body,
+    1 of 9 (chi* = 0.1), 4 step budget, 4 diverged on inverted triangles at chi* >= 0.6 (from the
+    touching start the contact line stays near chi = 0.71 with max |f.n|/A ~ 9)."""
     dt: float | None = None
     """Time step (time; None: `dynamics.make_params`' Table 1 default 0.01; FIRE's starting step,
     which it grows up to 10 dt)."""
@@ -255,8 +256,7 @@ class LandscapeConfig:
             raise ValueError(f"--start {self.start} is for one particle; two-particle windows start touching. "
                              f"Fix: drop --start")
         if self.particle_frame is None:
-            object.__setattr__(self, "particle_frame", "body" if self.particles == 1 or self.preset == "equilibrium"
-                               else "space")
+            object.__setattr__(self, "particle_frame", "body" if self.particles == 1 else "space")
         _choice(self, "particle_frame", ("body", "space"))
         if self.particles == 1 and self.particle_frame != "body":
             raise ValueError("--particle-frame space is for two particles; a single particle's windows are run in "

@@ -187,15 +187,15 @@ def test_two_particle_landscape_refuses_the_wrapped_start(tmp_path):
     assert LandscapeConfig(particles=2).start == "touching" and LandscapeConfig().start == "wrapped"
 
 
-def test_two_particle_windows_hold_the_particles_in_the_equilibrium_preset(tmp_path):
-    """Equilibrium preset: both centres held at their start (a constrained equilibrium at that
-    separation); the paper preset keeps them free; one particle is always held."""
-    assert LandscapeConfig(particles=2).particle_frame == "body"
+def test_two_particle_windows_can_hold_the_particles(tmp_path):
+    """--particle-frame body: both centres held at their start; space (the paper's) is the default;
+    one particle is always held."""
+    assert LandscapeConfig(particles=2).particle_frame == "space"
     assert LandscapeConfig(particles=2, preset="paper").particle_frame == "space"
     with pytest.raises(ValueError, match="is for two particles"):
         LandscapeConfig(particle_frame="space")
-    rc = main(["landscape", "--particles", "2", "--level", "2", "--targets", "0.3", "--max-steps", "100",
-               "--block-steps", "50", "--out", str(tmp_path), "--quiet", "--devices", "one"])
+    rc = main(["landscape", "--particles", "2", "--particle-frame", "body", "--level", "2", "--targets", "0.3",
+               "--max-steps", "100", "--block-steps", "50", "--out", str(tmp_path), "--quiet", "--devices", "one"])
     assert rc == 0
     row = next(csv.DictReader(open(tmp_path / "landscape.csv")))
     from jaxvesicle import umbrella
