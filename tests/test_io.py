@@ -44,7 +44,7 @@ def _landscape_file(path, config=None, **extra_state):
 def test_run_file_round_trip_keeps_names_values_history_and_table(tmp_path):
     path = _landscape_file(tmp_path / "run.h5")
     meta, arrays, hist, attrs = io.read_run(path)
-    assert meta["job"] == "landscape" and attrs["schema"] == io.RUN_SCHEMA == 2
+    assert meta["job"] == "landscape" and attrs["schema"] == io.RUN_SCHEMA == 3
     assert set(arrays) == set(STATE)
     for k, a in STATE.items():
         np.testing.assert_array_equal(arrays[k], a, err_msg=k)
@@ -72,12 +72,25 @@ def test_every_array_and_column_carries_its_units(tmp_path):
     assert io.unit_of("mine", {"mine": "length"}) == "length"
 
 
+def _old_file(path, schema):
+    """A run file as written before schema 3: no seal, no checksums (schema 1: no attribute)."""
+    with h5py.File(path, "w") as h:
+        h.attrs["meta"] = json.dumps({"job": "landscape", "options": {"level": 4}})
+        if schema > 1:
+            h.attrs["schema"] = schema
+        h.create_group("state").create_dataset("x", data=np.zeros((2, 12, 3)))
+        h.create_group("history")
+    return path
+
+
 def test_resume_refuses_a_file_of_another_schema(tmp_path):
-    path = _landscape_file(tmp_path / "run.h5")
-    with h5py.File(path, "a") as h:  # as written before the schema attribute (anonymous carry_i arrays)
-        del h.attrs["schema"]
-    assert io.read_run(path)[3]["schema"] == 1
-    with pytest.raises(ValueError, match=r"schema 1 .*carry_<i>.*this jaxvesicle reads schema 2. Fix: start"):
+    path = _old_file(tmp_path / "run.h5", 1)
+    assert io.read_run(path, verify=False)[3]["schema"] == 1
+    with pytest.raises(io.RunFileError, match=r"no seal \(schema 1, written before schema 3\).*verify=False"):
+        io.read_run(path)
+    with pytest.raises(ValueError, match=r"schema 2 \(schema 2 has no checksums\); this jaxvesicle reads schema 3"):
+        io.check_resume(_old_file(tmp_path / "two.h5", 2), "landscape")
+    with pytest.raises(ValueError, match=r"schema 1 .*carry_<i>.*this jaxvesicle reads schema 3. Fix: start"):
         io.check_resume(path, "landscape")
     from jaxvesicle import landscape
 
