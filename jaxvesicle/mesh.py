@@ -24,7 +24,8 @@ import numpy as np
 from ._atomic import atomic_path
 from .host_geometry import check_faces, check_vertices, enclosed_volume
 
-__all__ = ["Mesh", "icosphere", "validate_mesh", "load", "save", "edges_of", "euler_characteristic"]
+__all__ = ["Mesh", "icosphere", "validate_mesh", "load", "save", "edges_of", "euler_characteristic",
+           "MESH_FORMATS", "MAX_MESH_BYTES", "MeshFileError", "check_mesh_file"]
 
 
 @jax.tree_util.register_pytree_node_class
@@ -268,14 +269,87 @@ def validate_mesh(vertices, faces) -> None:
 # File I/O through meshio
 
 
-def load(path: str | os.PathLike) -> Mesh:
-    """Read a triangle mesh (PLY, OBJ, STL, VTU, ... via meshio) and validate it.
+MESH_FORMATS = {".vtu": "VTK XML", ".vtk": "legacy VTK", ".ply": "PLY", ".obj": "Wavefront OBJ", ".stl": "STL",
+                ".off": "OFF", ".msh": "Gmsh", ".mesh": "Medit"}
+"""The mesh file formats `load` reads (by extension; meshio does the reading): each is
+tested to round-trip a triangle mesh through `save` and `load`."""
+
+MAX_MESH_BYTES = 256 * 2**20
+"""The largest mesh file `load` reads (bytes; 256 MiB). A level-7 icosphere (163,842
+vertices, the finest mesh the dynamics is practical on) is 8 MB as VTU and 16 MB as OBJ;
+a larger file is refused before it is read, so a wrong path cannot fill the memory."""
+
+
+class MeshFileError(ValueError):
+    """A mesh file that cannot be read: missing, too large, of an unknown format, not
+    UTF-8 text, or not parsable as its format. The message names the file and the formats
+    accepted (`MESH_FORMATS`)."""
+
+
+def _ext(path: str) -> str | None:
+    """The `MESH_FORMATS` extension of ``path`` (any case), or None."""
+    return next((e for e in sorted(MESH_FORMATS, key=len, reverse=True) if path.lower().endswith(e)), None)
+
+
+def _formats() -> str:
+    return ", ".join(MESH_FORMATS)
+
+
+def check_mesh_file(path: str | os.PathLike, *, max_bytes: int = MAX_MESH_BYTES) -> str:
+    """``path`` as a string if it names a readable file of a `MESH_FORMATS` extension of at most
+    ``max_bytes`` bytes, else `MeshFileError` (before anything is read)."""
+    path = os.fspath(path)
+    if _ext(path) is None:
+        got = os.path.splitext(path)[1] or "no extension"
+        raise MeshFileError(f"{path}: unknown mesh format ({got}); the formats read are {_formats()}. "
+                            f"Fix: convert the mesh (meshio-convert) to one of them")
+    if not os.path.exists(path):
+        raise MeshFileError(f"{path}: no such mesh file")
+    if not os.path.isfile(path):
+        raise MeshFileError(f"{path}: not a file")
+    if not os.access(path, os.R_OK):
+        raise MeshFileError(f"{path}: not readable (permission denied). Fix: chmod u+r {path}, or copy it")
+    size = os.path.getsize(path)
+    if size > max_bytes:
+        raise MeshFileError(f"{path}: {size / 2**20:.1f} MiB is larger than the limit of {max_bytes / 2**20:.0f} MiB "
+                            f"(mesh.MAX_MESH_BYTES), so it is not read. Fix: coarsen the mesh, or pass "
+                            f"max_bytes= to mesh.load")
+    if size == 0:
+        raise MeshFileError(f"{path}: the file is empty (0 bytes)")
+    return path
+
+
+def load(path: str | os.PathLike, *, max_bytes: int = MAX_MESH_BYTES) -> Mesh:
+    """Read a triangle mesh (one of `MESH_FORMATS`, via meshio) and validate it.
 
     Coincident points (as STL files store them per facet) are merged first.
+
+    Raises:
+      MeshFileError: the file is missing, larger than ``max_bytes`` (`MAX_MESH_BYTES`;
+        checked before it is read), of another format, not UTF-8 text (the text formats), or
+        meshio cannot parse it; the message names the file and the formats accepted.
+      ValueError: the file holds no triangles, or they are not a valid closed mesh
+        (`validate_mesh`).
     """
+    import contextlib
+    import io as _io
+
     import meshio
 
-    m = meshio.read(os.fspath(path))
+    path = check_mesh_file(path, max_bytes=max_bytes)
+    said = _io.StringIO()  # meshio prints its own errors and may call sys.exit(1): kept for the message
+    try:
+        with contextlib.redirect_stdout(said), contextlib.redirect_stderr(said):
+            m = meshio.read(path)
+    except UnicodeDecodeError as err:
+        raise MeshFileError(f"{path}: not UTF-8 text (byte 0x{err.object[err.start]:02x} at offset {err.start} of "
+                            f"a text part), so it is not a valid {MESH_FORMATS[_ext(path)]} file. Fix: re-export "
+                            f"it as UTF-8 text, or convert it to one of {_formats()}") from None
+    except (Exception, SystemExit) as err:  # noqa: BLE001  (meshio's readers raise anything on a bad file)
+        detail = " ".join((str(err) if not isinstance(err, SystemExit) else said.getvalue()).split())[:200]
+        raise MeshFileError(f"{path}: meshio cannot read it as {MESH_FORMATS[_ext(path)]} "
+                            f"({type(err).__name__}{': ' + detail if detail else ''}). Fix: check the file, "
+                            f"or convert it to one of {_formats()}") from None
     tri = [c.data for c in m.cells if c.type == "triangle"]
     others = [c.type for c in m.cells if c.type not in ("triangle", "vertex", "line")]
     if not tri:
