@@ -66,7 +66,8 @@ def run_all(a):
                     L.run_landscape(out, L.LandscapeConfig(radius=radius, side=side, level=level, start=a.start,
                                                            max_steps=a.inside_max_steps if slow else a.max_steps,
                                                            ramp=a.inside_ramp if slow else None, preset=a.preset,
-                                                           route=a.route, adhesion=a.adhesion), devices=devices)
+                                                           route=a.route, adhesion=a.adhesion), devices=devices,
+                                    overwrite=True)  # recomputed on purpose (--redo, or no CSV yet)
                     got = _read_csv(csv_path)
                     how = f"{time.perf_counter() - t0:.0f} s"
                 print(f"R_p = {radius} {side} level {level}: {how}", flush=True)

@@ -105,7 +105,7 @@ def main(argv=None):
             sc = sc.with_max_time(args.max_time)
         out = os.path.join(args.out, name)
         t0 = time.perf_counter()
-        summary = S.run_scene(sc, out)
+        summary = S.run_scene(sc, out, overwrite=True)  # a benchmark reruns its scenes
         wall = time.perf_counter() - t0
         ts = _read_ts(os.path.join(out, "timeseries.csv"))
         if ts:

@@ -160,6 +160,20 @@ def _cmd_relax(args) -> int:
     return 0
 
 
+def _relax_in_folder(args) -> int:
+    """`_cmd_relax` in its --out opened by `runfolder.run_folder` (its options checked first): a
+    folder that holds a run is refused without --overwrite, and it is locked while relax runs."""
+    from .config import RELAX_STARTS
+    from .mesh import check_mesh_file
+    from .runfolder import run_folder
+
+    cfg = _relax_config(args)
+    if cfg.start not in RELAX_STARTS:
+        check_mesh_file(cfg.start)  # its format and size, before the folder is made
+    with run_folder(args.out, overwrite=args.overwrite, resumable=False):
+        return _cmd_relax(args)
+
+
 def _landscape_postfix(info: dict) -> dict:
     """Progress-bar fields of a landscape block report (`umbrella.run_windows`' ``callback``, in
     target order): block, windows converged of all, still running, the largest normal force
@@ -184,10 +198,12 @@ def _cmd_landscape(args) -> int:
 
     import jax
 
-    from . import io, landscape, umbrella
+    from . import io, landscape, runfolder, umbrella
     from .config import LandscapeConfig
 
     opts = {k: getattr(args, k) for k in landscape.DEFAULTS if getattr(args, k, None) is not None}
+    runfolder.check_start(args.resume, args.overwrite)
+    runfolder.check_out(args.out)
     if args.resume:  # options given with --resume must be the stored ones
         stored = io.check_resume(os.path.join(args.out, "run.h5"), "landscape", opts)["options"]
         config = None
@@ -209,7 +225,8 @@ def _cmd_landscape(args) -> int:
         bar.update(int(np.max(info["step"])) - bar.n)
 
     try:
-        rows = landscape.run_landscape(args.out, config, resume=args.resume, devices=devices, progress=progress)
+        rows = landscape.run_landscape(args.out, config, resume=args.resume, overwrite=args.overwrite,
+                                       devices=devices, progress=progress)
     finally:
         if bar is not None:
             bar.close()
@@ -248,8 +265,9 @@ def _cmd_scenes(args) -> int:
 def _cmd_run(args) -> int:
     import os
 
-    from . import scenes
+    from . import runfolder, scenes
 
+    runfolder.check_start(args.resume, args.overwrite)
     if args.resume:
         scene = None
         out = args.out
@@ -263,7 +281,8 @@ def _cmd_run(args) -> int:
             scene = scene.with_level(args.level)
         if args.max_time is not None:
             scene = scene.with_max_time(args.max_time)
-        out = args.out or os.path.join("runs", scene.name)
+        out = args.out or runfolder.default_out(scene.name)  # a scene's name never leaves runs/
+    args.out = out  # the folder an interrupt names to resume from
     movie_path = None
     if args.movie is not None:
         from .movie import check_movie_path
@@ -278,7 +297,7 @@ def _cmd_run(args) -> int:
 
     try:
         summary = scenes.run_scene(scene if scene is not None else args.scene, out, resume=args.resume,
-                                   progress=progress)
+                                   overwrite=args.overwrite, progress=progress)
     finally:
         if bar is not None:
             bar.close()
@@ -337,6 +356,10 @@ def _version() -> str:
     return __version__
 
 
+_OVERWRITE_HELP = ("start over in an --out that holds a run: its files are removed first (without it such "
+                   "a folder is refused)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``jaxvesicle`` command. Units are the model's reduced units
     (lengths in R_v = 1, energies in the units of the moduli, time in the units of dt)."""
@@ -385,7 +408,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                                         RELAX_DEFAULT_DT.items()))
     pr.add_argument("--max-steps", type=int, help=f"step budget [steps]; default {RD['max_steps']}")
     pr.add_argument("--quiet", action="store_true", help="no progress bar")
-    pr.set_defaults(func=_cmd_relax)
+    pr.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
+    pr.set_defaults(func=_relax_in_folder)
 
     from .landscape import DEFAULTS as LD
     from .umbrella import DEFAULT_RAMP, PRESETS
@@ -453,6 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "repairs them (default off: the window stops; docs/numerics.md)")
     pl.add_argument("--out", default="runs/landscape", help="output folder")
     pl.add_argument("--resume", action="store_true", help="continue the run in --out from run.h5")
+    pl.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     pl.add_argument("--devices", choices=["auto", "one", "all", "cores"], default="auto",
                     help="shard the windows over one CPU device per core ('cores'), all JAX devices "
                          "('all') or none ('one'); 'auto': 'cores' on the CPU, one device on "
@@ -471,6 +496,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="also write the snapshots as a movie, OUT/snapshots.gif or .mp4 (mp4 needs ffmpeg); "
                            "default: none")
     prun.add_argument("--resume", action="store_true", help="continue the run in --out from run.h5")
+    prun.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     prun.add_argument("--quiet", action="store_true", help="no progress bar")
     prun.set_defaults(func=_cmd_run)
 
@@ -507,12 +533,68 @@ def _on_signal(signum, frame):
         raise _Interrupted(_SIGNAL["signum"])
 
 
+EXIT_CODES = {0: "done", 2: "refused before running: a bad option, scene or mesh file, an --out that is a file "
+                            "or holds a run, a locked folder, a damaged or mismatched run.h5 on --resume",
+              3: "a run diverged", 4: "the file system failed a read or write (full disk, read-only, no "
+                                      "permission, I/O error); the last good checkpoint is intact",
+              130: "SIGINT", 143: "SIGTERM"}
+"""The exit status of `main` and what each means (one line on stderr says which and how to go on)."""
+
+
+def _checkpoint_of(args) -> str | None:
+    """The run.h5 a resumable command left in its --out, or None."""
+    import os
+
+    out = getattr(args, "out", None)
+    if not hasattr(args, "resume") or not out:
+        return None
+    h5 = os.path.join(out, "run.h5")
+    return h5 if os.path.isfile(h5) else None
+
+
+def _os_error_line(err: OSError, args) -> str:
+    """One line for a file-system fault: the file, the reason and how to go on."""
+    import shlex
+
+    from .io import WriteError
+
+    if isinstance(err, WriteError):
+        text = str(err)
+    elif getattr(err, "filename", None):
+        text = f"{err.filename}: {err.strerror or err}"
+    else:
+        text = str(err).splitlines()[0] if str(err) else type(err).__name__
+    h5 = _checkpoint_of(args)
+    if h5 is not None:
+        text += (f"; the last good checkpoint {h5} is whole: fix the fault, then resume with --resume --out "
+                 f"{shlex.quote(args.out)}")
+    return text
+
+
+def _show_warning(original):
+    """A `warnings.showwarning` that prints `runfolder.StaleLockWarning` as one ``jaxvesicle:`` line."""
+    from .runfolder import StaleLockWarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, StaleLockWarning):
+            print(f"jaxvesicle: warning: {message}", file=sys.stderr)
+        else:
+            original(message, category, filename, lineno, file, line)
+
+    return show
+
+
 def main(argv=None) -> int:
-    """Run the command line; exit status 0 ok, 2 bad input, 3 a run diverged, 130 SIGINT, 143 SIGTERM."""
+    """Run the command line; the exit status is one of `EXIT_CODES`: 0 ok, 2 refused (bad input),
+    3 a run diverged, 4 a file-system fault, 130 SIGINT, 143 SIGTERM."""
+    import shlex
     import signal
     import threading
+    import warnings
 
     args = build_parser().parse_args(argv)
+    shown = warnings.showwarning
+    warnings.showwarning = _show_warning(shown)
     old = {}
     if threading.current_thread() is threading.main_thread():  # signal handlers: main thread only
         _SIGNAL.update(signum=None, handled=False)
@@ -529,17 +611,24 @@ def main(argv=None) -> int:
     except ValueError as err:
         print(f"jaxvesicle: error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:  # a full disk, a read-only file system, no permission: one line, not a traceback
+        print(f"jaxvesicle: {_os_error_line(err, args)}", file=sys.stderr)
+        return 4
     except KeyboardInterrupt:
         _SIGNAL["handled"] = True
         term = _SIGNAL["signum"] == getattr(signal, "SIGTERM", None)
-        if hasattr(args, "resume"):
-            how = (f"every completed block is in {args.out}/run.h5 (written atomically); "
-                   f"resume with --resume --out {args.out}")
+        h5 = _checkpoint_of(args)
+        if h5 is not None:
+            how = (f"every completed block is in {h5} (written atomically); "
+                   f"resume with --resume --out {shlex.quote(args.out)}")
+        elif hasattr(args, "resume"):
+            how = f"stopped before the first checkpoint, so {args.out} holds nothing to resume; run it again"
         else:
             how = "this command keeps no checkpoint; run it again"
         print(f"jaxvesicle: interrupted ({'SIGTERM' if term else 'SIGINT'}): {how}", file=sys.stderr)
         return 143 if term else 130
     finally:
+        warnings.showwarning = shown
         _SIGNAL["handled"] = True
         if hasattr(signal, "setitimer") and old:
             signal.setitimer(signal.ITIMER_REAL, 0)

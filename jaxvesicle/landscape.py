@@ -15,9 +15,11 @@ import time
 
 import numpy as np
 
-from . import io, paraview, sidecar, umbrella
+from . import io, paraview, runfolder, sidecar, umbrella
 from .config import LandscapeConfig, parse_targets
+from .driver import relax_checkpoint_keys
 from .dynamics import ENERGY_NAMES
+from .engine import STATS_NAMES
 
 __all__ = ["device_slots", "LANDSCAPE_COLUMNS", "TWO_PARTICLE_COLUMNS", "ONE_PARTICLE_COLUMNS", "DEFAULTS", "LandscapeConfig",
            "parse_targets", "run_landscape"]
@@ -74,8 +76,12 @@ def _in_target_order(info: dict, slot_of) -> dict:
     return out
 
 
-def run_landscape(out: str, config: LandscapeConfig | None = None, *, resume: bool = False, devices=None,
-                  progress=None) -> list:
+RESUME_KEYS = tuple(k for k in relax_checkpoint_keys if k != "history") + tuple(f"stats_{k}" for k in STATS_NAMES)
+"""The state datasets of run.h5 a landscape resumes from (`io.check_resume` ``required``)."""
+
+
+def run_landscape(out: str, config: LandscapeConfig | None = None, *, resume: bool = False,
+                  overwrite: bool = False, devices=None, progress=None) -> list:
     """Run the landscape job into the folder ``out``; returns the CSV rows.
 
     ``config``: the job's options (None: the defaults, or on resume the ones
@@ -87,15 +93,42 @@ def run_landscape(out: str, config: LandscapeConfig | None = None, *, resume: bo
     (`umbrella.run_windows`); when their number does not divide the number
     of targets, the last target is repeated to fill the batch and the extra
     windows are dropped from the results (``padded_windows`` in run.h5).
+
+    The folder is opened with `runfolder.run_folder`: a fresh run into a folder that holds
+    a run is refused unless ``overwrite`` (the earlier run's files are then removed), and
+    the folder is locked while the job runs. On resume, run.h5 is verified
+    (`io.check_resume`: checksums, schema, job, options, the datasets of `RESUME_KEYS`) and
+    its arrays must have the shapes the stored options give (windows, vertices, faces,
+    particles) and the run's dtype; else `io.RunFileError`.
     """
+    with runfolder.run_folder(out, resume=resume, overwrite=overwrite) as out:
+        return _run_landscape(out, config, resume, devices, progress)
+
+
+def _check_stored_shapes(h5, state: dict, batch, dtype) -> None:
+    """Refuse a resume whose stored arrays do not fit the windows the stored options build."""
+    for name, want in (("x", batch.state.x.shape), ("centers", batch.state.centers.shape),
+                       ("faces", np.shape(batch.faces))):
+        got = np.shape(state[name])
+        if tuple(got) != tuple(want):
+            raise io.RunFileError(f"--resume: {h5}: dataset state/{name} has shape {tuple(got)}, the stored options "
+                                  f"give {tuple(want)} (windows, vertices, ...): the file does not belong to them. "
+                                  f"{io.RESUME_FIX}")
+    got = np.asarray(state["x"]).dtype
+    if got != np.dtype(dtype):
+        raise io.RunFileError(f"--resume: {h5}: state/x is {got}, the run's dtype is {np.dtype(dtype)}. "
+                              f"{io.RESUME_FIX}")
+
+
+def _run_landscape(out, config, resume, devices, progress) -> list:
     import jax.numpy as jnp
 
-    os.makedirs(out, exist_ok=True)
     h5 = os.path.join(out, "run.h5")
     state = None
     history: list = []
     if resume:
-        meta = io.check_resume(h5, "landscape", None if config is None else dataclasses.asdict(config))
+        meta = io.check_resume(h5, "landscape", None if config is None else dataclasses.asdict(config),
+                               required=RESUME_KEYS)
         _, state, history, _ = io.read_run(h5)
         config = LandscapeConfig(**meta["options"])
         stored_pad = int(meta["padded_windows"])
@@ -119,6 +152,8 @@ def run_landscape(out: str, config: LandscapeConfig | None = None, *, resume: bo
                  kappa_a=config.kappa_a,
                  **({"start": config.start} if n_part == 1 else {"frame": config.particle_frame}),
                  **({} if config.dt is None else {"dt": config.dt}))
+    if resume:
+        _check_stored_shapes(h5, state, batch, dtype)
     columns = LANDSCAPE_COLUMNS + (TWO_PARTICLE_COLUMNS if n_part == 2 else ONE_PARTICLE_COLUMNS)
     meta = {"job": "landscape", "options": dataclasses.asdict(config), "targets": targets, "padded_windows": pad,
             "dtype": config.dtype,

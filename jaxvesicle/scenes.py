@@ -74,6 +74,7 @@ from . import energies as E
 from .geometry import total_area, vertex_normals
 from .host_geometry import SITES, enclosed_volume
 from .host_geometry import site_center as host_site_center
+from .runfolder import RunFolderError, check_folder_name, run_folder, safe_folder_name
 
 __all__ = ["SceneError", "Scene", "ParticleSpec", "StageSpec", "load_scene", "parse_scene",
            "shipped_scenes", "scene_path", "site_center", "stage_terms", "run_scene",
@@ -266,6 +267,12 @@ def _parse_vesicle(data, source) -> dict:
         if not path.exists():
             raise SceneError(f"{source}: [vesicle] mesh = {ves['mesh']!r}: no such file ({path}). "
                              f"Fix: give a path relative to the scene file.")
+        from .mesh import MeshFileError, check_mesh_file
+
+        try:
+            check_mesh_file(path)  # format, size and permission, before anything is read
+        except MeshFileError as err:
+            raise SceneError(f"{source}: [vesicle] mesh: {err}") from None
         ves["mesh"] = str(path)
         ves["level"] = None
     else:
@@ -447,7 +454,14 @@ def parse_scene(data: dict, source: str = "<scene>") -> Scene:
     particles = [_parse_particle(pt, i, len(stages), source) for i, pt in enumerate(raw_particles)]
     _check_protocol(particles, raw_particles, dyn["frame"], len(stages), source)
     out = _parse_output(data, source)
-    return Scene(name=str(data.get("name", pathlib.Path(source).stem)), description=str(data.get("description", "")),
+    if "name" in data:  # it becomes the default output folder runs/<name>: never a path
+        try:
+            name = check_folder_name(data["name"], f"{source}: name")
+        except RunFolderError as err:
+            raise SceneError(str(err)) from None
+    else:
+        name = safe_folder_name(pathlib.Path(source).stem, default="scene")
+    return Scene(name=name, description=str(data.get("description", "")),
                  source=str(source), vesicle=ves, membrane=mem, dynamics=dyn, particles=tuple(particles),
                  stages=tuple(stages), output=out)
 
@@ -907,8 +921,14 @@ def equilibrium_check(scene: Scene, x, faces, centers, A0: float, V0: float, *, 
     return summary, np.asarray(st.x, np.float64), np.asarray(faces_new)
 
 
+RESUME_KEYS = ("vesicle_x", "vesicle_faces", "A0", "V0", "prep_info", "centers_all", "placed", "stage_status",
+               "next_snap", "stage", "stage_done", "stage_budget", "x", "faces", "step", "time")
+"""The state datasets of run.h5 a scene resumes from (`io.check_resume` ``required``)."""
+
+
 def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int | None = None,
-              progress: Callable[[dict], None] | None = None, equilibrium: bool | None = None) -> dict:
+              progress: Callable[[dict], None] | None = None, equilibrium: bool | None = None,
+              overwrite: bool = False) -> dict:
     """Run a scene into the folder ``out``; returns the summary (also ``summary.json``).
 
     Writes ``timeseries.csv`` (one row per block: see `TIMESERIES_BASE_COLUMNS`),
@@ -935,7 +955,45 @@ def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int 
     ``reduced_volume``, ``converged`` (every stage converged), ``stages``
     (per stage: name, status, steps, time), energies, ``centers``, ``level``,
     ``equilibrium`` (`EQUILIBRIUM_KEYS`, or None when not run).
+
+    The folder is opened with `runfolder.run_folder`: a fresh run into a folder that holds a
+    run is refused unless ``overwrite`` (the earlier run's files are then removed), and the
+    folder is locked while the scene runs. On resume, run.h5 is verified (`io.check_resume`:
+    checksums, schema, job, the datasets of `RESUME_KEYS`, shapes that fit together); a
+    ``scene`` given with ``resume`` must name the stored one. Else `io.RunFileError`.
     """
+    with run_folder(out, resume=resume, overwrite=overwrite) as out:
+        return _run_scene(scene, out, resume, level, progress, equilibrium)
+
+
+def _check_stored_scene(h5, ck: dict, scene: Scene, given) -> None:
+    """Refuse a resume whose stored arrays do not fit together or the scene stored beside them,
+    or whose call names another scene."""
+    from . import io
+
+    if given is not None:
+        name = given.name if isinstance(given, Scene) else load_scene(given).name
+        if name != scene.name:
+            raise io.RunFileError(f"--resume: {h5} holds the scene {scene.name!r}, this call names {name!r}. Fix: "
+                                  f"give the --out folder of a {name!r} run, or resume with the scene it holds")
+    P = len(scene.particles)
+    x, faces = np.asarray(ck["x"]), np.asarray(ck["faces"])
+    problems = []
+    if x.ndim != 2 or x.shape[1] != 3:
+        problems.append(f"state/x has shape {x.shape}, not (V, 3)")
+    elif faces.ndim != 2 or faces.shape[1] != 3 or faces.dtype.kind not in "iu" or (
+            faces.size and not 0 <= faces.min() <= faces.max() < x.shape[0]):
+        problems.append(f"state/faces (shape {faces.shape}) does not index the {x.shape[0]} vertices of state/x")
+    if np.shape(ck["centers_all"]) != (P, 3):
+        problems.append(f"state/centers_all has shape {np.shape(ck['centers_all'])}, the scene has {P} particles")
+    if not 1 <= int(ck["stage"]) <= len(scene.stages):
+        problems.append(f"state/stage = {int(ck['stage'])} is not a stage of the scene's {len(scene.stages)}")
+    if problems:
+        raise io.RunFileError(f"--resume: {h5}: {problems[0]}: the file does not fit the scene stored in it. "
+                              f"{io.RESUME_FIX}")
+
+
+def _run_scene(scene, out, resume, level, progress, equilibrium) -> dict:
     import jax.numpy as jnp
 
     from . import io
@@ -944,12 +1002,11 @@ def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int 
     h5 = os.path.join(out, "run.h5")
     ck, ts_rows = {}, []
     if resume:
-        try:
-            meta = io.check_resume(h5, "scene")
-        except ValueError as err:
-            raise SceneError(str(err)) from None
+        meta = io.check_resume(h5, "scene", required=RESUME_KEYS)
         _, ck, ts_rows, _ = io.read_run(h5)
+        given = scene
         scene = Scene.from_dict(meta["scene"])
+        _check_stored_scene(h5, ck, scene, given)
         if level is not None and level != scene.vesicle["level"]:
             raise SceneError(f"--resume: run.h5 was written with level={scene.vesicle['level']}, this call asks "
                              f"level={level}. Fix: drop --level (a resumed run continues with the stored one)")

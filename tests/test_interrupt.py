@@ -154,7 +154,7 @@ def test_csv_write_is_atomic(tmp_path, monkeypatch):
 
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
-def test_a_signal_swallowed_inside_a_finalizer_is_raised_again(monkeypatch, capsys):
+def test_a_signal_swallowed_inside_a_finalizer_is_raised_again(monkeypatch, capsys, tmp_path):
     """Python prints and ignores an exception raised in a __del__ or weakref
     callback; the CLI re-raises a pending SIGTERM so the run still stops."""
     import argparse
@@ -173,14 +173,15 @@ def test_a_signal_swallowed_inside_a_finalizer_is_raised_again(monkeypatch, caps
         return 0
 
     parser = argparse.ArgumentParser()
-    parser.set_defaults(func=job, resume=False, out="OUTDIR")
+    (tmp_path / "run.h5").write_text("a checkpoint")  # the message names it when it is there
+    parser.set_defaults(func=job, resume=False, out=str(tmp_path))
     monkeypatch.setattr(cli, "build_parser", lambda: parser)
     before = signal.getsignal(signal.SIGTERM)
     t0 = time.monotonic()
     assert cli.main([]) == 143
     assert time.monotonic() - t0 < 3.0
     err = capsys.readouterr().err
-    assert "interrupted (SIGTERM)" in err and "resume with --resume --out OUTDIR" in err
+    assert "interrupted (SIGTERM)" in err and f"resume with --resume --out {tmp_path}" in err
     assert signal.getsignal(signal.SIGTERM) is before  # handlers restored
 
 
