@@ -82,6 +82,7 @@ nav:
       - shapes: api/shapes.md
       - remesh: api/remesh.md
       - io: api/io.md
+      - runfolder: api/runfolder.md
       - paraview: api/paraview.md
       - sidecar: api/sidecar.md
       - movie: api/movie.md
