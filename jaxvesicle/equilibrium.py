@@ -1,9 +1,11 @@
 """Differentiable equilibria: relaxed states and their derivatives with respect to the model's parameters.
 
 `solve` relaxes a membrane at fixed connectivity, with the particle centres held (the body
-frame), and is differentiable with respect to its array arguments by `jax.grad`, `jax.vjp` and
-(through `jax.linearize` of the reverse rule, or ``jax.jacrev``) Jacobians: the derivatives are
-those of the fixed point, by implicit differentiation, not of the iterations that reached it.
+frame), and is differentiable with respect to its array arguments in forward and reverse mode
+(`jax.jvp`, `jax.vjp`, `jax.grad`, `jax.jacfwd`, `jax.jacrev`): the derivatives are those of the
+fixed point, by implicit differentiation (a `jax.custom_jvp` whose tangent solves the linearised
+stationarity condition by a `jax.lax.custom_linear_solve`; reverse mode transposes it, solving
+the same symmetric system), not of the iterations that reached it.
 
 **The problem solved.** The equilibrium mode moves vertices along their normals only; the
 tangential placement of a fluid membrane is a gauge, fixed by the remesher between blocks. Here
@@ -53,6 +55,7 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import dynamics as D
 from .geometry import mean_edge_length, vertex_areas, vertex_normals
@@ -297,25 +300,64 @@ def _state(s, x0, faces):
     return x0 + s[:, None] * vertex_normals(x0, faces)
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(4, 5))
+def _warn_forward(bad):
+    if bad:
+        warnings.warn("equilibrium.solve: the forward relaxation did not reach tol; its derivative is NaN "
+                      "(raise max_steps or newton_steps)", EquilibriumWarning, stacklevel=2)
+
+
+def _warn_linear(bad, res):
+    if bad:
+        warnings.warn(f"equilibrium.solve: a CG solve of the derivative ended at relative residual {float(res):.2e}; "
+                      f"the derivative is NaN (raise linear_maxiter, or symmetry='project')", EquilibriumWarning,
+                      stacklevel=2)
+
+
+def _linear_solve(s, x0, centers, faces, params, terms, opts, rhs):
+    """``y`` with ``P H P y = P rhs`` (the derivative's linear system), as a `jax.lax.custom_linear_solve`
+    (symmetric: reverse mode solves the same system); NaN where CG did not converge."""
+    q = jax.lax.stop_gradient(_modes(s, x0, centers, faces, opts))
+    proj = (lambda v: v - q @ (q.T @ v)) if q.shape[1] else (lambda v: v)
+
+    def op(v):
+        pv = proj(v)
+        return proj(hessian_vector_product(s, pv, x0, centers, faces, params, terms)) + (v - pv)
+
+    def cg(matvec, b):
+        y, res = _projected_cg(lambda v: hessian_vector_product(s, v, x0, centers, faces, params, terms), b, q, opts)
+        bad = ~(res <= RESIDUAL_SLACK * opts.linear_tol)
+        jax.debug.callback(_warn_linear, bad, res)
+        return y * jnp.where(bad, jnp.nan, 1.0)
+
+    return proj(jax.lax.custom_linear_solve(op, proj(rhs), solve=cg, symmetric=True))
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(4, 5))
 def _solve(x0, centers, faces, params, terms, opts):
     s, info = _forward(x0, centers, faces, params, terms, opts)
     return _state(s, x0, faces), info
 
 
-def _solve_fwd(x0, centers, faces, params, terms, opts):
+def _zero_tangent(a):
+    a = jnp.asarray(a)
+    if jnp.issubdtype(a.dtype, jnp.inexact):
+        return jnp.zeros_like(a)
+    return np.zeros(a.shape, dtype=jax.dtypes.float0)
+
+
+@_solve.defjvp
+def _solve_jvp(terms, opts, primals, tangents):
+    """Implicit differentiation: ``H ds = -dg/dtheta . dtheta``, ``dx* = dx0 + ds n0 + s dn0``."""
+    x0, centers, faces, params = primals
+    dx0, dc, _, dp = tangents
     s, info = _forward(x0, centers, faces, params, terms, opts)
-    return (_state(s, x0, faces), info), (s, x0, centers, faces, params, info["converged"])
-
-
-def _warn(bad_forward, bad_adjoint, res):
-    if bad_forward:
-        warnings.warn("equilibrium.solve: the forward relaxation did not reach tol; its derivative is NaN "
-                      "(raise max_steps or newton_steps)", EquilibriumWarning, stacklevel=2)
-    elif bad_adjoint:
-        warnings.warn(f"equilibrium.solve: the adjoint CG solve ended at relative residual {float(res):.2e}; the "
-                      f"derivative is NaN (raise linear_maxiter, or symmetry='project')", EquilibriumWarning,
-                      stacklevel=2)
+    s = jax.lax.stop_gradient(s)
+    jax.debug.callback(_warn_forward, ~info["converged"])
+    _, dg = jax.jvp(lambda a, c, p: stationarity(s, a, c, faces, p, terms), (x0, centers, params), (dx0, dc, dp))
+    ds = _linear_solve(s, x0, centers, faces, params, terms, opts, -dg)
+    x_star, dx_explicit = jax.jvp(lambda a: _state(s, a, faces), (x0,), (dx0,))
+    dx = (dx_explicit + ds[:, None] * vertex_normals(x0, faces)) * jnp.where(info["converged"], 1.0, jnp.nan)
+    return (x_star, info), (dx, jax.tree_util.tree_map(_zero_tangent, info))
 
 
 def _adjoint_core(s, x0, centers, faces, params, terms, opts, xbar):
@@ -329,20 +371,6 @@ def _adjoint_core(s, x0, centers, faces, params, terms, opts, xbar):
     _, vjp_x = jax.vjp(lambda a: _state(s, a, faces), x0)          # x* = x0 + s n0(x0) at fixed s
     (x0e,) = vjp_x(xbar)
     return (x0b + x0e, cb, pb), res
-
-
-def _solve_bwd(terms, opts, saved, cts):
-    s, x0, centers, faces, params, converged = saved
-    xbar = cts[0]
-    (x0b, cb, pb), res = _adjoint_core(s, x0, centers, faces, params, terms, opts, xbar)
-    bad_adj = ~(res <= RESIDUAL_SLACK * opts.linear_tol)
-    bad = (~converged) | bad_adj
-    jax.debug.callback(_warn, ~converged, bad_adj, res)
-    nan = lambda t: jax.tree_util.tree_map(lambda a: jnp.where(bad, jnp.nan, a), t)  # noqa: E731
-    return nan(x0b), nan(cb), None, nan(pb)
-
-
-_solve.defvjp(_solve_fwd, _solve_bwd)
 
 
 def _check(x0, faces, centers, params, terms):

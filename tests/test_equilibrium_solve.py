@@ -65,6 +65,12 @@ def test_free_vesicle_equilibrium_envelope_theorem_and_finite_differences(free_v
     eb = float(E.bending(xs, faces, p.kappa_b))
     assert float(jac.kappa_b[0]) == pytest.approx(eb / float(p.kappa_b), rel=1e-6)
 
+    # forward mode (jax.jvp) gives the same column as reverse mode
+    zero = jax.tree_util.tree_map(jnp.zeros_like, p)
+    _, tan = jax.jit(lambda pp, dp: jax.jvp(lambda q: obs(q)[0], (pp,), (dp,)))(
+        p, dataclasses.replace(zero, kappa_a=jnp.ones_like(p.kappa_a)))
+    np.testing.assert_allclose(np.asarray(tan), np.asarray(jac.kappa_a), rtol=1e-6, atol=1e-12)
+
     f = jax.jit(lambda pp: obs(pp)[0])
     for name in ("kappa_a", "V0"):
         h = 1e-3 * float(getattr(p, name))
