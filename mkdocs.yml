@@ -50,6 +50,7 @@ nav:
       - Command line: cli.md
       - Scene files: scene-files.md
       - Validation: validation.md
+      - Differentiable equilibria: differentiable.md
       - Numerics: numerics.md
       - Performance: performance.md
       - Lab notes: lab-notes.md
@@ -65,6 +66,7 @@ nav:
       - Geometry: notebooks/01_geometry.ipynb
       - Landscape: notebooks/02_landscape.ipynb
       - Biconcave vesicle: notebooks/03_biconcave.ipynb
+      - Differentiable equilibria: notebooks/04_differentiable.ipynb
   - API reference:
       - jaxvesicle: api/jaxvesicle.md
       - mesh: api/mesh.md
@@ -76,6 +78,7 @@ nav:
       - integrators: api/integrators.md
       - engine: api/engine.md
       - driver: api/driver.md
+      - equilibrium: api/equilibrium.md
       - umbrella: api/umbrella.md
       - landscape: api/landscape.md
       - scenes: api/scenes.md

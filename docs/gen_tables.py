@@ -40,7 +40,7 @@ import sys
 
 DOCS = pathlib.Path(__file__).resolve().parent
 DATA = DOCS / "data"
-PAGES = ("validation.md", "numerics.md", "performance.md", "lab-notes.md")
+PAGES = ("validation.md", "numerics.md", "performance.md", "lab-notes.md", "differentiable.md")
 REGION = re.compile(r"<!-- BEGIN table:(?P<name>[\w.-]+) -->\n(?P<body>.*?)<!-- END table:(?P=name) -->",
                     re.S)
 _NUMERIC = re.compile(r"^[*~<>=≈]*[+\-−]?(\d[\d,]*\.?\d*|\.\d+)(e[+\-]?\d+)?\s*(%|x|s|ms)?[*]*$")

@@ -577,10 +577,156 @@ BICONCAVE = [
     """),
 ]
 
+# --------------------------------------------------------------------------
+# (d) differentiable equilibria
+
+DIFFERENTIABLE = [
+    ("md", """
+        # Differentiable equilibria: sensitivities of a landscape and an inverse problem
+
+        `jaxvesicle.equilibrium.solve` relaxes a membrane to its equilibrium and is
+        differentiable by implicit differentiation (docs/differentiable.md): the derivative of
+        an equilibrium observable costs one conjugate-gradient solve, whatever the number of
+        relaxation steps. Here: the umbrella windows of a particle of radius `RADIUS` inside a
+        vesicle, the sensitivities dE_total/du and dχ/du of each window to the reduced adhesion
+        u, the landscape at u + `DU` predicted from them against a rerun, the shift of the
+        landscape's minimum (where an unbiased particle sits), and the inverse problem: the u
+        that puts the minimum at χ = `CHI_GOAL`, by Newton steps on u through the equilibria,
+        confirmed by a forward run.
+    """),
+    ("code", """
+        # Small settings (the test suite runs these; a few minutes on a 2-core CPU, most of it compiling)
+        LEVEL = 3                        # icosphere level (paper quality: 4)
+        RADIUS = 0.3                     # particle radius R_p, inside the vesicle
+        TARGETS = [0.5, 0.6, 0.7]        # window targets chi* around the minimum
+        U0 = 2.0                         # reduced adhesion u (Table 1)
+        DU = 0.05                        # the step of the prediction check
+        CHI_GOAL = 0.65                  # where the inverse problem puts the landscape's minimum
+        NEWTON = 3                       # Newton steps of the inverse problem
+    """),
+    ("md", """
+        **For paper quality** set `LEVEL = 4`, `TARGETS = [0.4, 0.5, 0.6, 0.7, 0.8, 0.9]` and
+        `CHI_GOAL = 0.7`, and start each window from its converged state of the landscape job
+        (`umbrella.run_windows`, which remeshes) instead of its wrapped start: `solve` keeps the
+        connectivity it is given, and at level 3 the contact line of a wrapped start is held by
+        the coarse mesh (the χ* = 0.6 window sits at χ = 0.56; from the χ* = 0.8 start the
+        relaxation does not reach its tolerance in 50,000 steps, and its derivatives come back
+        NaN with an `EquilibriumWarning`, as they should).
+    """),
+    ("code", """
+        %matplotlib inline
+        import dataclasses
+        import time
+
+        import jax
+        import jax.numpy as jnp
+        import matplotlib.pyplot as plt
+        import numpy as np
+
+        from jaxvesicle import dynamics as D
+        from jaxvesicle import engine, umbrella
+        from jaxvesicle import equilibrium as Q
+
+        T0 = time.perf_counter()
+        batch = umbrella.single_particle_windows(TARGETS, radius=RADIUS, side="inside", level=LEVEL,
+                                                 force_mode="autodiff", adhesion_rule="quad4", normal_forces=True)
+        NORM = 8 * np.pi * float(np.asarray(batch.params.kappa_b)[0])
+
+        def observe(u, x0, faces, centers, params, terms):
+            \"\"\"(E_total / 8 pi kappa_b, chi) of the window's equilibrium at reduced adhesion u.\"\"\"
+            p = dataclasses.replace(params, U=jnp.reshape(u * params.kappa_b / params.radius[0] ** 2, (1,)))
+            xs = Q.solve(x0, faces, p, terms, centers=centers)
+            e, chi = D.energy_terms(xs, centers, faces, p, terms)
+            return jnp.stack([e[6] / NORM, chi[0]])
+
+        # one compiled program for every window (same shapes; u is traced): values and d/du by forward mode
+        value_and_slope = jax.jit(lambda u, *w: jax.jvp(lambda v: observe(v, *w), (u,), (1.0,)), static_argnums=5)
+        windows = [(batch.state.x[w], jnp.asarray(batch.faces[w]), batch.state.centers[w], engine.window(batch.params, w),
+                    batch.terms) for w in range(len(TARGETS))]
+
+        def landscape(u):
+            \"\"\"(E, chi) of every window and their derivatives in u, arrays (W, 2).\"\"\"
+            out = [value_and_slope(jnp.asarray(u), *w) for w in windows]
+            return np.array([np.asarray(v) for v, _ in out]), np.array([np.asarray(d) for _, d in out])
+
+        val, slope = landscape(U0)
+        rerun, _ = landscape(U0 + DU)
+        predicted = val + DU * slope
+        for t, v, d, pr, rr in zip(TARGETS, val, slope, predicted, rerun):
+            print(f"chi* = {t}: E = {v[0]:.5f} chi = {v[1]:.4f}  dE/du = {d[0]:+.4f} dchi/du = {d[1]:+.5f}  "
+                  f"at u + du predicted E = {pr[0]:.5f}, rerun {rr[0]:.5f}")
+        print(f"{time.perf_counter() - T0:.0f} s so far")
+    """),
+    ("code", """
+        fig, a1 = plt.subplots(figsize=(5, 3.8))
+        a1.plot(val[:, 1], val[:, 0], "o-", label=f"u = {U0}")
+        a1.plot(predicted[:, 1], predicted[:, 0], "s", mfc="none", ms=9, label=f"u = {U0 + DU}: predicted")
+        a1.plot(rerun[:, 1], rerun[:, 0], "x", ms=7, label=f"u = {U0 + DU}: rerun")
+        a1.set_xlabel("chi"); a1.set_ylabel("E_total / 8 pi kappa_b"); a1.legend(fontsize=8)
+        a1.set_title("the inside landscape")
+        plt.tight_layout(); plt.show()
+        fig, a2 = plt.subplots(figsize=(5, 3.8))
+        a2.plot(val[:, 1], slope[:, 0], "o-", label="dE_total/du")
+        a2.plot(val[:, 1], 10 * slope[:, 1], "s-", label="10 dchi/du")
+        a2.axhline(0, color="0.7", lw=0.8)
+        a2.set_xlabel("chi"); a2.legend(fontsize=8); a2.set_title("sensitivities of the windows")
+        plt.tight_layout(); plt.show()
+    """),
+    ("md", """
+        **The landscape's minimum.** A parabola through the windows' (χ, E) gives the minimum
+        χ_min (where an unbiased particle settles). Its derivative in u follows from the windows'
+        sensitivities by the chain rule (`jax.jacfwd` of the fit), so the shift of the minimum
+        under u → u + du is predicted without a rerun; the rerun above checks it.
+    """),
+    ("code", """
+        def chi_min(points):
+            \"\"\"The minimum of the least-squares parabola E(chi) through points (W, 2) = (E, chi).\"\"\"
+            e, c = points[:, 0], points[:, 1]
+            a, b, _ = jnp.linalg.lstsq(jnp.stack([c ** 2, c, jnp.ones_like(c)], 1), e)[0]
+            return -b / (2 * a)
+
+        dmin = jax.jacfwd(chi_min)
+
+        def minimum_and_slope(v, d):
+            return float(chi_min(jnp.asarray(v))), float(jnp.sum(dmin(jnp.asarray(v)) * jnp.asarray(d)))
+
+        m0, dm = minimum_and_slope(val, slope)
+        m1 = float(chi_min(jnp.asarray(rerun)))
+        print(f"u = {U0}: chi_min = {m0:.4f}, dchi_min/du = {dm:+.4f}")
+        print(f"u = {U0 + DU}: chi_min predicted {m0 + DU * dm:.4f}, from the rerun {m1:.4f}")
+    """),
+    ("md", """
+        **The inverse problem.** Newton steps on u, each with the derivative through the
+        equilibria: u ← u − (χ_min(u) − `CHI_GOAL`) / (dχ_min/du). A forward run at the final u
+        confirms it.
+    """),
+    ("code", """
+        u, path = U0, []
+        for k in range(NEWTON):
+            v, d = landscape(u)
+            m, dm = minimum_and_slope(v, d)
+            path.append((u, m))
+            print(f"step {k}: u = {u:.4f}  chi_min = {m:.4f}  dchi_min/du = {dm:+.4f}")
+            u = u - (m - CHI_GOAL) / dm
+        check, _ = landscape(u)
+        final = float(chi_min(jnp.asarray(check)))
+        path.append((u, final))
+        print(f"u = {u:.4f}: the forward run puts the minimum at chi = {final:.4f} (goal {CHI_GOAL})")
+        fig, ax = plt.subplots(figsize=(5, 3.2))
+        ax.plot([p[0] for p in path], [p[1] for p in path], "o-")
+        ax.axhline(CHI_GOAL, color="0.6", ls="--", lw=0.8)
+        ax.set_xlabel("u"); ax.set_ylabel("chi_min"); ax.set_title("Newton steps through the equilibria")
+        plt.tight_layout(); plt.show()
+        print(f"notebook ran in {time.perf_counter() - T0:.1f} s")
+    """),
+]
+
+
 NOTEBOOKS = {
     "01_geometry.ipynb": GEOMETRY,
     "02_landscape.ipynb": LANDSCAPE,
     "03_biconcave.ipynb": BICONCAVE,
+    "04_differentiable.ipynb": DIFFERENTIABLE,
 }
 
 
