@@ -140,6 +140,7 @@ def test_resume_without_run_file_is_refused(tmp_path):
         landscape.run_landscape(str(tmp_path), resume=True)
 
 
+@pytest.mark.slow  # level-4 physics of the paper's discretisation, about a minute (--runslow)
 def test_level4_outside_windows_physics():
     """E_b/(8 pi kb) -> 1 at small chi and grows with chi (paper Fig. 3b), touching start.
 
@@ -296,6 +297,7 @@ def test_cli_devices_cores_splits_the_cpu_and_matches_one_device(tmp_path):
         assert abs(float(ra["E_total"]) - float(rb["E_total"])) < 1e-10 and ra["steps"] == rb["steps"]
 
 
+@pytest.mark.slow  # level-4 physics of the paper's discretisation, about a minute (--runslow)
 def test_level4_wrapped_windows_have_the_papers_barrier_outside_and_minimum_inside():
     """Fig. 3, R_p = 0.3, the default (wrapped) start, 3,000 FIRE steps a window.
 
