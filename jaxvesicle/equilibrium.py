@@ -38,7 +38,9 @@ sides of ``H``); ``symmetry="none"`` solves the full system. Where no particle i
 three or more, the modes are as listed (none for three or more).
 
 **Flags, never silent numbers.** The forward relaxation stops when ``max_i |g_i| / A_i`` (the
-normal force density, energy / length^3, as the landscape's test) is below ``tol``; the adjoint
+normal force density, energy / length^3, as the landscape's test) is below ``tol``; one that
+stops above it (the step budget, or a Newton step that would raise the force density, which is
+refused) returns its last iterate with an `EquilibriumWarning`; the adjoint
 reports its relative residual ``|P H P lam - P b| / |P b|``. A derivative taken through a forward
 solve that did not reach ``tol``, or whose adjoint residual is above ``linear_tol`` (times
 `RESIDUAL_SLACK`), is returned as NaN, with a warning naming the cause (`EquilibriumWarning`);
@@ -273,13 +275,16 @@ def _forward(x0, centers, faces, params, terms, opts: SolveOptions):
         return near & (it < opts.newton_steps) & (dens >= opts.tol)
 
     def newton_body(c):
-        s, g, it, _, _ = c
+        s, g, it, dens, _ = c
         q = _modes(s, x0, centers, faces, opts)
         ds, res = _projected_cg(lambda v: hessian_vector_product(s, v, x0, centers, faces, params, terms), -g, q,
                                 opts)
-        s = s + ds
-        g, dens = _density(s, x0, centers, faces, params, terms)
-        return s, g, it + 1, dens, res
+        s_new = s + ds
+        g_new, dens_new = _density(s_new, x0, centers, faces, params, terms)
+        better = dens_new < dens          # a step that does not lower the force density is refused, and Newton stops
+        pick = lambda a, b: jnp.where(better, a, b)  # noqa: E731
+        return (pick(s_new, s), pick(g_new, g), jnp.where(better, it + 1, opts.newton_steps), pick(dens_new, dens),
+                res)
 
     if opts.newton_steps:
         g, dens = _density(s, x0, centers, faces, params, terms)
@@ -332,9 +337,17 @@ def _linear_solve(s, x0, centers, faces, params, terms, opts, rhs):
     return proj(jax.lax.custom_linear_solve(op, proj(rhs), solve=cg, symmetric=True))
 
 
+def _warn_unconverged(bad, dens):
+    if bad:
+        warnings.warn(f"equilibrium.solve: the relaxation stopped at max |g|/A = {float(dens):.2e}, above tol: x_star "
+                      f"is its last iterate, not an equilibrium (raise max_steps, or start closer)",
+                      EquilibriumWarning, stacklevel=2)
+
+
 @partial(jax.custom_jvp, nondiff_argnums=(4, 5))
 def _solve(x0, centers, faces, params, terms, opts):
     s, info = _forward(x0, centers, faces, params, terms, opts)
+    jax.debug.callback(_warn_unconverged, ~info["converged"], info["max_normal_force_density"])
     return _state(s, x0, faces), info
 
 
@@ -352,6 +365,7 @@ def _solve_jvp(terms, opts, primals, tangents):
     dx0, dc, _, dp = tangents
     s, info = _forward(x0, centers, faces, params, terms, opts)
     s = jax.lax.stop_gradient(s)
+    jax.debug.callback(_warn_unconverged, ~info["converged"], info["max_normal_force_density"])
     jax.debug.callback(_warn_forward, ~info["converged"])
     _, dg = jax.jvp(lambda a, c, p: stationarity(s, a, c, faces, p, terms), (x0, centers, params), (dx0, dc, dp))
     ds = _linear_solve(s, x0, centers, faces, params, terms, opts, -dg)

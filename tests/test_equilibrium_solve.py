@@ -102,6 +102,8 @@ def test_a_failed_solve_gives_nan_derivatives_with_a_warning(free_vesicle):
     loss = lambda pp: _energy_at(Q.solve(x0, faces, pp, t, max_steps=0, newton_steps=0), faces, pp, t)  # noqa: E731
     with pytest.warns(Q.EquilibriumWarning, match="did not reach tol"):
         g = jax.block_until_ready(jax.jit(jax.grad(loss))(p))
+    with pytest.warns(Q.EquilibriumWarning, match="last iterate, not an equilibrium"):   # the value says so too
+        jax.block_until_ready(jax.jit(lambda pp: Q.solve(x0, faces, pp, t, max_steps=0, newton_steps=0))(p))
     assert np.isnan(float(g.kappa_b)) and np.isnan(float(g.V0))
     # the reverse rule as a function reports its residual: one CG iteration is not enough
     xbar = jnp.asarray(np.random.default_rng(0).normal(size=x0.shape))
