@@ -37,7 +37,7 @@ import jax.numpy as jnp
 
 from . import energies as E
 from . import forces as Fo
-from .geometry import Geometry, compute_geometry, face_areas, gradient_geometry
+from .geometry import Geometry, check_mesh_arrays, compute_geometry, face_areas, gradient_geometry
 
 __all__ = ["Terms", "Params", "State", "BlockStats", "make_params", "init_state",
            "energy_terms", "total_energy", "gradient_energy", "compute_forces", "euler_step", "block_stats", "count_inverted",
@@ -293,7 +293,9 @@ def _chis(geom, x, centers, faces, p: Params, t: Terms):
 
 
 def energy_terms(x, centers, faces, p: Params, t: Terms, geom: Geometry | None = None):
-    """Energies by term ``(7,)`` (see `ENERGY_NAMES`) and chi ``(P,)``."""
+    """Energies by term ``(7,)`` (see `ENERGY_NAMES`) and chi ``(P,)``. ``x (V, 3)`` floating,
+    ``centers (P, 3)`` floating, ``faces (F, 3)`` integer (checked at trace time)."""
+    check_mesh_arrays(x, faces, centers=centers, where="dynamics.energy_terms")
     g = compute_geometry(x, faces) if geom is None else geom
     zero = jnp.zeros((), x.dtype)
     eb = E.bending_from_geometry(g, p.kappa_b, p.H0, p.kappa_G) if t.bending else zero
@@ -357,7 +359,10 @@ def compute_forces(x, centers, faces, p: Params, t: Terms, geom: Geometry | None
     them in the body frame). With ``t.adhesion_rule`` a quadrature rule, the adhesion
     forces are minus the exact gradient of the quadrature energy in both force modes; with
     ``t.normal_forces`` the membrane forces are projected on the vertex normals at the end.
+    ``x (V, 3)`` floating, ``centers (P, 3)`` floating, ``faces (F, 3)`` integer (checked at
+    trace time).
     """
+    check_mesh_arrays(x, faces, centers=centers, where="dynamics.compute_forces")
     g = compute_geometry(x, faces) if geom is None else geom
     vertex_rule = t.adhesion_rule == "vertex"
     fx_ad = None

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .geometry import Geometry, GradientGeometry, compute_geometry, dot_last, safe_norm
+from .geometry import Geometry, GradientGeometry, check_mesh_arrays, compute_geometry, dot_last, safe_norm
 
 __all__ = [
     "morse", "morse_derivative", "MORSE_LINEAR_BELOW", "adhesion_strength",
@@ -90,6 +90,7 @@ def morse_derivative(d, U, rho):
 
 def bending_from_geometry(geom: Geometry, kappa_b, H0=0.0, kappa_G=0.0):
     """``E_b = sum_i 2 kappa_b (H_i - H0)^2 A_i + kappa_G sum_i G_i A_i`` (eq. 1)."""
+    check_mesh_arrays(geom=geom, where="energies.bending_from_geometry")
     eb = 2.0 * kappa_b * jnp.sum((geom.H - H0) ** 2 * geom.vertex_area)
     return eb + kappa_G * jnp.sum(geom.angle_defect)
 
@@ -107,6 +108,7 @@ def bending_for_gradient(gg: GradientGeometry, vertices, faces, kappa_b, H0=0.0,
     2 pi times its Euler characteristic). Measured at level 4 (H0 = 0): the gradient takes
     2.0 ms against 5.8 ms through `compute_geometry`, equal to 6e-17.
     """
+    check_mesh_arrays(vertices, faces, geom=gg, where="energies.bending_for_gradient")
     A, K = gg.vertex_area, gg.K
     eb = 0.5 * kappa_b * jnp.sum(dot_last(K, K) * A)
 
@@ -122,11 +124,13 @@ def bending_for_gradient(gg: GradientGeometry, vertices, faces, kappa_b, H0=0.0,
 
 def area_from_geometry(geom: Geometry, kappa_a, A0):
     """``E_a = kappa_a (A - A0)^2 / A0`` (eq. 2)."""
+    check_mesh_arrays(geom=geom, where="energies.area_from_geometry")
     return kappa_a * (geom.area - A0) ** 2 / A0
 
 
 def volume_from_geometry(geom: Geometry, kappa_v, V0):
     """``E_v = kappa_v (V - V0)^2 / V0`` (eq. 3)."""
+    check_mesh_arrays(geom=geom, where="energies.volume_from_geometry")
     return kappa_v * (geom.volume - V0) ** 2 / V0
 
 
@@ -137,6 +141,7 @@ def _distance(vertices, center, radius):
 
 def adhesion_from_geometry(geom: Geometry, vertices, center, radius, U, rho):
     """``E_ad = sum_i morse(d_i) A_i`` with ``d_i = |x_i - c| - R_p`` (eq. 14)."""
+    check_mesh_arrays(vertices, center=center, geom=geom, where="energies.adhesion_from_geometry")
     d = _distance(vertices, center, radius)
     return jnp.sum(morse(d, U, rho) * geom.vertex_area)
 
@@ -149,6 +154,7 @@ def chi_from_unit_adhesion(e_unit, radius):
 
 def wrapping_fraction_from_geometry(geom: Geometry, vertices, center, radius, rho):
     """``chi = -E_ad / (4 pi U R_p^2)``; independent of U (0 free, 1 fully wrapped)."""
+    check_mesh_arrays(vertices, center=center, geom=geom, where="energies.wrapping_fraction_from_geometry")
     d = _distance(vertices, center, radius)
     return chi_from_unit_adhesion(jnp.sum(morse(d, 1.0, rho) * geom.vertex_area), radius)
 
@@ -216,6 +222,7 @@ def unit_adhesion_quadrature(face_area, d, faces, rho, rule: str = "quad4"):
 def adhesion_quadrature(vertices, faces, center, radius, U, rho, rule: str = "quad4"):
     """Morse adhesion of the membrane with one particle, integrated over each triangle
     (`ADHESION_RULES`); scalar. Arguments as `adhesion`; ``chi = -E / (4 pi U R_p^2)``."""
+    check_mesh_arrays(vertices, faces, center=center, where="energies.adhesion_quadrature")
     g = compute_geometry(vertices, faces)
     return U * unit_adhesion_quadrature(g.face_area, _distance(vertices, center, radius), faces, rho, rule)
 
@@ -233,16 +240,19 @@ def bending(vertices, faces, kappa_b, H0=0.0, kappa_G=0.0):
       kappa_G: Gaussian modulus; its term is ``kappa_G * 2 pi chi_Euler``,
         a constant for a closed genus-0 mesh (Gauss–Bonnet), with zero force.
     """
+    check_mesh_arrays(vertices, faces, where="energies.bending")
     return bending_from_geometry(compute_geometry(vertices, faces), kappa_b, H0, kappa_G)
 
 
 def area(vertices, faces, kappa_a, A0):
     """Area penalty ``kappa_a (A - A0)^2 / A0`` (eq. 2); scalar."""
+    check_mesh_arrays(vertices, faces, where="energies.area")
     return area_from_geometry(compute_geometry(vertices, faces), kappa_a, A0)
 
 
 def volume(vertices, faces, kappa_v, V0):
     """Volume penalty ``kappa_v (V - V0)^2 / V0`` (eq. 3); scalar."""
+    check_mesh_arrays(vertices, faces, where="energies.volume")
     return volume_from_geometry(compute_geometry(vertices, faces), kappa_v, V0)
 
 
@@ -253,12 +263,14 @@ def adhesion(vertices, faces, center, radius, U, rho):
       center: ``(3,)`` particle centre; radius: R_p; U: well depth per area
         (use `adhesion_strength` for ``u kappa_b / R_p^2``); rho: range.
     """
+    check_mesh_arrays(vertices, faces, center=center, where="energies.adhesion")
     return adhesion_from_geometry(compute_geometry(vertices, faces), vertices, center,
                                   radius, U, rho)
 
 
 def wrapping_fraction(vertices, faces, center, radius, rho):
     """Effective wrapping fraction ``chi = -E_ad / (4 pi U R_p^2)`` (paper §3.1); scalar."""
+    check_mesh_arrays(vertices, faces, center=center, where="energies.wrapping_fraction")
     return wrapping_fraction_from_geometry(compute_geometry(vertices, faces), vertices,
                                            center, radius, rho)
 
@@ -275,6 +287,7 @@ def excluded_volume(centers, radii, k_ev):
       centers: ``(P, 3)``; radii: ``(P,)``; k_ev: stiffness (energy/length^2).
     ``overlap_pq = max(0, R_p + R_q - |c_p - c_q|)``; the force is linear in it.
     """
+    check_mesh_arrays(centers=centers, where="energies.excluded_volume")
     diff = centers[:, None, :] - centers[None, :, :]
     P = centers.shape[0]
     eye = jnp.eye(P, dtype=bool)

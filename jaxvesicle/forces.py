@@ -33,8 +33,8 @@ import jax
 import jax.numpy as jnp
 
 from . import energies as _E
-from .geometry import (Geometry, compute_geometry, cot_edge_terms, dot_last, face_data, laplace_beltrami,
-                       scatter_face_columns, volume_gradient, weighted_area_gradient,
+from .geometry import (Geometry, check_mesh_arrays, compute_geometry, cot_edge_terms, dot_last, face_data,
+                       laplace_beltrami, scatter_face_columns, volume_gradient, weighted_area_gradient,
                        weighted_area_gradient_from_face_data)
 
 __all__ = [
@@ -66,6 +66,7 @@ def autodiff(energy_fn):
 
 def unit_vectors(vertices, center):
     """Unit vectors ``r_i = (x_i - c)/|x_i - c|`` ``(V, 3)`` and distances ``(V,)``."""
+    check_mesh_arrays(vertices, center=center, where="forces.unit_vectors")
     r = vertices - jnp.reshape(center, (1, 3))
     dist = jnp.sqrt(dot_last(r, r))
     return r / dist[:, None], dist
@@ -77,6 +78,7 @@ def unit_vectors(vertices, center):
 
 def bending_from_geometry(geom: Geometry, faces, kappa_b, H0=0.0):
     """Eqs. (8)–(9) from a `Geometry`; ``(V, 3)``. (kappa_G gives no force.)"""
+    check_mesh_arrays(faces=faces, geom=geom, where="forces.bending_from_geometry")
     H, G = geom.H, geom.G
     lapH = laplace_beltrami(H, None, faces, geom)
     dens = 2.0 * kappa_b * (2.0 * (H - H0) * (H * H + H0 * H - G) + lapH)
@@ -85,11 +87,13 @@ def bending_from_geometry(geom: Geometry, faces, kappa_b, H0=0.0):
 
 def area_from_geometry(geom: Geometry, kappa_a, A0):
     """Eqs. (10)–(11): ``-kappa_a 2(A - A0)/A0 dA/dx_i``; ``(V, 3)``."""
+    check_mesh_arrays(geom=geom, where="forces.area_from_geometry")
     return -(2.0 * kappa_a * (geom.area - A0) / A0) * (geom.K * geom.vertex_area[:, None])
 
 
 def volume_from_geometry(geom: Geometry, faces, kappa_v, V0):
     """Eqs. (12)–(13): ``-kappa_v 2(V - V0)/V0 dV/dx_i``; ``(V, 3)``."""
+    check_mesh_arrays(faces=faces, geom=geom, where="forces.volume_from_geometry")
     return -(2.0 * kappa_v * (geom.volume - V0) / V0) * volume_gradient(None, faces, geom)
 
 
@@ -100,6 +104,7 @@ def adhesion_from_geometry(geom: Geometry, vertices, faces, center, radius, U, r
     ``scale`` multiplies the whole force; the umbrella bias on chi uses it
     (``grad E_bias = -k (chi - chi*) / (4 pi U R^2) grad E_ad``).
     """
+    check_mesh_arrays(vertices, faces, center=center, geom=geom, where="forces.adhesion_from_geometry")
     rhat, dist = unit_vectors(vertices, center)
     d = dist - radius
     direct = (_E.morse_derivative(d, U, rho) * geom.vertex_area)[:, None] * rhat
@@ -109,6 +114,7 @@ def adhesion_from_geometry(geom: Geometry, vertices, faces, center, radius, U, r
 
 def adhesion_on_particle_from_geometry(geom: Geometry, vertices, center, radius, U, rho):
     """Reaction force on the particle, Morse part only (paper §2.5); ``(3,)``."""
+    check_mesh_arrays(vertices, center=center, geom=geom, where="forces.adhesion_on_particle_from_geometry")
     rhat, dist = unit_vectors(vertices, center)
     d = dist - radius
     return jnp.sum((_E.morse_derivative(d, U, rho) * geom.vertex_area)[:, None] * rhat, axis=0)
@@ -140,6 +146,7 @@ def membrane_from_geometry(geom: Geometry, vertices, faces, *, kappa_b=None, H0=
     gradient and the mixed-area variation) is summed per corner first and
     reaches the vertices in one scatter, instead of one scatter per term.
     """
+    check_mesh_arrays(vertices, faces, geom=geom, where="forces.membrane_from_geometry")
     nv = vertices.shape[0]
     fc = face_data(vertices, faces)
     cot = fc.cot
@@ -179,27 +186,32 @@ def membrane_from_geometry(geom: Geometry, vertices, faces, *, kappa_b=None, H0=
 
 def bending(vertices, faces, kappa_b, H0=0.0, kappa_G=0.0):
     """Analytic bending force, eqs. (8)–(9); ``(V, 3)``. kappa_G adds no force."""
+    check_mesh_arrays(vertices, faces, where="forces.bending")
     del kappa_G  # Gauss–Bonnet: its energy is constant on a closed mesh
     return bending_from_geometry(compute_geometry(vertices, faces), faces, kappa_b, H0)
 
 
 def area(vertices, faces, kappa_a, A0):
     """Analytic area force, eqs. (10)–(11); ``(V, 3)``."""
+    check_mesh_arrays(vertices, faces, where="forces.area")
     return area_from_geometry(compute_geometry(vertices, faces), kappa_a, A0)
 
 
 def volume(vertices, faces, kappa_v, V0):
     """Analytic volume force, eqs. (12)–(13); ``(V, 3)``."""
+    check_mesh_arrays(vertices, faces, where="forces.volume")
     return volume_from_geometry(compute_geometry(vertices, faces), faces, kappa_v, V0)
 
 
 def adhesion(vertices, faces, center, radius, U, rho):
     """Analytic adhesion force on the membrane, eq. (16); ``(V, 3)``."""
+    check_mesh_arrays(vertices, faces, center=center, where="forces.adhesion")
     return adhesion_from_geometry(compute_geometry(vertices, faces), vertices, faces, center,
                                   radius, U, rho)
 
 
 def adhesion_on_particle(vertices, faces, center, radius, U, rho):
     """Morse reaction force on the particle centre; ``(3,)``."""
+    check_mesh_arrays(vertices, faces, center=center, where="forces.adhesion_on_particle")
     return adhesion_on_particle_from_geometry(compute_geometry(vertices, faces), vertices,
                                               center, radius, U, rho)

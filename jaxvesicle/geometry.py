@@ -48,7 +48,7 @@ __all__ = [
     "enclosed_volume", "cot_laplacian_apply", "area_gradient", "volume_gradient",
     "safe_norm", "weighted_area_gradient", "dot_last", "atan2_nonnegative",
     "FaceData", "face_data", "scatter_face_columns", "cot_edge_terms", "GradientGeometry", "gradient_geometry", "mean_edge_length",
-    "weighted_area_gradient_from_face_data",
+    "weighted_area_gradient_from_face_data", "check_mesh_arrays",
 ]
 
 
@@ -173,6 +173,7 @@ def face_data(vertices, faces) -> FaceData:
       vertices: ``(V, 3)`` float positions.
       faces: ``(F, 3)`` int, counter-clockwise seen from outside.
     """
+    check_mesh_arrays(vertices, faces, where="geometry.face_data")
     xt = vertices.T                                        # (3, V)
     P = tuple(tuple(xt[c][faces[:, k]] for c in range(3)) for k in range(3))
 
@@ -262,22 +263,26 @@ def _face_parts(vertices, faces):
 
 def face_areas(vertices, faces):
     """Face areas ``(F,)``. ``vertices (V, 3)``, ``faces (F, 3)`` int."""
+    check_mesh_arrays(vertices, faces, where="geometry.face_areas")
     return 0.5 * _face_parts(vertices, faces)[3]
 
 
 def face_normals(vertices, faces):
     """Unit outward face normals ``(F, 3)``."""
+    check_mesh_arrays(vertices, faces, where="geometry.face_normals")
     _, _, n_raw, dbl, _, _ = _face_parts(vertices, faces)
     return n_raw / dbl[:, None]
 
 
 def cotangents(vertices, faces):
     """Cotangent of the corner angle at each face corner, ``(F, 3)``."""
+    check_mesh_arrays(vertices, faces, where="geometry.cotangents")
     return _face_parts(vertices, faces)[4]
 
 
 def corner_angles(vertices, faces):
     """Corner angles in radians, ``(F, 3)`` (``atan2`` form: accurate near 0 and pi)."""
+    check_mesh_arrays(vertices, faces, where="geometry.corner_angles")
     return _face_parts(vertices, faces)[5]
 
 
@@ -358,6 +363,7 @@ def compute_geometry(vertices, faces) -> Geometry:
       vertices: ``(V, 3)`` float positions.
       faces: ``(F, 3)`` int32, counter-clockwise seen from outside.
     """
+    check_mesh_arrays(vertices, faces, where="geometry.compute_geometry")
     nv = vertices.shape[0]
     fc = face_data(vertices, faces)
     cot, ang = fc.cot, fc.ang
@@ -406,6 +412,7 @@ def gradient_geometry(vertices, faces) -> GradientGeometry:
     """`GradientGeometry` of a mesh: no normals, angles or signs, so that the reverse-mode
     gradient of an energy built on it is about three times cheaper than through
     `compute_geometry` (`energies.bending_for_gradient`, the ``"autodiff"`` forces)."""
+    check_mesh_arrays(vertices, faces, where="geometry.gradient_geometry")
     fc = face_data(vertices, faces)
     vs = scatter_face_columns([_mixed_corner_soa(fc), *_laplacian_columns(fc)], faces, vertices.shape[0])
     A_i = vs[:, 0]
@@ -416,41 +423,49 @@ def gradient_geometry(vertices, faces) -> GradientGeometry:
 
 def mean_edge_length(vertices, faces):
     """Mean length of the ``3F`` face edges (each interior edge counted twice: the same mean)."""
+    check_mesh_arrays(vertices, faces, where="geometry.mean_edge_length")
     return jnp.mean(jnp.sqrt(jnp.stack(face_data(vertices, faces).l2)))
 
 
 def vertex_areas(vertices, faces):
     """Meyer mixed vertex areas ``(V,)``; ``sum(A_i) == total_area`` exactly."""
+    check_mesh_arrays(vertices, faces, where="geometry.vertex_areas")
     return scatter_face_columns([_mixed_corner_soa(face_data(vertices, faces))], faces, vertices.shape[0])[:, 0]
 
 
 def vertex_normals(vertices, faces):
     """Angle-weighted unit vertex normals ``(V, 3)`` (outward)."""
+    check_mesh_arrays(vertices, faces, where="geometry.vertex_normals")
     return compute_geometry(vertices, faces).vertex_normal
 
 
 def mean_curvature_vector(vertices, faces):
     """``K_i = 1/(2 A_i) sum_j (cot a_ij + cot b_ij)(x_i - x_j)``, ``(V, 3)``; |K| = 2|H|."""
+    check_mesh_arrays(vertices, faces, where="geometry.mean_curvature_vector")
     return compute_geometry(vertices, faces).K
 
 
 def mean_curvature(vertices, faces):
     """Signed mean curvature ``H_i = sign(K_i . n_i)|K_i|/2``, ``(V,)``; +1/R on a sphere."""
+    check_mesh_arrays(vertices, faces, where="geometry.mean_curvature")
     return compute_geometry(vertices, faces).H
 
 
 def gaussian_curvature(vertices, faces):
     """Angle-defect Gaussian curvature ``G_i = (2 pi - sum theta)/A_i``, ``(V,)`` (eq. 7)."""
+    check_mesh_arrays(vertices, faces, where="geometry.gaussian_curvature")
     return compute_geometry(vertices, faces).G
 
 
 def total_area(vertices, faces):
     """Total surface area (scalar)."""
+    check_mesh_arrays(vertices, faces, where="geometry.total_area")
     return jnp.sum(face_areas(vertices, faces))
 
 
 def enclosed_volume(vertices, faces):
     """Enclosed volume ``sum_t x_a . (x_b x x_c) / 6`` (positive for outward faces)."""
+    check_mesh_arrays(vertices, faces, where="geometry.enclosed_volume")
     return _volume_soa(face_data(vertices, faces))
 
 
@@ -474,6 +489,7 @@ def laplace_beltrami(field, vertices, faces, geom: Geometry | None = None):
 
     Constants are annihilated exactly (each edge term is f_j - f_i).
     """
+    check_mesh_arrays(vertices, faces, where="geometry.laplace_beltrami")
     g = compute_geometry(vertices, faces) if geom is None else geom
     lap = cot_laplacian_apply(field, faces, g.cot)
     a = g.vertex_area.reshape((-1,) + (1,) * (lap.ndim - 1))
@@ -485,6 +501,7 @@ def area_gradient(vertices, faces, geom: Geometry | None = None):
 
     Exact gradient of the total area of the triangle mesh.
     """
+    check_mesh_arrays(vertices, faces, where="geometry.area_gradient")
     g = compute_geometry(vertices, faces) if geom is None else geom
     return g.K * g.vertex_area[:, None]
 
@@ -494,6 +511,7 @@ def volume_gradient(vertices, faces, geom: Geometry | None = None):
 
     Exact gradient of `enclosed_volume`.
     """
+    check_mesh_arrays(vertices, faces, where="geometry.volume_gradient")
     g = compute_geometry(vertices, faces) if geom is None else geom
     an = (g.face_area[:, None] * g.face_normal) / 3.0
     return _scatter(jnp.broadcast_to(an[:, None, :], (an.shape[0], 3, 3)), faces,
@@ -515,6 +533,7 @@ def weighted_area_gradient(weights, vertices, faces, geom: Geometry | None = Non
       ``dA_t/dx_j = n_t x e_j / 2``. This is what makes the adhesion force
       (eq. 16) equal ``-grad E_ad`` to round-off.
     """
+    check_mesh_arrays(vertices, faces, where="geometry.weighted_area_gradient")
     del geom  # everything it would give is recomputed (and shared under jit by XLA's CSE)
     fc = face_data(vertices, faces)
     wc = tuple(weights[faces[:, k]] for k in range(3))
@@ -561,3 +580,55 @@ def weighted_area_gradient_from_face_data(fc: FaceData, w):
         for c in range(3):
             out[c][j] = a[0] * E[0][c] + a[1] * E[1][c] + a[2] * E[2][c] + D * nxe[c]
     return out
+
+
+# --------------------------------------------------------------------------
+# argument checks (trace time: shapes and dtypes only)
+
+_FORMS = {"vertices": ((None, 3), "floating", "(V, 3)"), "faces": ((None, 3), "integer", "(F, 3)"),
+          "center": ((3,), "floating", "(3,)"), "centers": ((None, 3), "floating", "(P, 3)")}
+
+
+def _check_array(a, name: str, where: str) -> None:
+    shape_form, kind, text = _FORMS[name]
+    pre = f"{where}: " if where else ""
+    if not (hasattr(a, "shape") and hasattr(a, "dtype")):
+        raise ValueError(f"{pre}{name} must be a {text} {kind} array, got a {type(a).__name__} (no shape or dtype). "
+                         f"Fix: pass jnp.asarray({name}{', jnp.int32' if kind == 'integer' else ''})")
+    shape = tuple(a.shape)
+    if len(shape) != len(shape_form) or any(f is not None and n != f for n, f in zip(shape, shape_form)):
+        transposed = len(shape) == 2 == len(shape_form) and shape[0] == 3
+        fix = f"; if it is transposed, pass {name}.T" if transposed else f". Fix: pass {name} as {text}"
+        raise ValueError(f"{pre}{name} must have shape {text}, got shape {shape}{fix}")
+    if not jnp.issubdtype(a.dtype, jnp.floating if kind == "floating" else jnp.integer):
+        fix = f"{name}.astype(jnp.int32)" if kind == "integer" else f"jnp.asarray({name}, float)"
+        raise ValueError(f"{pre}{name} must be {'an integer' if kind == 'integer' else 'a floating'} array, got dtype "
+                         f"{a.dtype}. Fix: pass {fix}")
+
+
+def check_mesh_arrays(vertices=None, faces=None, *, center=None, centers=None, geom=None, where: str = "") -> None:
+    """Refuse mesh arguments of the wrong shape or dtype, before they reach the numerics.
+
+    Only ``.shape``, ``.dtype`` and types are looked at, so under ``jit`` the check runs once,
+    at trace time, and costs nothing in the compiled kernel (a traced array has a static
+    shape and dtype). Arguments left None are not checked.
+
+    Args:
+      vertices: ``(V, 3)`` floating positions.
+      faces: ``(F, 3)`` integer vertex indices (their range is not checked: values are not
+        known at trace time).
+      center: a particle centre ``(3,)``, floating; centers: ``(P, 3)``, floating.
+      geom: a `Geometry` or `GradientGeometry`.
+      where: the function's name, for the message.
+
+    Raises:
+      ValueError: naming the argument, what it must be, what it is and the fix (a ``(V, 2)``
+        array, float faces, a Python list).
+    """
+    for name, a in (("vertices", vertices), ("faces", faces), ("center", center), ("centers", centers)):
+        if a is not None:
+            _check_array(a, name, where)
+    if geom is not None and not isinstance(geom, (Geometry, GradientGeometry)):
+        pre = f"{where}: " if where else ""
+        raise ValueError(f"{pre}geom must be the Geometry of the mesh, got an object of type {type(geom).__name__}. "
+                         f"Fix: pass compute_geometry(vertices, faces)")
