@@ -37,7 +37,8 @@ import numpy as np
 from .host_geometry import check_faces, check_vertices, point_surface_distance, winding_number
 
 __all__ = ["ParticleWarning", "MeshWarning", "check_particles", "check_mesh_defects", "mesh_defects",
-           "check_run_options",
+           "check_run_options", "check_dt", "dt_limit", "icosphere_mean_edge",
+           "EULER_DT_CONSTANT", "FIRE_DT_CONSTANT", "DT_FAR_FACTOR",
            "OVERLAP_TOL_RHO", "FAR_RHO", "STRADDLE_FRACTION", "SLIVER_DEG"]
 
 OVERLAP_TOL_RHO = 2.0
@@ -295,3 +296,64 @@ def check_run_options(*, where: str = "", **options) -> None:
                 raise ValueError(f"{name}{where} must be a number >= 0, got {v!r}") from None
             if not (fv >= 0):  # also refuses NaN
                 raise ValueError(f"{name}{where} must be >= 0 (a tolerance), got {v!r}")
+
+
+# the time step
+
+EULER_DT_CONSTANT = 0.054
+"""C of the largest stable forward-Euler dt of a membrane, ``dt_max ~ C gamma h^2 / kappa_b``
+(h: the mean edge). The drag acts per vertex and the bending force on a vertex grows as
+kappa_b / h^2 times its displacement, hence h^2. Fitted to the measured limits (docs/numerics.md:
+Stability limits, Table 1 moduli): C = 0.054 at level 3 (0.124), 0.059 at level 4 (0.034), 0.084
+at levels 5 and 6 (0.012, 0.0030); the smallest is taken."""
+
+FIRE_DT_CONSTANT = 0.22
+"""C of FIRE's stable step, ``dt_max ~ C h sqrt(gamma / kappa_b)`` (FIRE is damped dynamics with
+the drag as mass: the stiffest bending mode of one vertex, stiffness ~ kappa_b / h^2;
+`integrators.Fire` caps its grown step at 0.14 of this scale)."""
+
+DT_FAR_FACTOR = 100.0
+"""A dt above this many times the route's stable step (`dt_limit`) is refused before anything
+compiles (`check_dt`): measured at level 2 (limits 0.47 Euler, 0.65 FIRE), Euler at dt = 5 and
+FIRE at dt = 20 gave NaN within 6 steps. Between the limit and this factor a run is started and
+a divergence is reported with its block (exit 3): the limit depends on the shape, the penalties
+and, with particles, the Morse well (lower there)."""
+
+
+def icosphere_mean_edge(level: int, radius: float = 1.0) -> float:
+    """Mean edge of the icosphere of ``level`` and ``radius``, ``1.21 R / 2^level`` (within 3% of
+    the measured 0.295, 0.151, 0.0755, 0.0378, 0.0189 of levels 2-6 at R = 1; 15% above at level 0)."""
+    return 1.21 * float(radius) / 2.0 ** int(level)
+
+
+def dt_limit(route: str, mean_edge: float, kappa_b: float, gamma: float = 1.0) -> float | None:
+    """The estimated largest stable step of ``route`` on a membrane of mean edge ``mean_edge``
+    (time): ``"euler"``, `EULER_DT_CONSTANT` ``gamma h^2 / kappa_b``; ``"fire"``, `FIRE_DT_CONSTANT`
+    ``h sqrt(gamma / kappa_b)``; None for ``"precond"`` (and any other route), which caps every
+    vertex move at a fraction of an edge (`integrators.SmoothedHeavyBall.max_move`), so that no
+    dt diverges there: measured at level 2, dt = 1000 relaxed a prolate to v = 0.9 in 200 steps."""
+    h, kb, g = float(mean_edge), float(kappa_b), float(gamma)
+    if route == "euler":
+        return EULER_DT_CONSTANT * g * h ** 2 / kb
+    if route == "fire":
+        return FIRE_DT_CONSTANT * h * (g / kb) ** 0.5
+    return None
+
+
+def check_dt(dt: float, *, route: str, mean_edge: float, kappa_b: float, gamma: float = 1.0,
+             name: str = "dt", where: str = "") -> None:
+    """Refuse a ``dt`` more than `DT_FAR_FACTOR` times the ``route``'s `dt_limit` (host side,
+    before compiling; the precond route is never refused).
+
+    Raises:
+      ValueError: naming ``dt``, the estimated limit, what it depends on and the fix.
+    """
+    lim = dt_limit(route, mean_edge, kappa_b, gamma)
+    if lim is not None and float(dt) > DT_FAR_FACTOR * lim:
+        law = (f"{EULER_DT_CONSTANT} gamma h^2 / kappa_b" if route == "euler"
+               else f"{FIRE_DT_CONSTANT} h sqrt(gamma / kappa_b)")
+        raise ValueError(
+            f"{name}{where} = {float(dt):g} is {float(dt) / lim:.0f}x the {route} route's stable step, about "
+            f"{lim:.2g} here (mean edge h = {float(mean_edge):.3g}, kappa_b = {float(kappa_b):g}, gamma = "
+            f"{float(gamma):g}: dt_max ~ {law}; docs/numerics.md: Stability limits), so the run would diverge "
+            f"in its first steps. Fix: {name} <= {lim:.2g}")

@@ -99,6 +99,41 @@ def _relax_config(args):
     return RelaxConfig(**{k: getattr(args, k) for k in names if getattr(args, k, None) is not None})
 
 
+def _mesh_level(n_vertices: int, n_faces: int) -> int | None:
+    """The icosphere level of a mesh of these counts (20 4^L faces, 10 4^L + 2 vertices), or None."""
+    level = round(math.log(max(n_faces, 1) / 20, 4)) if n_faces >= 20 else -1
+    return level if level >= 0 and n_faces == 20 * 4 ** level and n_vertices == 10 * 4 ** level + 2 else None
+
+
+def _relax_start(cfg):
+    """``(start, info)``: a named start, or the mesh file of ``--from`` read and scaled to the
+    model's unit vesicle (area 4 pi, R_v = 1: the units of the moduli, dt and the presets) with
+    ``info`` the scale applied; its dt checked against its mean edge."""
+    import numpy as np
+
+    from .checks import check_dt
+    from .config import RELAX_STARTS
+    from .host_geometry import total_area
+    from .mesh import Mesh, edges_of, load
+
+    if cfg.start in RELAX_STARTS:
+        return cfg.start, {"level": cfg.level, "mesh_scale": 1.0}
+    m = load(cfg.start)
+    x = np.asarray(m.vertices, np.float64)
+    area = float(total_area(x, m.faces))
+    scale = math.sqrt(4.0 * math.pi / area)
+    x = x * scale
+    e = edges_of(m.faces)
+    check_dt(cfg.dt, route=cfg.route, mean_edge=float(np.mean(np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1))),
+             kappa_b=cfg.kappa_b, where=f" (--from {cfg.start}, scaled to area 4 pi)")
+    if abs(scale - 1.0) > 1e-9:
+        print(f"jaxvesicle: --from {cfg.start}: its area {area:.6g} is scaled to the model's unit vesicle (area "
+              f"4 pi, R_v = 1: the units of the moduli and dt) by a factor {scale:.6g}; final.vtu and summary.json "
+              f"are in these units (summary.json: mesh_scale)", file=sys.stderr)
+    return Mesh(x, m.faces), {"level": _mesh_level(m.n_vertices, m.n_faces), "mesh": cfg.start,
+                              "mesh_area": area, "mesh_scale": scale}
+
+
 def _cmd_relax(args) -> int:
     import os
     import time
@@ -107,12 +142,10 @@ def _cmd_relax(args) -> int:
     import numpy as np
 
     from . import driver, energies, io, paraview
-    from .config import RELAX_STARTS
-    from .mesh import load
 
     cfg = _relax_config(args)
     dtype = {"float64": jnp.float64, "float32": jnp.float32}[cfg.dtype]
-    start = cfg.start if cfg.start in RELAX_STARTS else load(cfg.start)
+    start, start_info = _relax_start(cfg)
     os.makedirs(args.out, exist_ok=True)
     bar, cb = _progress(args.quiet, cfg.max_steps, "relax")
     kb = cfg.kappa_b
@@ -126,7 +159,7 @@ def _cmd_relax(args) -> int:
         res = driver.reduced_volume_vesicle(
             cfg.reduced_volume, level=cfg.level, start=start, kappa_b=kb, kappa_a=cfg.kappa_a,
             kappa_v=cfg.kappa_v, route=cfg.route, force_mode=cfg.force_mode, dt=cfg.dt,
-            max_steps=cfg.max_steps, dtype=dtype, callback=callback)
+            max_steps=cfg.max_steps, block_steps=cfg.block_steps, dtype=dtype, callback=callback)
     finally:
         if bar is not None:
             bar.close()
@@ -141,8 +174,9 @@ def _cmd_relax(args) -> int:
         "E_volume": last["E_volume"], "area": last["area"], "volume": last["volume"],
         "steps": last["step"], "time": last["time"], "converged": res.converged,
         "wall_time_s": wall, "compile_s": res.compile_s, "min_angle_deg": last["min_angle_deg"],
-        "max_edge_ratio": last["max_edge_ratio"], "level": cfg.level,
-        "start": cfg.start, "route": cfg.route, "force_mode": cfg.force_mode, "dtype": cfg.dtype,
+        "max_edge_ratio": last["max_edge_ratio"], **start_info,
+        "vertices": int(x.shape[0]), "faces": int(np.asarray(res.faces).shape[0]), "start": cfg.start,
+        "route": cfg.route, "force_mode": cfg.force_mode, "dtype": cfg.dtype,
         "kappa_b": kb, "kappa_a": cfg.kappa_a, "kappa_v": cfg.kappa_v, "dt": cfg.dt,
         "max_normal_force_density": last["max_normal_force_density"],
         "energy_rate": last["energy_rate"],
@@ -170,6 +204,9 @@ def _relax_in_folder(args) -> int:
     cfg = _relax_config(args)
     if cfg.start not in RELAX_STARTS:
         check_mesh_file(cfg.start)  # its format and size, before the folder is made
+        if args.level is not None:
+            raise ValueError(f"--level {args.level} sets the icosphere of the named starts; --from {cfg.start} is a "
+                             f"mesh with its own resolution. Fix: drop --level (or remesh the file)")
     with run_folder(args.out, overwrite=args.overwrite, resumable=False):
         return _cmd_relax(args)
 

@@ -19,13 +19,13 @@ import os
 
 import numpy as np
 
-from .checks import check_run_options
+from .checks import check_dt, check_run_options, icosphere_mean_edge
 from .dynamics import DEFAULT_K_CHI
 from .forces import FORCE_MODES
 from .integrators import PARTICLE_ROUTES, ROUTES
 
 __all__ = ["LandscapeConfig", "RelaxConfig", "parse_targets", "DTYPES", "RELAX_STARTS", "RELAX_DEFAULT_DT",
-           "RELAX_PRESETS"]
+           "RELAX_PRESETS", "MAX_WINDOWS", "RELAX_BLOCK_STEPS"]
 
 DTYPES = ("float64", "float32")
 """The float dtypes a job runs in (by name)."""
@@ -41,24 +41,55 @@ steps) and 0.65073 at level 3 (+0.11%, 800 steps). ``"paper"`` is Table 1's (kap
 v = 0.65 reaches 0.7035 at level 4 (+8.2%; 0.7029 at level 3). ``kappa_v`` is 0 at v = 1 in both
 (a sphere needs no volume term)."""
 
+RELAX_BLOCK_STEPS = 100
+"""Steps per jitted block of ``jaxvesicle relax`` (`RelaxConfig.block_steps`: fewer when
+``max_steps`` is smaller). The run stops only between blocks, so a budget above it must be a
+whole number of blocks."""
+
 RELAX_DEFAULT_DT = {"euler": 0.01, "fire": 0.01, "precond": 0.05}
 """``jaxvesicle relax --dt`` when it is not given: Table 1's 0.01, and for the
 smoothed flow 0.05 (measured stable on the v = 0.65 vesicle at levels 3 and 4,
 where Euler's limit is 0.024 and 0.0048; docs/performance.md: Speed against accuracy)."""
 
 
+MAX_WINDOWS = 1000
+"""The most umbrella windows a landscape runs (`parse_targets`): each window is a whole membrane
+in one batch, and the paper's landscapes have 9-18. A range of millions of windows is refused
+before a list of them is made."""
+
+
 def parse_targets(text) -> list:
-    """``"0.1,0.3,0.5"`` or a range ``"start:stop:step"`` (stop included) -> floats in (0, 1)."""
+    """``"0.1,0.3,0.5"`` or a range ``"start:stop:step"`` (stop included) -> floats in (0, 1).
+
+    The targets must be increasing and distinct (one window each, the table in that order), at
+    most `MAX_WINDOWS` of them.
+
+    Raises:
+      ValueError: naming the text, the fault and the fix.
+    """
     if isinstance(text, (list, tuple)):
-        vals = [float(t) for t in text]
+        try:
+            vals = [float(t) for t in text]
+        except (TypeError, ValueError):
+            raise ValueError(f"--targets must be numbers, got {list(text)!r}") from None
     elif ":" in str(text):
         parts = str(text).split(":")
         if len(parts) != 3:
             raise ValueError(f"--targets range must be start:stop:step, got {text!r}")
-        a, b, s = map(float, parts)
+        try:
+            a, b, s = map(float, parts)
+        except ValueError:
+            raise ValueError(f"--targets range must be three numbers start:stop:step, got {text!r}") from None
+        if not all(math.isfinite(x) for x in (a, b, s)):
+            raise ValueError(f"--targets range must be finite numbers, got {text!r}")
         if s <= 0:
             raise ValueError(f"--targets step must be positive, got {s}")
-        vals = list(np.round(np.arange(a, b + 0.5 * s, s), 10))
+        n = math.floor((b - a) / s + 0.5) + 1  # the windows np.arange below makes (counted first)
+        if n > MAX_WINDOWS:
+            raise ValueError(f"--targets {text} makes {n:,} windows, more than the {MAX_WINDOWS} a landscape runs "
+                             f"(config.MAX_WINDOWS: each window is a whole membrane in one batch). Fix: a "
+                             f"coarser step, e.g. {a:g}:{b:g}:{max(s, (b - a) / 20):.3g}")
+        vals = list(np.round(np.arange(a, b + 0.5 * s, s), 10)) if n > 0 else []
     else:
         try:
             vals = [float(t) for t in str(text).split(",") if t.strip()]
@@ -66,10 +97,21 @@ def parse_targets(text) -> list:
             raise ValueError(f"--targets must be numbers separated by commas or start:stop:step, "
                              f"got {text!r}") from None
     if not vals:
-        raise ValueError("--targets is empty")
+        raise ValueError(f"--targets is empty (got {text!r}). Fix: e.g. --targets 0.1,0.5 or 0.1:0.9:0.1")
     bad = [v for v in vals if not 0.0 < v < 1.0]
     if bad:
         raise ValueError(f"target wrapping fractions chi* must lie in (0, 1), got {bad}")
+    if len(vals) > MAX_WINDOWS:
+        raise ValueError(f"--targets lists {len(vals):,} windows, more than the {MAX_WINDOWS} a landscape runs "
+                         f"(config.MAX_WINDOWS). Fix: fewer targets")
+    fix = ",".join(f"{v:g}" for v in sorted(set(vals)))
+    dup = sorted({v for v in vals if vals.count(v) > 1})
+    if dup:
+        raise ValueError(f"--targets lists chi* = {', '.join(f'{v:g}' for v in dup)} more than once; each target "
+                         f"is one window. Fix: --targets {fix}")
+    if vals != sorted(vals):
+        raise ValueError(f"--targets must be increasing (the windows and the table follow them in order), got "
+                         f"{','.join(f'{v:g}' for v in vals)}. Fix: --targets {fix}")
     return vals
 
 
@@ -100,6 +142,25 @@ def _level(cfg) -> None:
         raise ValueError(f"icosphere level must be an integer in [0, 8], got {v!r}. Fix: e.g. level=4 "
                          f"(the paper: 4 or 5)")
     object.__setattr__(cfg, "level", int(v))
+
+
+def _given(cfg, *names) -> None:
+    """Refuse None for options that have no None meaning (their default is a number)."""
+    for name in names:
+        if getattr(cfg, name) is None:
+            default = next(f.default for f in dataclasses.fields(cfg) if f.name == name)
+            raise ValueError(f"{name} must be given, got None. Fix: e.g. {name}={default}")
+
+
+def _whole_blocks(max_steps: int, block_steps: int, block_option: str | None) -> None:
+    """Refuse a step budget that is not a whole number of blocks: the loop runs whole blocks (the
+    host checks, remeshes and checkpoints between them), so it would run past ``max_steps``."""
+    if max_steps % block_steps:
+        lo, hi = max_steps // block_steps * block_steps, (max_steps // block_steps + 1) * block_steps
+        other = f", or {block_option} that divides it" if block_option else ""
+        raise ValueError(f"--max-steps {max_steps} is not a whole number of blocks of {block_steps} steps (the "
+                         f"run stops only between blocks, so it would run {hi} steps). Fix: --max-steps "
+                         f"{hi}{f' or {lo}' if lo else ''}{other}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -218,11 +279,14 @@ class LandscapeConfig:
           ValueError: naming the option, its value and the fix.
         """
         _number(self, "radius")
+        if not self.radius < 1.0:
+            raise ValueError(f"radius must lie in (0, 1) (the vesicle radius is 1), got {self.radius!r}. Fix: e.g. "
+                             f"radius=0.3 (Table 1: 0.2-0.4)")
         _choice(self, "side", ("outside", "inside"))
         _level(self)
+        chi = parse_targets(self.targets)
         if isinstance(self.targets, (list, tuple)):
-            object.__setattr__(self, "targets", tuple(float(t) for t in self.targets))
-        parse_targets(self.targets)
+            object.__setattr__(self, "targets", tuple(chi))
         if self.particles not in (1, 2) or isinstance(self.particles, bool):
             raise ValueError(f"particles must be 1 or 2, got {self.particles!r}. Fix: particles=1, or 2 for "
                              f"two particles with the same target")
@@ -231,19 +295,27 @@ class LandscapeConfig:
         self._resolve_preset()
         _choice(self, "force_mode", FORCE_MODES)
         _choice(self, "route", PARTICLE_ROUTES)  # a name: run.h5 stores it
+        _given(self, "block_steps", "max_steps", "e_tol")  # check_run_options skips None
         check_run_options(block_steps=self.block_steps, max_steps=self.max_steps,
                           remesh_every=self.remesh_every, e_tol=self.e_tol)
         for name in ("block_steps", "max_steps", "remesh_every"):
             object.__setattr__(self, name, int(getattr(self, name)))
+        _whole_blocks(self.max_steps, self.block_steps, "--block-steps")
         object.__setattr__(self, "e_tol", float(self.e_tol))
         _number(self, "k_chi", strict=False)
         _number(self, "u", strict=False)
+        if self.u == 0.0:
+            raise ValueError("u = 0 with a target: every window is biased to its chi*, and the bias acts "
+                             "through the adhesion forces, scaled by 1 - k_chi (chi - chi*) / (4 pi U R_p^2), "
+                             "which U = u kappa_b / R_p^2 = 0 makes infinite. Fix: u > 0 (Table 1: 2)")
         _number(self, "rho")
         _number(self, "kappa_a")
         if self.ramp is not None:
             _number(self, "ramp", example=0.1)
         if self.dt is not None:
             _number(self, "dt", example=0.01)
+        check_dt(0.01 if self.dt is None else self.dt, route=self.route, mean_edge=icosphere_mean_edge(self.level),
+                 kappa_b=0.01, where=f" (level {self.level}, Table 1's kappa_b)")
         if not isinstance(self.repair_inverted, (bool, np.bool_)):
             raise ValueError(f"repair_inverted must be True or False, got {self.repair_inverted!r}")
         object.__setattr__(self, "repair_inverted", bool(self.repair_inverted))
@@ -295,7 +367,8 @@ class RelaxConfig:
     dt: float | None = None
     """Time step (time; None: `RELAX_DEFAULT_DT` of the route)."""
     max_steps: int = 20000
-    """Step budget (steps)."""
+    """Step budget (steps): at most `RELAX_BLOCK_STEPS`, or a whole number of such blocks (the run
+    stops only between blocks, so it never runs past it)."""
 
     def __post_init__(self):
         self.validate()
@@ -328,5 +401,15 @@ class RelaxConfig:
         if self.dt is None:
             object.__setattr__(self, "dt", RELAX_DEFAULT_DT[self.route])
         _number(self, "dt", example=RELAX_DEFAULT_DT[self.route])
+        _given(self, "max_steps")
         check_run_options(max_steps=self.max_steps)
         object.__setattr__(self, "max_steps", int(self.max_steps))
+        _whole_blocks(self.max_steps, self.block_steps, None)
+        if self.start in RELAX_STARTS:  # a mesh file's edge is checked once it is read (cli)
+            check_dt(self.dt, route=self.route, mean_edge=icosphere_mean_edge(self.level), kappa_b=self.kappa_b,
+                     where=f" (level {self.level})")
+
+    @property
+    def block_steps(self) -> int:
+        """Steps per jitted block: `RELAX_BLOCK_STEPS`, or ``max_steps`` when it is smaller."""
+        return min(RELAX_BLOCK_STEPS, self.max_steps)

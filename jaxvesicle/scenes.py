@@ -72,6 +72,7 @@ from . import dynamics as D
 from .engine import Status, WindowStatus
 from . import energies as E
 from .geometry import total_area, vertex_normals
+from .checks import icosphere_mean_edge
 from .host_geometry import SITES, enclosed_volume
 from .host_geometry import site_center as host_site_center
 from .runfolder import RunFolderError, check_folder_name, run_folder, safe_folder_name
@@ -79,7 +80,7 @@ from .runfolder import RunFolderError, check_folder_name, run_folder, safe_folde
 __all__ = ["SceneError", "Scene", "ParticleSpec", "StageSpec", "load_scene", "parse_scene",
            "shipped_scenes", "scene_path", "site_center", "stage_terms", "run_scene",
            "TIMESERIES_BASE_COLUMNS", "SITES", "touching_pair", "equilibrium_check", "equilibrium_terms",
-           "EQUILIBRIUM_KEYS"]
+           "EQUILIBRIUM_KEYS", "MAX_SCENE_BYTES", "MAX_STAGE_STEPS"]
 
 SCENE_DIR = pathlib.Path(__file__).resolve().parent / "scene_files"
 
@@ -155,7 +156,7 @@ class Scene:
         """The same scene with every stage's budget set to ``max_time`` (time units)."""
         if isinstance(max_time, bool) or not isinstance(max_time, (int, float)) or not max_time > 0:
             raise SceneError(f"--max-time must be a positive number of time units, got {max_time!r}")
-        steps = int(math.ceil(max_time / self.dynamics["dt"] - 1e-9))
+        steps = _stage_steps(float(max_time), self.dynamics["dt"], f"--max-time {max_time:g}")
         return dataclasses.replace(self, stages=tuple(dataclasses.replace(s, max_steps=steps)
                                                       for s in self.stages))
 
@@ -209,17 +210,21 @@ def _number(val, where, key, source, *, positive=False, nonneg=False, lo=None, h
     if isinstance(val, bool) or not isinstance(val, (int, float)):
         raise SceneError(f"{source}: {where} {key} = {val!r} is not a number. Fix: write a number, "
                          f"e.g. {key} = 1.0")
-    if integer and int(val) != val:
-        raise SceneError(f"{source}: {where} {key} = {val!r} must be an integer.")
-    if not math.isfinite(val):
+    try:
+        fv = float(val)
+    except OverflowError:  # an integer beyond float range
+        raise SceneError(f"{source}: {where} {key} = {val} is too large.") from None
+    if not math.isfinite(fv):
         raise SceneError(f"{source}: {where} {key} = {val!r} must be finite.")
-    if positive and val <= 0:
+    if integer and not (isinstance(val, int) or fv.is_integer()):
+        raise SceneError(f"{source}: {where} {key} = {val!r} must be an integer.")
+    if positive and fv <= 0:
         raise SceneError(f"{source}: {where} {key} = {val!r} must be positive. Fix: use a value > 0.")
-    if nonneg and val < 0:
+    if nonneg and fv < 0:
         raise SceneError(f"{source}: {where} {key} = {val!r} must be >= 0.")
-    if lo is not None and not (lo < val < hi):
+    if lo is not None and not (lo < fv < hi):
         raise SceneError(f"{source}: {where} {key} = {val!r} must lie in ({lo}, {hi}).")
-    return int(val) if integer else float(val)
+    return int(val) if integer else fv
 
 
 def _choice(val, options, where, key, source):
@@ -238,7 +243,10 @@ def _vec3(val, where, key, source):
     if (not isinstance(val, (list, tuple)) or len(val) != 3
             or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in val)):
         raise SceneError(f"{source}: {where} {key} = {val!r} must be three numbers, e.g. {key} = [0.0, 0.0, 1.3]")
-    v = tuple(float(c) for c in val)
+    try:
+        v = tuple(float(c) for c in val)
+    except OverflowError:
+        raise SceneError(f"{source}: {where} {key} = {val!r} is too large.") from None
     if not all(math.isfinite(c) for c in v):
         raise SceneError(f"{source}: {where} {key} = {val!r} must be finite.")
     return v
@@ -330,6 +338,20 @@ def _parse_dynamics(data, source) -> dict:
     return dyn
 
 
+MAX_STAGE_STEPS = 10 ** 9
+"""The largest step budget of a stage (1e9 steps: months of a level-4 run on a CPU); a larger
+``max_steps`` or ``max_time / dt`` is refused when the scene is read."""
+
+
+def _stage_steps(max_time: float, dt: float, what: str) -> int:
+    """The steps of a budget of ``max_time`` time units at ``dt`` (rounded up), at most `MAX_STAGE_STEPS`."""
+    n = max_time / dt
+    if not n <= MAX_STAGE_STEPS:
+        raise SceneError(f"{what} at dt = {dt:g} is {n:.3g} steps, more than {MAX_STAGE_STEPS:.0e} "
+                         f"(scenes.MAX_STAGE_STEPS). Fix: a shorter max_time or a larger dt")
+    return max(int(math.ceil(n - 1e-9)), 1)
+
+
 def _parse_stages(data, dt, source) -> list:
     """The ``[[stages]]`` as `StageSpec` (a budget in time is converted to steps of ``dt``)."""
     from .integrators import PARTICLE_ROUTES
@@ -348,9 +370,12 @@ def _parse_stages(data, dt, source) -> list:
                              f"Fix: e.g. max_time = 100.0")
         if "max_time" in st:
             mt = _number(st["max_time"], where, "max_time", source, positive=True)
-            steps = int(math.ceil(mt / dt - 1e-9))
+            steps = _stage_steps(mt, dt, f"{source}: {where} max_time = {mt:g}")
         else:
             steps = _number(st["max_steps"], where, "max_steps", source, positive=True, integer=True)
+            if steps > MAX_STAGE_STEPS:
+                raise SceneError(f"{source}: {where} max_steps = {steps} is more than {MAX_STAGE_STEPS:.0e} steps "
+                                 f"(scenes.MAX_STAGE_STEPS). Fix: a smaller budget")
         route = st.get("route")
         if route is not None:
             _choice(route, PARTICLE_ROUTES, where, "route", source)
@@ -374,6 +399,10 @@ def _parse_particle(pt, i, n_stages, source) -> ParticleSpec:
         kw["rho"] = _number(pt["rho"], where, "rho", source, positive=True)
     if "target" in pt:
         kw["target"] = _number(pt["target"], where, "target", source, lo=0.0, hi=1.0)
+        if kw.get("u", 2.0) == 0.0:
+            raise SceneError(f"{source}: {where} u = 0 with a target: the bias acts through the adhesion forces, "
+                             f"scaled by 1 - k_chi (chi - chi*) / (4 pi U R_p^2), which U = u kappa_b / R_p^2 = 0 "
+                             f"makes infinite. Fix: u > 0 (Table 1: 2), or drop target")
     kw["stage"] = _number(pt.get("stage", 1), where, "stage", source, positive=True, integer=True)
     if kw["stage"] > n_stages:
         raise SceneError(f"{source}: {where} stage = {kw['stage']} but there are {n_stages} stages. "
@@ -417,6 +446,31 @@ def _check_protocol(particles, raw_particles, frame, n_stages, source) -> None:
                              f"Fix: give every particle of the scene a target, or none.")
 
 
+def _check_sizes(particles, vesicle_radius: float, source, what: str) -> None:
+    """Every particle smaller than the vesicle (as ``jaxvesicle landscape`` asks R_p < 1)."""
+    for i, p in enumerate(particles):
+        if p.radius >= vesicle_radius:
+            raise SceneError(f"{source}: [[particles]] #{i + 1} radius = {p.radius:g} is not smaller than the vesicle "
+                             f"({what} {vesicle_radius:.4g}): a vesicle of area 4 pi R_v^2 can wrap at most "
+                             f"(R_v / R_p)^2 of it. Fix: radius < {vesicle_radius:.4g} (Table 1: 0.2-0.4 R_v)")
+
+
+def _check_scene_dt(ves, mem, dyn, stages, mean_edge: float, source) -> None:
+    """`checks.check_dt` of every route the scene runs with its dt: the stages' and, when the
+    vesicle is first relaxed to a reduced volume, its prepare_route's."""
+    from .checks import check_dt
+
+    routes = {st.route or dyn["route"]: "[dynamics] dt" for st in stages}
+    if ves["reduced_volume"] < 1.0:
+        routes.setdefault(ves["prepare_route"], "[dynamics] dt (the [vesicle] prepare_route's)")
+    for route, name in routes.items():
+        try:
+            check_dt(dyn["dt"], route=route, mean_edge=mean_edge, kappa_b=mem["kappa_b"], gamma=dyn["gamma"],
+                     name=name)
+        except ValueError as err:
+            raise SceneError(f"{source}: {err}") from None
+
+
 def _parse_output(data, source) -> dict:
     """The ``[output]`` table: snapshot times and PNG renderings."""
     out, _ = _table(data, "output", _OUTPUT, source)
@@ -441,6 +495,9 @@ def parse_scene(data: dict, source: str = "<scene>") -> Scene:
     Raises:
       SceneError: naming ``source``, the offending key and the fix.
     """
+    if not data:
+        raise SceneError(f"{source}: the scene is empty (no keys, no tables). Fix: start from a shipped scene: "
+                         f"`jaxvesicle scenes` lists them, e.g. copy {SCENE_DIR / 'biconcave-sequential.toml'}")
     _unknown(data, _TOP_KEYS, "the top level", source)
     for k, typ in _TOP_KEYS.items():
         if k in data and not isinstance(data[k], typ):
@@ -453,6 +510,9 @@ def parse_scene(data: dict, source: str = "<scene>") -> Scene:
     raw_particles = data.get("particles", [])
     particles = [_parse_particle(pt, i, len(stages), source) for i, pt in enumerate(raw_particles)]
     _check_protocol(particles, raw_particles, dyn["frame"], len(stages), source)
+    if ves["mesh"] is None:  # a mesh vesicle's size and edge are checked once it is read
+        _check_sizes(particles, ves["radius"], source, "[vesicle] radius")
+        _check_scene_dt(ves, mem, dyn, stages, icosphere_mean_edge(ves["level"], ves["radius"]), source)
     out = _parse_output(data, source)
     if "name" in data:  # it becomes the default output folder runs/<name>: never a path
         try:
@@ -475,14 +535,25 @@ def shipped_scenes() -> dict:
     return out
 
 
+MAX_SCENE_BYTES = 1 << 20
+"""The largest scene file read (1 MiB; the shipped ones are about 1-2 kB): a larger file, or one
+that is not a regular file (a folder, a device), is refused before it is read."""
+
+
 def scene_path(name_or_path) -> pathlib.Path:
     """A scene file: an existing path, or the name of a shipped scene."""
-    p = pathlib.Path(name_or_path)
-    if p.exists():
-        return p
-    shipped = SCENE_DIR / f"{name_or_path}.toml"
-    if shipped.exists():
-        return shipped
+    try:
+        p = pathlib.Path(name_or_path)
+        found = p if p.exists() else SCENE_DIR / f"{name_or_path}.toml"
+        exists = found.exists()
+    except (ValueError, OSError) as err:  # a NUL byte, a name too long
+        raise SceneError(f"{name_or_path!r} is not a usable file name ({err}).") from None
+    if exists:
+        if found.is_dir():
+            raise SceneError(f"{found}: a folder, not a scene file. Fix: name the .toml file in it")
+        if not found.is_file():
+            raise SceneError(f"{found}: not a regular file, so it is not read as a scene")
+        return found
     names = list(shipped_scenes())
     close = difflib.get_close_matches(str(name_or_path), names, n=1)
     hint = f" Did you mean {close[0]!r}?" if close else ""
@@ -491,13 +562,29 @@ def scene_path(name_or_path) -> pathlib.Path:
 
 
 def load_scene(name_or_path) -> Scene:
-    """Read and validate a scene file (or a shipped scene by name)."""
+    """Read and validate a scene file (or a shipped scene by name).
+
+    Raises:
+      SceneError: no such file or shipped scene, a folder, a file above `MAX_SCENE_BYTES`, not
+        UTF-8, not TOML, or a scene that `parse_scene` refuses; naming the file and the fix.
+    """
     path = scene_path(name_or_path)
+    size = path.stat().st_size
+    if size > MAX_SCENE_BYTES:
+        raise SceneError(f"{path}: {size:,} bytes is larger than a scene file can be ({MAX_SCENE_BYTES:,}: "
+                         f"scenes.MAX_SCENE_BYTES), so it is not read. Fix: name the scene's .toml file")
+    raw = path.read_bytes()
     try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise SceneError(f"{path}: not UTF-8 text (byte 0x{raw[err.start]:02x} at offset {err.start}), so not a "
+                         f"TOML scene. Fix: save it as UTF-8") from None
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise SceneError(f"{path}: not valid TOML: {err}. Fix the syntax at that line.") from None
+    except RecursionError:
+        raise SceneError(f"{path}: its arrays or tables are nested too deeply to be a scene") from None
     return parse_scene(data, str(path))
 
 
@@ -583,6 +670,14 @@ def _prepare_vesicle(scene: Scene, dtype, progress=None):
         m = icosphere(ves["level"], ves["radius"])
         x0, f0 = np.asarray(m.vertices, np.float64), np.asarray(m.faces)
     area = float(total_area(x0, f0))
+    if ves["mesh"] is not None:  # an icosphere's were checked when the scene was read
+        from .mesh import edges_of
+
+        e = edges_of(f0)
+        _check_sizes(scene.particles, math.sqrt(area / (4.0 * math.pi)), scene.source,
+                     f"[vesicle] mesh, of area {area:.4g}: R_v")
+        _check_scene_dt(ves, mem, scene.dynamics, scene.stages,
+                        float(np.mean(np.linalg.norm(x0[e[:, 0]] - x0[e[:, 1]], axis=1))), scene.source)
     A0 = mem["A0"] if mem["A0"] is not None else (4.0 * np.pi * ves["radius"] ** 2 if ves["mesh"] is None
                                                   else area)
     v = ves["reduced_volume"]

@@ -262,11 +262,11 @@ def test_cli_relax_that_diverges_says_so_and_exits_3(tmp_path, capsys):
     from jaxvesicle.cli import main
 
     # euler: the default route (precond) caps each move at a fraction of an edge, so it does not blow up
-    rc = main(["relax", "--reduced-volume", "0.9", "--level", "2", "--from", "prolate", "--dt", "50",
+    rc = main(["relax", "--reduced-volume", "0.9", "--level", "2", "--from", "prolate", "--dt", "20",
                "--route", "euler", "--max-steps", "200", "--out", str(tmp_path), "--quiet"])
     assert rc == 3
     err = capsys.readouterr().err
-    assert err.startswith("jaxvesicle: diverged in block 0") and "Try a smaller dt (now 50)" in err
+    assert err.startswith("jaxvesicle: diverged in block 0") and "Try a smaller dt (now 20)" in err
 
 
 # --------------------------------------------------------------------------

@@ -136,8 +136,10 @@ def test_particle_inside_the_membrane_is_refused_before_compiling(tmp_path):
     with pytest.raises(S.SceneError, match=r"overlaps the membrane.*Fix"):
         S.run_scene(S.load_scene(write(tmp_path, text)), str(tmp_path / "out"))
     text = TINY.replace('radius = 0.4\nsite = "top"', "radius = 3.0\nposition = [0.0, 0.0, 0.0]", 1)
-    with pytest.raises(S.SceneError, match="encloses the whole membrane"):
-        S.run_scene(S.load_scene(write(tmp_path, text)), str(tmp_path / "out2"))
+    # a particle larger than the vesicle is refused when the scene is read (the enclosure check of
+    # checks.check_particles behind it: tests/test_extremes.py)
+    with pytest.raises(S.SceneError, match=r"radius = 3 is not smaller than the vesicle \(\[vesicle\] radius 1\)"):
+        S.load_scene(write(tmp_path, text))
 
 
 def test_a_distant_particle_warns_that_it_will_never_wrap(tmp_path):

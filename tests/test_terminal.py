@@ -94,7 +94,7 @@ name = "tiny-diverging"
 level = 2
 [dynamics]
 route = "euler"
-dt = 50.0
+dt = 20.0
 block_steps = 20
 [[particles]]
 radius = 0.4
