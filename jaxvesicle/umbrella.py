@@ -328,8 +328,8 @@ def cpu_core_devices():
     """One XLA CPU device per core (``jaxvesicle landscape --devices cores``).
 
     Sets ``XLA_FLAGS`` (unless it already asks for host devices) and returns
-    ``jax.devices("cpu")``. Raises SystemExit if JAX's CPU backend had already
-    started with one device, naming the ``XLA_FLAGS`` to set instead.
+    ``jax.devices("cpu")``. Raises ValueError (the CLI's exit 2) if JAX's CPU backend had
+    already started with one device, naming the ``XLA_FLAGS`` to set instead.
     """
     cores = cpu_core_count()
     flags = os.environ.get("XLA_FLAGS", "")
@@ -337,7 +337,7 @@ def cpu_core_devices():
         os.environ["XLA_FLAGS"] = xla_flags_with_host_devices(flags, cores)
     devs = jax.devices("cpu")
     if len(devs) < 2 and cores > 1:
-        raise SystemExit(f"--devices cores: JAX started with {len(devs)} CPU device before the flag could be "
+        raise ValueError(f"--devices cores: JAX started with {len(devs)} CPU device before the flag could be "
                          f"set; run with XLA_FLAGS={xla_flags_with_host_devices('', cores)} instead")
     return devs
 
