@@ -138,6 +138,7 @@ def wrapped_window():
     return b.state.x[0], jnp.asarray(b.faces[0]), b.state.centers[0], engine.window(b.params, 0), b.terms
 
 
+@pytest.mark.slow  # ~45 s of compiling; the free-vesicle test checks the envelope theorem for every modulus
 def test_a_window_equilibrium_obeys_the_envelope_theorem_in_u_and_kappa_b(wrapped_window):
     """dE_eq/dU = E_ad/U and dE_eq/dkappa_b = E_b/kappa_b (E_eq = E_total + E_bias at equilibrium)."""
     x0, faces, c, p, t = wrapped_window
