@@ -38,8 +38,8 @@ def _energy_at(xs, faces, p, t, centers=None):
 
 def test_free_vesicle_equilibrium_envelope_theorem_and_finite_differences(free_vesicle):
     """One jitted Jacobian of (E_eq, E_b, v) over every parameter: the E_eq row equals the partial
-    derivatives at fixed positions (envelope theorem), the E_b and v rows central differences of
-    re-solved equilibria."""
+    derivatives at fixed positions (envelope theorem); the E_b and v rows are checked against
+    central differences by the --runslow test below."""
     x0, faces, p, t = free_vesicle
     names = ("kappa_b", "kappa_a", "A0", "kappa_v", "V0")
 
@@ -65,13 +65,26 @@ def test_free_vesicle_equilibrium_envelope_theorem_and_finite_differences(free_v
     eb = float(E.bending(xs, faces, p.kappa_b))
     assert float(jac.kappa_b[0]) == pytest.approx(eb / float(p.kappa_b), rel=1e-6)
 
+
+
+@pytest.mark.slow  # two more compiles (~50 s): forward mode and the re-solved equilibria
+def test_free_vesicle_forward_mode_and_finite_differences(free_vesicle):
+    """jax.jvp gives the jacrev column; E_b and v against central differences of re-solved equilibria."""
+    x0, faces, p, t = free_vesicle
+
+    def obs(pp):
+        xs = Q.solve(x0, faces, pp, t)
+        a, v = total_area(xs, faces), enclosed_volume(xs, faces)
+        return jnp.stack([_energy_at(xs, faces, pp, t), E.bending(xs, faces, pp.kappa_b), E.reduced_volume(a, v)])
+
+    jac = jax.jit(jax.jacrev(obs))(p)
     # forward mode (jax.jvp) gives the same column as reverse mode
     zero = jax.tree_util.tree_map(jnp.zeros_like, p)
-    _, tan = jax.jit(lambda pp, dp: jax.jvp(lambda q: obs(q)[0], (pp,), (dp,)))(
+    _, tan = jax.jit(lambda pp, dp: jax.jvp(obs, (pp,), (dp,)))(
         p, dataclasses.replace(zero, kappa_a=jnp.ones_like(p.kappa_a)))
     np.testing.assert_allclose(np.asarray(tan), np.asarray(jac.kappa_a), rtol=1e-6, atol=1e-12)
 
-    f = jax.jit(lambda pp: obs(pp)[0])
+    f = jax.jit(obs)
     for name in ("kappa_a", "V0"):
         h = 1e-3 * float(getattr(p, name))
         up = f(dataclasses.replace(p, **{name: getattr(p, name) + h}))
