@@ -60,6 +60,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import dynamics as D
+from .integrators import Fire
 from .geometry import mean_edge_length, vertex_areas, vertex_normals
 
 __all__ = ["SolveOptions", "solve", "adjoint", "stationarity", "hessian_vector_product", "symmetry_modes",
@@ -231,7 +232,8 @@ def _forward(x0, centers, faces, params, terms, opts: SolveOptions):
     V = x0.shape[0]
     dtype = x0.dtype
     f_gs = lambda s: stationarity(s, x0, centers, faces, params, terms) / params.gamma  # noqa: E731
-    dt_max = jnp.minimum(10.0 * params.dt, opts.fire_cfl * mean_edge_length(x0, faces)
+    fire = Fire(cfl=opts.fire_cfl)     # the integrators' FIRE constants and step cap, on the coordinates s
+    dt_max = jnp.minimum(fire.dt_max_factor * params.dt, opts.fire_cfl * mean_edge_length(x0, faces)
                          * jnp.sqrt(params.gamma / params.kappa_b))
     fire_to = max(opts.tol, opts.newton_from) if opts.newton_steps else opts.tol
 
@@ -240,9 +242,9 @@ def _forward(x0, centers, faces, params, terms, opts: SolveOptions):
         f = -f_gs(s)
         up = jnp.sum(f * v) > 0
         n_pos = jnp.where(up, n_pos + 1, 0)
-        grow = up & (n_pos > 5)
-        dt_new = jnp.where(grow, jnp.minimum(dt * 1.1, dt_max), jnp.where(up, dt, dt * 0.5))
-        alpha = jnp.where(grow, alpha * 0.99, jnp.where(up, alpha, 0.1))
+        grow = up & (n_pos > fire.n_min)
+        dt_new = jnp.where(grow, jnp.minimum(dt * fire.f_inc, dt_max), jnp.where(up, dt, dt * fire.f_dec))
+        alpha = jnp.where(grow, alpha * fire.f_alpha, jnp.where(up, alpha, fire.alpha0))
         s = jnp.where(up, s, s - 0.5 * dt * v)
         v = jnp.where(up, v, 0.0) + dt_new * f
         mix = jnp.linalg.norm(v) / jnp.maximum(jnp.linalg.norm(f), 1e-300)
@@ -261,7 +263,7 @@ def _forward(x0, centers, faces, params, terms, opts: SolveOptions):
 
     s0 = jnp.zeros((V,), dtype)
     _, dens0 = _density(s0, x0, centers, faces, params, terms)
-    inner0 = (s0, jnp.zeros((V,), dtype), params.dt.astype(dtype), jnp.asarray(0.1, dtype), jnp.asarray(0))
+    inner0 = (s0, jnp.zeros((V,), dtype), params.dt.astype(dtype), jnp.asarray(fire.alpha0, dtype), jnp.asarray(0))
     if opts.max_steps:
         inner, steps, dens = jax.lax.while_loop(fire_cond, fire_body, (inner0, jnp.asarray(0), dens0))
     else:                                 # no FIRE stage (a start that is already close)
