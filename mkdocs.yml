@@ -88,6 +88,7 @@ nav:
       - runfolder: api/runfolder.md
       - paraview: api/paraview.md
       - sidecar: api/sidecar.md
+      - cache: api/cache.md
       - movie: api/movie.md
       - plots: api/plots.md
       - checks: api/checks.md

@@ -397,6 +397,16 @@ _OVERWRITE_HELP = ("start over in an --out that holds a run: its files are remov
                    "a folder is refused)")
 
 
+def _cache_options(parser) -> None:
+    """``--no-cache`` and ``--cache-dir`` (the user cache of compiled programs and starts, `cache`)."""
+    parser.add_argument("--no-cache", action="store_true",
+                        help="do not read or write the user cache of compiled programs and window starts "
+                             "(each run then compiles again; results are the same)")
+    parser.add_argument("--cache-dir", default=None, metavar="DIR",
+                        help="the user cache folder (default: $JAXVESICLE_CACHE_DIR, else "
+                             "$XDG_CACHE_HOME/jaxvesicle, else ~/.cache/jaxvesicle)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``jaxvesicle`` command. Units are the model's reduced units
     (lengths in R_v = 1, energies in the units of the moduli, time in the units of dt)."""
@@ -411,6 +421,7 @@ def build_parser() -> argparse.ArgumentParser:
     pi.add_argument("--kappa-b", type=float, default=0.01, help="bending modulus [energy]")
     pi.add_argument("--dtype", choices=["float64", "float32"], default="float64", help="float dtype")
     pi.add_argument("--json", action="store_true", help="print JSON")
+    _cache_options(pi)
     pi.set_defaults(func=_cmd_info)
 
     from .config import DTYPES, RELAX_DEFAULT_DT, RELAX_PRESETS, RelaxConfig
@@ -446,6 +457,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--max-steps", type=int, help=f"step budget [steps]; default {RD['max_steps']}")
     pr.add_argument("--quiet", action="store_true", help="no progress bar")
     pr.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
+    _cache_options(pr)
     pr.set_defaults(func=_relax_in_folder)
 
     from .landscape import DEFAULTS as LD
@@ -520,6 +532,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "('all') or none ('one'); 'auto': 'cores' on the CPU, one device on "
                          "an accelerator (the default job: 100 s against 154 s on one device, 2-core CPU)")
     pl.add_argument("--quiet", action="store_true", help="no progress bar and no table")
+    _cache_options(pl)
     pl.set_defaults(func=_cmd_landscape)
 
     prun = sub.add_parser("run", help="run a scene file or a shipped scene (see `jaxvesicle scenes`)",
@@ -535,6 +548,7 @@ def build_parser() -> argparse.ArgumentParser:
     prun.add_argument("--resume", action="store_true", help="continue the run in --out from run.h5")
     prun.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     prun.add_argument("--quiet", action="store_true", help="no progress bar")
+    _cache_options(prun)
     prun.set_defaults(func=_cmd_run)
 
     psc = sub.add_parser("scenes", help="list the shipped scenes, one line each", formatter_class=fmt)
@@ -609,11 +623,13 @@ def _os_error_line(err: OSError, args) -> str:
 
 
 def _show_warning(original):
-    """A `warnings.showwarning` that prints `runfolder.StaleLockWarning` as one ``jaxvesicle:`` line."""
+    """A `warnings.showwarning` that prints `runfolder.StaleLockWarning` and `cache.CacheWarning` as
+    one ``jaxvesicle:`` line."""
+    from .cache import CacheWarning
     from .runfolder import StaleLockWarning
 
     def show(message, category, filename, lineno, file=None, line=None):
-        if issubclass(category, StaleLockWarning):
+        if issubclass(category, (StaleLockWarning, CacheWarning)):
             print(f"jaxvesicle: warning: {message}", file=sys.stderr)
         else:
             original(message, category, filename, lineno, file, line)
@@ -632,6 +648,10 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     shown = warnings.showwarning
     warnings.showwarning = _show_warning(shown)
+    if hasattr(args, "no_cache") and not args.no_cache:
+        from . import cache
+
+        cache.enable(args.cache_dir)   # before anything compiles
     old = {}
     if threading.current_thread() is threading.main_thread():  # signal handlers: main thread only
         _SIGNAL.update(signum=None, handled=False)

@@ -376,7 +376,11 @@ class LoopResult:
       diverged window (-1 otherwise); n_cycles ``(W,)``: remeshes; e_pre ``(W, cycles + 1)``:
       the last pre-remesh energies of the equilibrium test; last_nfd ``(W,)``: the normal
       force density of the last block; n_blocks; compile_s: wall time of the first block
-      (compilation included); wall_s: of the whole loop.
+      (compilation included); wall_s: of the whole loop. timings: where the wall time went, in
+      seconds (`LOOP_TIMINGS`: ``start_s`` the start energies, ``compile_s`` the first block,
+      ``blocks_s`` the other jitted blocks up to their statistics on the host, ``judge_s`` the
+      convergence tests, ``callback_s`` the ``on_block`` calls, ``remesh_s`` the host remeshing,
+      ``checkpoint_s`` the ``checkpoint`` calls).
     """
 
     carry: object
@@ -395,6 +399,11 @@ class LoopResult:
     n_blocks: int
     compile_s: float
     wall_s: float
+    timings: dict = dataclasses.field(default_factory=dict)
+
+
+LOOP_TIMINGS = ("start_s", "compile_s", "blocks_s", "judge_s", "callback_s", "remesh_s", "checkpoint_s")
+"""The keys of `LoopResult.timings` (seconds of wall time; their sum is about ``wall_s``)."""
 
 
 _LOOP_KEYS = ("streak", "e_prev", "t_prev", "chi", "rates", "eff", "repairs", "e0", "scale", "n_flipped",
@@ -583,6 +592,8 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
     block = batched_block(integrator, int(opts.block_steps), terms, batching=batching,
                           devices=None if devices is None else tuple(devices), skip_inactive=skip)
     place = window_placer(devices, W)
+    t_start = _time.perf_counter()
+    tm = dict.fromkeys(LOOP_TIMINGS, 0.0)
     carry = jax.vmap(integrator.init)(state, params)
     dts = np.asarray(params.dt, np.float64).reshape(W)  # each window's nominal step (stall test)
     if resume is not None:
@@ -602,8 +613,8 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
         stats, n_blocks = None, 0
         status = [PADDING if pad[w] else RUNNING for w in range(W)]
     carry = place(carry)
-    t_start = _time.perf_counter()
     compile_s = 0.0
+    tm["start_s"] = _time.perf_counter() - t_start
     while any(s.running for s in status):
         t0 = _time.perf_counter()
         eff_used = loop["eff"].copy()
@@ -613,8 +624,12 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
         args = (carry, place(jnp.asarray(faces)), place(p_eff)) + ((place(jnp.asarray(active)),) if skip else ())
         new_carry, st = block(*args)
         st = jax.tree_util.tree_map(np.asarray, st)
+        t1 = _time.perf_counter()
         if n_blocks == 0:
-            compile_s = _time.perf_counter() - t0
+            compile_s = t1 - t0
+            tm["compile_s"] += t1 - t0
+        else:
+            tm["blocks_s"] += t1 - t0
         n_blocks += 1
         new_state = integrator.state_of(new_carry)
         block_time = np.asarray(new_state.time, np.float64).reshape(W) - loop["t_prev"]
@@ -622,11 +637,14 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
         for w in np.flatnonzero(active):
             keep_old[w], repair[w], request[w] = _judge(w, st, new_state, loop, status, opts, integrator, targets,
                                                         dts, n_blocks)
+        t2 = _time.perf_counter()
         old_carry, old_stats = carry, stats
         if keep_old.any():
             new_carry = _select(keep_old, new_carry, carry)
             st = jax.tree_util.tree_map(np.asarray, _select(keep_old, st, stats)) if stats is not None else st
         carry, stats = new_carry, st
+        t3 = _time.perf_counter()
+        tm["judge_s"] += t3 - t2
         if on_block is not None:
             on_block(BlockReport(block=n_blocks, state=integrator.state_of(carry), stats=stats, status=list(status),
                                  chi=loop["chi"].copy(), energy_rate=loop["rates"].copy(),
@@ -634,16 +652,21 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
                                  eff=loop["eff"].copy(), repaired=repair.copy(), active=active, faces=faces,
                                  n_flipped=loop["n_flipped"].copy(), wall_s=_time.perf_counter() - t_start,
                                  request=request.copy(), e_pre=loop["e_pre"].copy()))
+        t4 = _time.perf_counter()
+        tm["callback_s"] += t4 - t3
         carry, faces, failed = _remesh(carry, faces, status, repair, request, st.n_inverted, integrator, params,
                                        opts, n_blocks, loop, old_carry)
         if failed.any():  # the remesh could not repair them: back to the block's start
             carry = _select(failed, carry, old_carry)
             stats = jax.tree_util.tree_map(np.asarray, _select(failed, stats, old_stats)) \
                 if old_stats is not None else stats
+        t5 = _time.perf_counter()
+        tm["remesh_s"] += t5 - t4
         if checkpoint is not None:
             checkpoint(_checkpoint_arrays(integrator, carry, stats, faces, status, n_blocks, loop))
+        tm["checkpoint_s"] += _time.perf_counter() - t5
     return LoopResult(carry=carry, state=integrator.state_of(carry), stats=stats, faces=faces, status=status, eff=loop["eff"], chi=loop["chi"],
                       rates=loop["rates"], repairs=loop["repairs"], n_flipped=loop["n_flipped"],
                       fail_step=loop["fail_step"], n_cycles=loop["n_cycles"], e_pre=loop["e_pre"],
                       n_blocks=n_blocks, compile_s=compile_s,
-                      wall_s=_time.perf_counter() - t_start)
+                      wall_s=_time.perf_counter() - t_start, timings=tm)

@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from . import io, paraview, runfolder, sidecar, umbrella
+from . import engine, io, paraview, runfolder, sidecar, umbrella
 from .config import LandscapeConfig, parse_targets
 from .driver import relax_checkpoint_keys
 from .dynamics import ENERGY_NAMES
@@ -80,8 +80,12 @@ RESUME_KEYS = tuple(k for k in relax_checkpoint_keys if k != "history") + tuple(
 """The state datasets of run.h5 a landscape resumes from (`io.check_resume` ``required``)."""
 
 
+LANDSCAPE_TIMINGS = ("setup_s",) + engine.LOOP_TIMINGS + ("final_s", "outputs_s")
+"""The parts of a landscape's wall time (seconds) in ``landscape.json``'s ``"timings"``."""
+
+
 def run_landscape(out: str, config: LandscapeConfig | None = None, *, resume: bool = False,
-                  overwrite: bool = False, devices=None, progress=None) -> list:
+                  overwrite: bool = False, devices=None, progress=None, timings: dict | None = None) -> list:
     """Run the landscape job into the folder ``out``; returns the CSV rows.
 
     ``config``: the job's options (None: the defaults, or on resume the ones
@@ -100,9 +104,15 @@ def run_landscape(out: str, config: LandscapeConfig | None = None, *, resume: bo
     (`io.check_resume`: checksums, schema, job, options, the datasets of `RESUME_KEYS`) and
     its arrays must have the shapes the stored options give (windows, vertices, faces,
     particles) and the run's dtype; else `io.RunFileError`.
+
+    Where the wall time went (seconds, `LANDSCAPE_TIMINGS`) is written to ``landscape.json``
+    under ``"timings"`` and, when ``timings`` is a dict, into it: ``setup_s`` (the windows'
+    start meshes), the host loop's parts (`engine.LOOP_TIMINGS`; ``checkpoint_s`` is the
+    writing of run.h5 after every block), ``final_s`` (the final numbers) and ``outputs_s``
+    (ParaView files, CSV, plot, the final run.h5).
     """
     with runfolder.run_folder(out, resume=resume, overwrite=overwrite) as out:
-        return _run_landscape(out, config, resume, devices, progress)
+        return _run_landscape(out, config, resume, devices, progress, {} if timings is None else timings)
 
 
 def _check_stored_shapes(h5, state: dict, batch, dtype) -> None:
@@ -120,9 +130,10 @@ def _check_stored_shapes(h5, state: dict, batch, dtype) -> None:
                               f"{io.RESUME_FIX}")
 
 
-def _run_landscape(out, config, resume, devices, progress) -> list:
+def _run_landscape(out, config, resume, devices, progress, timings) -> list:
     import jax.numpy as jnp
 
+    t_setup = time.perf_counter()
     h5 = os.path.join(out, "run.h5")
     state = None
     history: list = []
@@ -154,6 +165,7 @@ def _run_landscape(out, config, resume, devices, progress) -> list:
                  **({} if config.dt is None else {"dt": config.dt}))
     if resume:
         _check_stored_shapes(h5, state, batch, dtype)
+    timings["setup_s"] = time.perf_counter() - t_setup
     columns = LANDSCAPE_COLUMNS + (TWO_PARTICLE_COLUMNS if n_part == 2 else ONE_PARTICLE_COLUMNS)
     meta = {"job": "landscape", "options": dataclasses.asdict(config), "targets": targets, "padded_windows": pad,
             "dtype": config.dtype,
@@ -179,7 +191,8 @@ def _run_landscape(out, config, resume, devices, progress) -> list:
         f_tol=config.f_tol,
         repair_inverted=config.repair_inverted, devices=devices,
         callback=None if progress is None else (lambda info: progress(_in_target_order(info, slot_of))),
-        checkpoint=checkpoint, resume=state, padding=order >= len(targets))
+        checkpoint=checkpoint, resume=state, padding=order >= len(targets), timings=timings)
+    t_out = time.perf_counter()
     rows = [rows[slot_of[i]] for i in range(len(targets))]  # target order, without the padding windows
     if n_part == 1:
         for r in rows:
@@ -187,8 +200,6 @@ def _run_landscape(out, config, resume, devices, progress) -> list:
     paraview.save_windows(out, rows, batch.params, batch.terms, slots=slot_of)
     table = [{k: r[k] for k in columns} for r in rows]
     io.write_csv(os.path.join(out, "landscape.csv"), table, columns)
-    sidecar.write_sidecar(os.path.join(out, "landscape.csv"), job="landscape", columns=columns,
-                          parameters={k: meta[k] for k in ("options", "targets", "params")})
     if last["arrays"] is not None:  # the final landscape beside the last checkpoint
         io.write_run(h5, meta, last["arrays"], history, table=table, columns=energy_columns)
     from .plots import plot_landscape
@@ -196,4 +207,8 @@ def _run_landscape(out, config, resume, devices, progress) -> list:
     plot_landscape(rows, os.path.join(out, "landscape.png"),
                    title=f"{'two particles, ' if n_part == 2 else ''}R_p = {config.radius} {config.side}, "
                          f"level {config.level}" + (", wrapped start" if config.start == "wrapped" else ""))
+    timings["outputs_s"] = time.perf_counter() - t_out
+    sidecar.write_sidecar(os.path.join(out, "landscape.csv"), job="landscape", columns=columns,
+                          parameters={k: meta[k] for k in ("options", "targets", "params")},
+                          timings={k: timings.get(k, 0.0) for k in LANDSCAPE_TIMINGS})
     return table

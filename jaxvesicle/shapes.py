@@ -17,6 +17,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
+from . import cache
 from .energies import chi_from_unit_adhesion, morse
 from .host_geometry import enclosed_volume, reduced_volume, total_area
 from .mesh import Mesh, icosphere
@@ -469,13 +470,22 @@ def wrapped_vesicle(level: int, radius: float, side: str, chi: float, *, fillet:
 
     Returns:
       ``(mesh, center)``: the `Mesh` (its faces differ from the icosphere's
-      after the flips) and the particle centre ``(3,)`` on the z axis.
+      after the flips) and the particle centre ``(3,)`` on the z axis. With the user cache on
+      (`cache.enable`, the command line's default) a start built before is read from it.
     """
     if int(passes) != passes or passes < 0:
         raise ValueError(f"passes must be a non-negative integer, got {passes!r}")
-    target = area
-    for _ in range(2):  # the second round corrects the area the inscribed mesh loses (0.1% at level 4)
-        arcs, zc, _, _ = wrapped_profile(radius, side, chi, fillet=fillet, rho=rho, area=target)
-        x, f = _wrapped_mesh(level, arcs, int(passes))
-        target *= area / total_area(x, f)
-    return Mesh(x, np.asarray(f, np.int32)), np.array([0.0, 0.0, zc])
+
+    def build():
+        target = area
+        for _ in range(2):  # the second round corrects the area the inscribed mesh loses (0.1% at level 4)
+            arcs, zc, _, _ = wrapped_profile(radius, side, chi, fillet=fillet, rho=rho, area=target)
+            x, f = _wrapped_mesh(level, arcs, int(passes))
+            target *= area / total_area(x, f)
+        return x, np.asarray(f, np.int32), np.array([0.0, 0.0, zc])
+
+    key = {"level": int(level), "radius": float(radius), "side": str(side), "chi": float(chi),
+           "fillet": None if fillet is None else float(fillet), "rho": float(rho), "area": float(area),
+           "passes": int(passes)}
+    x, f, c = cache.start_mesh("wrapped_vesicle", key, build)
+    return Mesh(x, np.asarray(f, np.int32)), c

@@ -108,13 +108,14 @@ def sidecar_path(csv_path) -> str:
     return root + ".json"
 
 
-def write_sidecar(csv_path, *, job: str, columns, parameters: dict) -> str:
+def write_sidecar(csv_path, *, job: str, columns, parameters: dict, timings: dict | None = None) -> str:
     """Write the sidecar of the table ``csv_path`` (atomically); returns its path.
 
     Args:
       csv_path: the CSV it describes. job: the job's name (``"landscape"``, ``"scene"``).
       columns: the CSV's columns in order. parameters: the run's options and model parameters
         (JSON-serialisable: numpy scalars and arrays are written as numbers and lists).
+      timings: where the run's wall time went (seconds by part), written as ``"timings"``.
     """
     import json
 
@@ -125,6 +126,8 @@ def write_sidecar(csv_path, *, job: str, columns, parameters: dict) -> str:
     doc = {"file": os.path.basename(os.fspath(csv_path)), "job": job, "jaxvesicle_version": __version__,
            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
            "units": UNITS_NOTE, "columns": describe_columns(columns), "parameters": parameters}
+    if timings is not None:
+        doc["timings"] = {k: float(v) for k, v in timings.items()}
     path = sidecar_path(csv_path)
     with atomic_path(path) as tmp, open(tmp, "w") as fh:
         json.dump(doc, fh, indent=2, default=lambda o: np.asarray(o).tolist())

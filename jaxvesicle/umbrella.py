@@ -23,6 +23,7 @@ import dataclasses
 import math
 import os
 import re
+import time
 
 import jax
 import jax.numpy as jnp
@@ -370,8 +371,13 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                 flips=True, ramp=None, repair_inverted=False,
                 f_tol=math.inf, e_tol=1e-4, chi_tol=2e-3, patience=2, test="rate", fixed_point_tol=1e-4,
                 fixed_point_cycles=2,
-                devices=None, batching=None, callback=None, checkpoint=None, resume=None, padding=None):
+                devices=None, batching=None, callback=None, checkpoint=None, resume=None, padding=None,
+                timings=None):
     """Run every window to convergence (or the step budget) in one batch.
+
+    ``timings``: a dict that receives where the wall time went, in seconds: the host loop's
+    parts (`engine.LOOP_TIMINGS`) and ``final_s`` (the final numbers of every window, the vertex
+    rule of eq. (14) beside the run's rule included).
 
     ``padding``: ``(W,)`` bool, windows that only fill the devices' batch: never run, their
     rows are those of their start (`engine.run_loop`).
@@ -470,6 +476,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     res = engine.run_loop(integrator, batch.state, np.asarray(batch.faces), params, terms, batch.targets, opts,
                           batching=batching, devices=devices, on_block=None if callback is None else on_block,
                           checkpoint=checkpoint, resume=resume, padding=padding)
+    t_final = time.perf_counter()
     final, faces, status = res.state, res.faces, res.status
     P = batch.targets.shape[1]
     out = []
@@ -503,4 +510,6 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
             out[-1].update({f"chi_{i}": float(c) for i, c in enumerate(chis)})
             if P == 2:
                 out[-1]["distance"] = float(np.linalg.norm(c_all[w][0] - c_all[w][1]))
+    if timings is not None:
+        timings.update(res.timings, final_s=time.perf_counter() - t_final)
     return out

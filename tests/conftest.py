@@ -11,9 +11,15 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 # modules that compile many of the same programs: a program compiled by one is loaded by the
 # other). A fresh folder per run (PYTEST_XDIST_TESTRUNUID is the run's id), so nothing carries
 # over between runs; in the system's temporary folder.
+# The command lines the tests start use the same folder (JAXVESICLE_CACHE_DIR: jaxvesicle.cache),
+# so a program compiled in the test process is loaded by a subprocess and the other way round,
+# and the window starts (shapes.wrapped_vesicle) are built once per run.
 _run = os.environ.get("PYTEST_XDIST_TESTRUNUID", f"solo-{os.getpid()}")
-jax.config.update("jax_compilation_cache_dir", os.path.join(tempfile.gettempdir(), f"jaxvesicle-tests-{_run}"))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+os.environ["JAXVESICLE_CACHE_DIR"] = os.path.join(tempfile.gettempdir(), f"jaxvesicle-tests-{_run}")
+
+from jaxvesicle import cache as _cache  # noqa: E402
+
+_cache.enable(min_compile_time_s=0.5)
 
 
 def pytest_addoption(parser):

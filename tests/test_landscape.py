@@ -100,6 +100,13 @@ def test_cli_landscape_writes_every_output(tmp_path):
     assert {c["name"]: c["unit"] for c in side["columns"]}["E_total"] == "energy"
     assert side["parameters"]["options"]["level"] == 2 and side["parameters"]["targets"] == [0.1, 0.2]
     assert side["jaxvesicle_version"] == jv.__version__ and side["job"] == "landscape"
+    # where the wall time went: every part, none negative, the loop's wall time their bound
+    from jaxvesicle.landscape import LANDSCAPE_TIMINGS
+
+    t = side["timings"]
+    assert list(t) == list(LANDSCAPE_TIMINGS) and min(t.values()) >= 0.0
+    assert t["blocks_s"] + t["compile_s"] > 0.0 and t["setup_s"] > 0.0
+    assert max(hist_row["wall_s"] for hist_row in io.read_run(tmp_path / "run.h5")[2]) <= sum(t.values())
     meta, arrays, hist, attrs = io.read_run(tmp_path / "run.h5")
     assert meta["options"]["level"] == 2 and meta["targets"] == [0.1, 0.2]
     for k in ("jaxvesicle_version", "jax_version", "device"):

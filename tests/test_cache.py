@@ -1,0 +1,97 @@
+"""The user cache (jaxvesicle.cache): start meshes kept between runs, the command line's switch."""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jaxvesicle import cache, shapes
+
+
+@pytest.fixture(autouse=True)
+def _restore_the_suites_cache():
+    before = cache.enabled()   # conftest turns the cache on for the suite
+    yield
+    if before is None:
+        cache.disable()
+    else:
+        cache.enable(before, compilation=False)
+
+
+@pytest.fixture
+def starts_cache(tmp_path):
+    return cache.enable(tmp_path, compilation=False)   # the test process keeps its own XLA cache
+
+
+def test_start_mesh_built_once_then_read(starts_cache):
+    calls = []
+
+    def build():
+        calls.append(1)
+        return np.arange(12.0).reshape(4, 3), np.array([[0, 1, 2], [0, 2, 3]], np.int32), np.array([0, 0, 1.3])
+
+    a = cache.start_mesh("demo", {"level": 1, "chi": 0.5}, build)
+    b = cache.start_mesh("demo", {"level": 1, "chi": 0.5}, build)
+    assert len(calls) == 1
+    for u, v in zip(a, b):
+        np.testing.assert_array_equal(u, v)
+    cache.start_mesh("demo", {"level": 1, "chi": 0.6}, build)   # another key: built again
+    assert len(calls) == 2
+    assert len(list((starts_cache / "starts").glob("demo-*.npz"))) == 2
+
+
+def test_wrapped_vesicle_from_the_cache_is_the_built_one(starts_cache):
+    m1, c1 = shapes.wrapped_vesicle(2, 0.3, "outside", 0.5)
+    assert len(list((starts_cache / "starts").glob("wrapped_vesicle-*.npz"))) == 1
+    m2, c2 = shapes.wrapped_vesicle(2, 0.3, "outside", 0.5)
+    cache.disable()
+    m3, c3 = shapes.wrapped_vesicle(2, 0.3, "outside", 0.5)   # built afresh
+    for m, c in ((m2, c2), (m3, c3)):
+        np.testing.assert_array_equal(np.asarray(m.vertices), np.asarray(m1.vertices))
+        np.testing.assert_array_equal(np.asarray(m.faces), np.asarray(m1.faces))
+        np.testing.assert_array_equal(c, c1)
+
+
+def test_off_builds_every_time(tmp_path):
+    cache.disable()
+    calls = []
+    build = lambda: (calls.append(1), (np.zeros((3, 3)), np.zeros((1, 3), np.int32), np.zeros(3)))[1]  # noqa: E731
+    cache.start_mesh("demo", {"k": 1}, build)
+    cache.start_mesh("demo", {"k": 1}, build)
+    assert len(calls) == 2 and cache.enabled() is None
+
+
+def test_a_file_in_the_way_warns_and_runs_uncached(tmp_path):
+    (tmp_path / "c").write_text("not a folder")
+    with pytest.warns(cache.CacheWarning, match="cannot be used"):
+        assert cache.enable(tmp_path / "c", compilation=False) is None
+    assert cache.enabled() is None
+
+
+def test_cache_dir_follows_the_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("JAXVESICLE_CACHE_DIR", str(tmp_path / "a"))
+    assert cache.cache_dir() == tmp_path / "a"
+    monkeypatch.delenv("JAXVESICLE_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "x"))
+    assert cache.cache_dir() == tmp_path / "x" / "jaxvesicle"
+
+
+def _info(tmp_path, *extra):
+    env = dict(os.environ, JAXVESICLE_CACHE_DIR=str(tmp_path / "cache"))
+    return subprocess.run([sys.executable, "-m", "jaxvesicle.cli", "info", "--level", "1", "--json", *extra],
+                          env=env, capture_output=True, text=True, timeout=300)
+
+
+def test_cli_uses_the_cache_unless_told_not_to(tmp_path):
+    r = _info(tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "cache" / "xla").is_dir() and (tmp_path / "cache" / "starts").is_dir()
+    tmp_path = tmp_path / "second"
+    r = _info(tmp_path, "--no-cache")
+    assert r.returncode == 0, r.stderr
+    assert not (tmp_path / "cache").exists()
+    r = _info(tmp_path, "--cache-dir", str(tmp_path / "other"))
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "other" / "xla").is_dir() and not (tmp_path / "cache").exists()
