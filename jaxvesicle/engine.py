@@ -153,6 +153,9 @@ class LoopOptions:
         (0: no limit), and e_tol, chi_tol and patience are not used.
       fixed_point_tol, fixed_point_cycles: the equilibrium test's relative change of the
         energy just before consecutive remeshes, and over how many remesh cycles.
+      rebalance: with the ``"map"`` batching over several devices, re-deal the windows to the
+        devices before every block so that each advances as many running windows
+        (`balanced_slots`; the results do not change). False: each window keeps its slot.
     """
 
     block_steps: int = 100
@@ -173,6 +176,7 @@ class LoopOptions:
     test: str = "rate"
     fixed_point_tol: float = 1e-4
     fixed_point_cycles: int = 2
+    rebalance: bool = True
 
     def __post_init__(self):
         if self.test not in TESTS:
@@ -276,6 +280,33 @@ def window_placer(devices, W: int):
 
     sharding = NamedSharding(Mesh(np.array(devices), ("window",)), PartitionSpec("window"))
     return lambda tree: jax.device_put(tree, sharding)
+
+
+def balanced_slots(active, n_devices: int) -> np.ndarray:
+    """``(W,)`` int: the window in each batch slot, so that every device's contiguous share of the
+    slots holds as many of the ``active`` windows (``(W,)`` bool) as the others, give or take one.
+
+    With the ``"map"`` batching a device advances its active windows one after another and
+    skips the others, so a block lasts as long as the device with the most active windows;
+    `run_loop` re-deals the windows to the slots before every block (each window's arithmetic is
+    that of a lone window whatever its slot, so the results do not change). The active windows
+    are dealt round robin over the devices in window order and the inactive ones fill the rest:
+    the deal depends on ``active`` alone (a resumed run deals as the uninterrupted one).
+    """
+    active = np.asarray(active, bool)
+    W = active.size
+    n = max(int(n_devices), 1)
+    if W % n:
+        raise ValueError(f"{W} windows do not split over {n} devices")
+    per = W // n
+    shares = [[] for _ in range(n)]
+    for k, w in enumerate(np.flatnonzero(active)):
+        shares[k % n].append(int(w))
+    rest = iter(np.flatnonzero(~active).tolist())
+    for sh in shares:
+        while len(sh) < per:
+            sh.append(next(rest))
+    return np.array([w for sh in shares for w in sh], int)
 
 
 def window(tree, i: int):
@@ -592,6 +623,8 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
     block = batched_block(integrator, int(opts.block_steps), terms, batching=batching,
                           devices=None if devices is None else tuple(devices), skip_inactive=skip)
     place = window_placer(devices, W)
+    n_dev = 1 if devices is None else len(list(devices))
+    rebalance = skip and n_dev > 1 and opts.rebalance
     t_start = _time.perf_counter()
     tm = dict.fromkeys(LOOP_TIMINGS, 0.0)
     carry = jax.vmap(integrator.init)(state, params)
@@ -621,9 +654,18 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
         p_eff = (dataclasses.replace(params, chi_target=jnp.asarray(eff_used, params.chi_target.dtype))
                  if terms.bias else params)
         active = np.array([s.running for s in status])
-        args = (carry, place(jnp.asarray(faces)), place(p_eff)) + ((place(jnp.asarray(active)),) if skip else ())
-        new_carry, st = block(*args)
-        st = jax.tree_util.tree_map(np.asarray, st)
+        perm = balanced_slots(active, n_dev) if rebalance else None
+        if perm is None or (perm == np.arange(W)).all():
+            args = (carry, place(jnp.asarray(faces)), place(p_eff)) + ((place(jnp.asarray(active)),) if skip else ())
+            new_carry, st = block(*args)
+            st = jax.tree_util.tree_map(np.asarray, st)
+        else:   # each device gets its share of the windows still running (balanced_slots)
+            take = lambda tree, idx: jax.tree_util.tree_map(lambda a: a[idx], tree)  # noqa: E731
+            new_carry, st = block(place(take(carry, perm)), place(jnp.asarray(faces[perm])), place(take(p_eff, perm)),
+                                  place(jnp.asarray(active[perm])))
+            back = np.argsort(perm)
+            new_carry = place(take(new_carry, back))
+            st = jax.tree_util.tree_map(lambda a: np.asarray(a)[back], st)
         t1 = _time.perf_counter()
         if n_blocks == 0:
             compile_s = t1 - t0

@@ -143,3 +143,17 @@ def test_padding_windows_never_run_and_windows_are_spread_over_the_devices():
     rows = U.run_windows(b, route="fire", max_steps=200, block_steps=50, padding=[False, True])
     assert rows[1]["steps"] == 0 and rows[1]["status"].startswith("stopped: padding")
     assert rows[0]["steps"] == 200
+
+
+def test_balanced_slots_deals_the_running_windows_evenly():
+    from jaxvesicle.engine import balanced_slots
+
+    active = np.array([True, False, True, True, False, True, True, False, False, False])
+    perm = balanced_slots(active, 2)
+    assert sorted(perm.tolist()) == list(range(10))       # a permutation
+    shares = perm.reshape(2, 5)
+    assert [int(active[s].sum()) for s in shares] == [3, 2]  # 5 running: 3 and 2, not 5 and 0
+    assert balanced_slots(np.ones(4, bool), 1).tolist() == [0, 1, 2, 3]
+    assert balanced_slots(np.array([True, True, False, False]), 2).tolist() == [0, 2, 1, 3]
+    with pytest.raises(ValueError, match="do not split"):
+        balanced_slots(np.ones(5, bool), 2)
