@@ -1,7 +1,8 @@
 """Write the tables of the docs from their CSV files (docs/data/*.csv).
 
-Every table of docs/validation.md, docs/numerics.md, docs/performance.md and
-docs/lab-notes.md sits between two markers,
+Every table of docs/validation.md, docs/numerics.md, docs/performance.md,
+docs/differentiable.md and docs/lab-notes.md (and the README's speed table) sits
+between two markers,
 
     <!-- BEGIN table:NAME -->
     ...generated: do not edit...
@@ -41,6 +42,9 @@ import sys
 DOCS = pathlib.Path(__file__).resolve().parent
 DATA = DOCS / "data"
 PAGES = ("validation.md", "numerics.md", "performance.md", "lab-notes.md", "differentiable.md")
+"""The docs pages whose every table is generated (the README's marked regions are generated too;
+its other tables are the manual's own)."""
+
 REGION = re.compile(r"<!-- BEGIN table:(?P<name>[\w.-]+) -->\n(?P<body>.*?)<!-- END table:(?P=name) -->",
                     re.S)
 _NUMERIC = re.compile(r"^[*~<>=≈]*[+\-−]?(\d[\d,]*\.?\d*|\.\d+)(e[+\-]?\d+)?\s*(%|x|s|ms)?[*]*$")
@@ -125,8 +129,8 @@ def check() -> list:
     """``"page: name"`` for every region that differs from its CSV (empty: all up to date), and
     every CSV under docs/data that no page uses."""
     problems, used = [], set()
-    for p in PAGES:
-        page = DOCS / p
+    for p in PAGES + ("../README.md",):
+        page = (DOCS / p).resolve()
         if not page.exists():
             continue
         used |= {m["name"] for m in REGION.finditer(page.read_text(encoding="utf-8"))}
@@ -199,9 +203,9 @@ def main(argv=None) -> int:
         if problems:
             print("run: python docs/gen_tables.py", file=sys.stderr)
         return 1 if problems else 0
-    for p in PAGES:
+    for p in PAGES + ("../README.md",):
         if (DOCS / p).exists():
-            stale = update(DOCS / p, write=True)
+            stale = update((DOCS / p).resolve(), write=True)
             if stale:
                 print(f"{p}: rewrote {', '.join(stale)}")
     return 0

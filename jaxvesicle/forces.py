@@ -41,7 +41,7 @@ __all__ = [
     "FORCE_MODES", "bending", "area", "volume", "adhesion", "adhesion_on_particle",
     "autodiff", "bending_from_geometry", "area_from_geometry", "volume_from_geometry",
     "adhesion_from_geometry", "adhesion_on_particle_from_geometry", "unit_vectors",
-    "membrane_from_geometry",
+    "membrane_from_geometry", "total",
 ]
 
 #: the two ways a force can be computed
@@ -215,3 +215,39 @@ def adhesion_on_particle(vertices, faces, center, radius, U, rho):
     check_mesh_arrays(vertices, faces, center=center, where="forces.adhesion_on_particle")
     return adhesion_on_particle_from_geometry(compute_geometry(vertices, faces), vertices,
                                               center, radius, U, rho)
+
+
+def total(vertices, faces, *, kappa_b=None, H0=0.0, kappa_a=None, A0=None, kappa_v=None, V0=None,
+          center=None, radius=None, U=None, rho=None):
+    """The sum of the analytic forces of the given terms in one fused evaluation; ``(V, 3)``.
+
+    Equal to round-off to ``bending(vertices, faces, kappa_b, H0) + area(vertices, faces,
+    kappa_a, A0) + volume(vertices, faces, kappa_v, V0) + adhesion(vertices, faces, center,
+    radius, U, rho)`` (a term is left out when its modulus is None; the adhesion needs all of
+    ``center (3,)``, ``radius``, ``U``, ``rho``), from one `compute_geometry` and one scatter
+    for every per-corner term (`membrane_from_geometry`): what the integrators use
+    (`dynamics.compute_forces`). Summing the four public functions in one ``jax.jit`` costs
+    more (docs/performance.md, "The fused force and the per-term sum").
+
+    Args:
+      vertices: ``(V, 3)`` [length]; faces: ``(F, 3)`` int32.
+      kappa_b, H0: bending modulus [energy] and spontaneous curvature [1/length].
+      kappa_a, A0 / kappa_v, V0: area / volume penalty moduli [energy] and targets.
+      center, radius, U, rho: one particle's centre, radius, adhesion strength [energy/area]
+        and Morse range [length] (eq. 14, the vertex rule).
+    """
+    check_mesh_arrays(vertices, faces, where="forces.total")
+    parts = (center, radius, U, rho)
+    if any(v is not None for v in parts) and any(v is None for v in parts):
+        raise ValueError("forces.total: the adhesion needs center, radius, U and rho together")
+    geom = compute_geometry(vertices, faces)
+    w = direct = None
+    if center is not None:
+        check_mesh_arrays(vertices, center=center, where="forces.total")
+        rhat, dist = unit_vectors(vertices, center)
+        d = dist - radius
+        w = _E.morse(d, U, rho)
+        direct = (_E.morse_derivative(d, U, rho) * geom.vertex_area)[:, None] * rhat
+    fx = membrane_from_geometry(geom, vertices, faces, kappa_b=kappa_b, H0=H0, kappa_a=kappa_a, A0=A0,
+                                kappa_v=kappa_v, V0=V0, area_weights=w)
+    return fx if direct is None else fx - direct

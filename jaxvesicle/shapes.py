@@ -301,6 +301,14 @@ def _arc_points(arcs, n=3000):
     return p
 
 
+def _arcs_area(arcs):
+    """Area of the surface swept about the z axis by circle arcs of `_wrapped_arcs` (exact: the
+    zone of each arc, ``2 pi a |r_c (a1 - a0) + a (sin a1 - sin a0)|`` for centre ``(r_c, z_c)``
+    and radius ``a``, the arcs staying at r >= 0)."""
+    return float(sum(2.0 * np.pi * rad * abs(cen[0] * (a1 - a0) + rad * (np.sin(a1) - np.sin(a0)))
+                     for cen, rad, a0, a1 in arcs))
+
+
 def _profile_chi(p, zc, radius, rho):
     """Wrapping fraction of the surface swept by the polyline ``p`` under the Morse
     well: the package's Morse kernel and chi normalisation (`energies.morse`,
@@ -367,7 +375,7 @@ def wrapped_profile(radius: float, side: str, chi: float, *, fillet: float | Non
 
     def small(rv, angle):
         g = _wrapped_arcs(radius, side, angle, fillet, rv)
-        return g is None or _profile_reduced_volume(*_arc_points(g[0]).T)[1] < area
+        return g is None or _arcs_area(g[0]) < area
 
     last = []   # the previous angle's vesicle radius: the next one is near it
 
@@ -382,7 +390,7 @@ def wrapped_profile(radius: float, side: str, chi: float, *, fillet: float | Non
             else:
                 hi = rv
         g = _wrapped_arcs(radius, side, angle, fillet, hi)
-        if g is None or abs(_profile_reduced_volume(*_arc_points(g[0]).T)[1] / area - 1.0) > 1e-6:
+        if g is None or abs(_arcs_area(g[0]) / area - 1.0) > 1e-6:
             return None  # no vesicle radius gives the area with this rim
         last[:] = [hi]
         return g[0], g[1], hi

@@ -123,3 +123,24 @@ def test_force_functions_trace_once():
     for k in (0.01, 0.1):
         all_forces(x, k, 1.0, 2.0 * k, jnp.array([0.0, 0, 1.3 + k]), 0.2).block_until_ready()
     assert len(n) == 1
+
+
+def test_total_is_the_sum_of_the_public_terms():
+    from jaxvesicle import forces as Fo
+    from jaxvesicle.mesh import icosphere
+
+    m = icosphere(2)
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(np.asarray(m.vertices) * (1 + 0.03 * rng.standard_normal((m.n_vertices, 1))))
+    f = jnp.asarray(m.faces)
+    c = jnp.asarray([0.0, 0.0, 1.25])
+    kw = dict(kappa_b=0.01, H0=0.1, kappa_a=1.0, A0=12.0, kappa_v=2.0, V0=4.0, center=c, radius=0.3, U=0.2,
+              rho=0.05)
+    ref = (Fo.bending(x, f, 0.01, 0.1) + Fo.area(x, f, 1.0, 12.0) + Fo.volume(x, f, 2.0, 4.0)
+           + Fo.adhesion(x, f, c, 0.3, 0.2, 0.05))
+    got = jax.jit(lambda x: Fo.total(x, f, **kw))(x)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(ref))))
+    np.testing.assert_allclose(Fo.total(x, f, kappa_a=1.0, A0=12.0), Fo.area(x, f, 1.0, 12.0), rtol=1e-13)
+    assert float(jnp.max(jnp.abs(ref))) > 1e-3          # the adhesion acts: the particle is in range
+    with pytest.raises(ValueError, match="center, radius, U and rho together"):
+        Fo.total(x, f, center=c, radius=0.3)
