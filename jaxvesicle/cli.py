@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import math
@@ -287,6 +288,32 @@ def _cmd_landscape(args) -> int:
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    from . import sweep
+    from .landscape import DEFAULTS
+
+    grid = {a: getattr(args, a) for a in sweep.SWEEP_AXES if getattr(args, a, None) is not None}
+    options = {k: getattr(args, k) for k in DEFAULTS
+               if k not in sweep.SWEEP_AXES and getattr(args, k, None) is not None}
+    say = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    summary = sweep.run_sweep(args.out, grid, options, scheduler=args.scheduler, workers=args.workers,
+                              devices=args.devices, overwrite=args.overwrite, connect_timeout=args.scheduler_timeout,
+                              progress=say)
+    if not args.quiet:
+        w = max(len(t["task"]) for t in summary["tasks"])
+        print(f"{'task':<{w}}  {'action':<8} {'converged':>9} {'wall_s':>7}")
+        for t in summary["tasks"]:
+            conv = "" if t["windows"] is None else f"{t['converged']}/{t['windows']}"
+            wall = "" if t["wall_s"] is None else f"{t['wall_s']:.0f}"
+            print(f"{t['task']:<{w}}  {t['action']:<8} {conv:>9} {wall:>7}")
+        print(f"wrote {args.out}/sweep.csv ({summary['rows']} rows), sweep.json, sweep.png; one folder per task")
+    for t in summary["tasks"]:
+        if t["action"] == "failed":
+            print(f"jaxvesicle: sweep task {t['task']} failed: {t['error']}; rerun the same command to retry it "
+                  f"(finished tasks are skipped)", file=sys.stderr)
+    return 5 if summary["failed"] else 0
+
+
 def _cmd_scenes(args) -> int:
     from .scenes import SCENE_DIR, shipped_scenes
 
@@ -454,64 +481,66 @@ def build_parser() -> argparse.ArgumentParser:
     def by_preset(get) -> str:
         return "default: the preset's (" + ", ".join(f"{n}: {get(pr)}" for n, pr in PRESETS.items()) + ")"
 
-    pl = sub.add_parser("landscape", help="umbrella windows over chi: the energy landscape (Fig. 3)",
-                        formatter_class=fmt)
-    pl.add_argument("--radius", type=float, help=f"particle radius R_p [length]; default {LD['radius']}")
-    pl.add_argument("--side", choices=["outside", "inside"],
+    # the model options of a landscape, shared by `landscape` and `sweep` (argparse parents)
+    lo = argparse.ArgumentParser(add_help=False, formatter_class=fmt)
+    lo.add_argument("--radius", type=float, help=f"particle radius R_p [length]; default {LD['radius']}")
+    lo.add_argument("--side", choices=["outside", "inside"],
                     help=f"particle outside (C_r > 0) or inside; default {LD['side']}")
-    pl.add_argument("--particles", type=int, choices=[1, 2],
+    lo.add_argument("--particles", type=int, choices=[1, 2],
                     help=f"1 or 2: two particles with the same target (Figs. 4-5; adds the column distance); "
                          f"default {LD['particles']}")
-    pl.add_argument("--particle-frame", dest="particle_frame", choices=["body", "space"],
+    lo.add_argument("--particle-frame", dest="particle_frame", choices=["body", "space"],
                     help="two particles: space (free, with excluded volume: the paper's) or body (held at "
                          "their start, 90 degrees apart); default: space")
-    pl.add_argument("--level", type=int, help=f"icosphere level; default {LD['level']}")
-    pl.add_argument("--targets", help="chi* list '0.1,0.5' or range 'start:stop:step' [dimensionless]; "
+    lo.add_argument("--level", type=int, help=f"icosphere level; default {LD['level']}")
+    lo.add_argument("--targets", help="chi* list '0.1,0.5' or range 'start:stop:step' [dimensionless]; "
                                       f"default {LD['targets']}")
-    pl.add_argument("--dtype", choices=["float64", "float32"], help=f"float dtype; default {LD['dtype']}")
-    pl.add_argument("--preset", choices=["equilibrium", "paper"],
+    lo.add_argument("--dtype", choices=["float64", "float32"], help=f"float dtype; default {LD['dtype']}")
+    lo.add_argument("--preset", choices=["equilibrium", "paper"],
                     help="equilibrium: normal forces, triangle-quadrature adhesion, exact gradient, "
                          "FIRE, converged = |f.n|/A < f-tol and the pre-remesh energy flat over two remeshes; "
                          "paper: vertex Morse (eq. 14), full 3-D analytic forces, forward Euler, energy-rate "
                          "test (the paper's dynamics, not an equilibrium). The options that say so default to "
                          f"the preset's; default {LD['preset']}")
-    pl.add_argument("--adhesion", choices=list(ADHESION_RULES),
+    lo.add_argument("--adhesion", choices=list(ADHESION_RULES),
                     help="vertex (eq. 14) or quadN: each triangle by an N-point rule; "
                          + by_preset(lambda pr: pr.adhesion_rule))
-    pl.add_argument("--forces", choices=["normal", "full"],
+    lo.add_argument("--forces", choices=["normal", "full"],
                     help="membrane forces projected on the vertex normals, or full 3-D; "
                          + by_preset(lambda pr: "normal" if pr.normal_forces else "full"))
-    pl.add_argument("--test", choices=["equilibrium", "rate"],
+    lo.add_argument("--test", choices=["equilibrium", "rate"],
                     help="the convergence test; " + by_preset(lambda pr: pr.test))
-    pl.add_argument("--f-tol", type=float,
+    lo.add_argument("--f-tol", type=float,
                     help="normal force density max|f.n|/A of a converged window [energy/length^3]; "
                          + by_preset(lambda pr: f"{pr.f_tol:g}" if math.isfinite(pr.f_tol) else "not tested"))
-    pl.add_argument("--force-mode", choices=["analytic", "autodiff"],
+    lo.add_argument("--force-mode", choices=["analytic", "autodiff"],
                     help="analytic (eqs. 8-16) or autodiff (exact gradient); " + by_preset(lambda pr: pr.force_mode))
-    pl.add_argument("--route", choices=list(PARTICLE_ROUTES),
+    lo.add_argument("--route", choices=list(PARTICLE_ROUTES),
                     help="fire or euler; " + by_preset(lambda pr: pr.route))
-    pl.add_argument("--max-steps", type=int, help=f"step budget per window [steps]; default {LD['max_steps']}")
-    pl.add_argument("--block-steps", type=int, help=f"steps per jitted block [steps]; default {LD['block_steps']}")
-    pl.add_argument("--remesh-every", type=int,
+    lo.add_argument("--max-steps", type=int, help=f"step budget per window [steps]; default {LD['max_steps']}")
+    lo.add_argument("--block-steps", type=int, help=f"steps per jitted block [steps]; default {LD['block_steps']}")
+    lo.add_argument("--remesh-every", type=int,
                     help="blocks between remeshes (rate test), or the most blocks a window goes unrelaxed "
                          "(equilibrium test) [blocks]; "
                          + by_preset(lambda pr: f"{pr.remesh_every}" + (", x4 per level above 4" if pr.test ==
                                                                         "equilibrium" else "")))
-    pl.add_argument("--k-chi", type=float, help=f"umbrella stiffness [energy]; default {LD['k_chi']}")
-    pl.add_argument("--e-tol", type=float, help=f"energy-rate tolerance [1/time]; default {LD['e_tol']}")
-    pl.add_argument("--ramp", type=float,
+    lo.add_argument("--k-chi", type=float, help=f"umbrella stiffness [energy]; default {LD['k_chi']}")
+    lo.add_argument("--e-tol", type=float, help=f"energy-rate tolerance [1/time]; default {LD['e_tol']}")
+    lo.add_argument("--ramp", type=float,
                     help="largest change of a window's effective target per block [dimensionless]; default "
                          "by route: " + ", ".join(f"{k} {v:g}" for k, v in DEFAULT_RAMP.items()))
-    pl.add_argument("--kappa-a", type=float, help=f"area modulus kappa_a [energy]; default {LD['kappa_a']} (Table 1)")
-    pl.add_argument("--dt", type=float,
+    lo.add_argument("--kappa-a", type=float, help=f"area modulus kappa_a [energy]; default {LD['kappa_a']} (Table 1)")
+    lo.add_argument("--dt", type=float,
                     help="time step [time]; default 0.01 (Table 1; FIRE starts there and grows it)")
-    pl.add_argument("--start", choices=["touching", "wrapped"],
+    lo.add_argument("--start", choices=["touching", "wrapped"],
                     help="wrapped: each window starts wrapped to its chi*; touching: the unit sphere touching "
                          "the particle, the bias wraps it (docs/landscapes_paper_discretisation.md); default: "
                          "wrapped for one particle, touching for two")
-    pl.add_argument("--repair-inverted", action="store_true", default=None,
+    lo.add_argument("--repair-inverted", action="store_true", default=None,
                     help="remesh a window whose block ended with inverted triangles and go on if that "
                          "repairs them (default off: the window stops; docs/numerics.md)")
+    pl = sub.add_parser("landscape", help="umbrella windows over chi: the energy landscape (Fig. 3)",
+                        formatter_class=fmt, parents=[lo])
     pl.add_argument("--out", default="runs/landscape", help="output folder")
     pl.add_argument("--resume", action="store_true", help="continue the run in --out from run.h5")
     pl.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
@@ -521,6 +550,38 @@ def build_parser() -> argparse.ArgumentParser:
                          "an accelerator (the default job: 100 s against 154 s on one device, 2-core CPU)")
     pl.add_argument("--quiet", action="store_true", help="no progress bar and no table")
     pl.set_defaults(func=_cmd_landscape)
+
+    from .sweep import DEVICE_CHOICES
+
+    ps = sub.add_parser("sweep", help="a grid of landscapes (radius, side, u, level), each a task on Dask "
+                                      "distributed; reruns skip finished tasks", formatter_class=fmt,
+                        parents=[copy.deepcopy(lo)], conflict_handler="resolve")  # a copy: "resolve" edits it
+    ps.add_argument("--radius", type=float, nargs="+",
+                    help=f"grid: particle radii R_p [length]; default {LD['radius']}")
+    ps.add_argument("--side", nargs="+", choices=["outside", "inside"],
+                    help=f"grid: particle sides, outside and/or inside; default {LD['side']}")
+    ps.add_argument("--u", type=float, nargs="+",
+                    help=f"grid: reduced adhesions u, U = u kappa_b / R_p^2 [dimensionless]; default {LD['u']}")
+    ps.add_argument("--level", type=int, nargs="+", help=f"grid: icosphere levels; default {LD['level']}")
+    ps.add_argument("--out", default="runs/sweep",
+                    help="the sweep's folder: one landscape folder per task (R0.3_outside_u2_L4), sweep.csv, "
+                         "sweep.json, sweep.png")
+    ps.add_argument("--scheduler",
+                    help="address of a running Dask scheduler (tcp://HOST:8786), whose workers run the tasks "
+                         "and see --out; default: a LocalCluster on this machine")
+    ps.add_argument("--scheduler-timeout", type=float, default=10.0,
+                    help="how long to wait for --scheduler to answer [s]")
+    ps.add_argument("--workers", type=int,
+                    help="worker processes of the LocalCluster [processes], each pinned to an equal share of "
+                         "the cores; default 1 (one landscape at a time, sharded over every core)")
+    ps.add_argument("--devices", choices=list(DEVICE_CHOICES), default="auto",
+                    help="each task's devices, as `landscape --devices`, resolved in its worker: 'auto' is "
+                         "one XLA CPU device per core of the worker's share, one device on an accelerator")
+    ps.add_argument("--overwrite", action="store_true",
+                    help="start every task over (each task folder's run removed first); without it finished "
+                         "tasks are skipped and interrupted ones resumed")
+    ps.add_argument("--quiet", action="store_true", help="no progress lines and no table")
+    ps.set_defaults(func=_cmd_sweep)
 
     prun = sub.add_parser("run", help="run a scene file or a shipped scene (see `jaxvesicle scenes`)",
                           formatter_class=fmt)
@@ -574,6 +635,8 @@ EXIT_CODES = {0: "done", 2: "refused before running: a bad option, scene or mesh
                             "or holds a run, a locked folder, a damaged or mismatched run.h5 on --resume",
               3: "a run diverged", 4: "the file system failed a read or write (full disk, read-only, no "
                                       "permission, I/O error); the last good checkpoint is intact",
+              5: "jaxvesicle sweep: a task failed (each named on stderr with its error; the finished tasks are "
+                 "in sweep.csv); rerun the same command to retry it",
               130: "SIGINT", 143: "SIGTERM"}
 """The exit status of `main` and what each means (one line on stderr says which and how to go on)."""
 
@@ -623,7 +686,7 @@ def _show_warning(original):
 
 def main(argv=None) -> int:
     """Run the command line; the exit status is one of `EXIT_CODES`: 0 ok, 2 refused (bad input),
-    3 a run diverged, 4 a file-system fault, 130 SIGINT, 143 SIGTERM."""
+    3 a run diverged, 4 a file-system fault, 5 a sweep's task failed, 130 SIGINT, 143 SIGTERM."""
     import shlex
     import signal
     import threading
@@ -658,6 +721,9 @@ def main(argv=None) -> int:
         if h5 is not None:
             how = (f"every completed block is in {h5} (written atomically); "
                    f"resume with --resume --out {shlex.quote(args.out)}")
+        elif getattr(args, "command", None) == "sweep":
+            how = ("each task's completed blocks are in its folder's run.h5; rerun the same command: finished "
+                   "tasks are skipped, interrupted ones resume")
         elif hasattr(args, "resume"):
             how = f"stopped before the first checkpoint, so {args.out} holds nothing to resume; run it again"
         else:

@@ -21,7 +21,7 @@ from .driver import relax_checkpoint_keys
 from .dynamics import ENERGY_NAMES
 from .engine import STATS_NAMES
 
-__all__ = ["device_slots", "LANDSCAPE_COLUMNS", "TWO_PARTICLE_COLUMNS", "ONE_PARTICLE_COLUMNS", "DEFAULTS", "LandscapeConfig",
+__all__ = ["landscape_complete", "device_slots", "LANDSCAPE_COLUMNS", "TWO_PARTICLE_COLUMNS", "ONE_PARTICLE_COLUMNS", "DEFAULTS", "LandscapeConfig",
            "parse_targets", "run_landscape"]
 
 LANDSCAPE_COLUMNS = ["chi_target", "chi", "E_total", "E_bending", "E_area", "E_volume", "E_adhesion",
@@ -78,6 +78,21 @@ def _in_target_order(info: dict, slot_of) -> dict:
 
 RESUME_KEYS = tuple(k for k in relax_checkpoint_keys if k != "history") + tuple(f"stats_{k}" for k in STATS_NAMES)
 """The state datasets of run.h5 a landscape resumes from (`io.check_resume` ``required``)."""
+
+
+def landscape_complete(out) -> bool:
+    """Whether the folder ``out`` holds a finished landscape: `run_landscape` wrote its last
+    outputs, the final table into ``run.h5`` (`io.read_table` finds it) and then ``landscape.png``
+    (``landscape.csv`` before both). An interrupted run has at most its checkpoints in run.h5
+    (no table) and is resumed with ``resume=True``; a run.h5 that is damaged raises
+    `io.RunFileError` (it is never taken for finished).
+    """
+    out = os.fspath(out)
+    h5 = os.path.join(out, "run.h5")
+    if not os.path.isfile(h5):
+        return False
+    return (io.read_table(h5) is not None and os.path.isfile(os.path.join(out, "landscape.csv"))
+            and os.path.isfile(os.path.join(out, "landscape.png")))
 
 
 def run_landscape(out: str, config: LandscapeConfig | None = None, *, resume: bool = False,

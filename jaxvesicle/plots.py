@@ -9,7 +9,7 @@ import numpy as np
 
 from ._atomic import atomic_path
 
-__all__ = ["plot_landscape", "plot_mesh", "plot_timeseries"]
+__all__ = ["plot_landscape", "plot_sweep", "plot_mesh", "plot_timeseries"]
 
 
 def _plt():
@@ -52,6 +52,42 @@ def plot_landscape(rows: list, path, *, title: str = "") -> None:
     axes[0].legend(fontsize=8)
     if title:
         fig.suptitle(title)
+    fig.tight_layout()
+    try:
+        _save(fig, path)
+    finally:
+        plt.close(fig)
+
+
+def plot_sweep(rows: list, path, *, title: str = "") -> None:
+    """A sweep's landscapes on one figure: normalised total and bending energy against the
+    reached chi, one line per task (`sweep.run_sweep`'s sweep.png).
+
+    ``rows``: sweep.csv's rows (dicts with ``task, chi, E_total_norm, E_bending_norm,
+    converged``), any order; converged windows are filled markers, the others open. No rows:
+    the axes alone, titled "no finished task".
+    """
+    plt = _plt()
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
+    colors = plt.get_cmap("tab10" if len(tasks) <= 10 else "viridis")
+    for k, task in enumerate(tasks):
+        mine = sorted((r for r in rows if r["task"] == task), key=lambda r: float(r["chi"]))
+        chi = np.array([float(r["chi"]) for r in mine])
+        ok = np.array([str(r["converged"]) == "True" for r in mine])
+        color = colors(k if len(tasks) <= 10 else k / max(len(tasks) - 1, 1))
+        for ax, key in ((axes[0], "E_total_norm"), (axes[1], "E_bending_norm")):
+            e = np.array([float(r[key]) for r in mine])
+            ax.plot(chi, e, "-", color=color, lw=1, label=task)
+            ax.plot(chi[ok], e[ok], "o", color=color, ms=4)
+            ax.plot(chi[~ok], e[~ok], "o", mfc="none", color=color, ms=4)
+    for ax, lab in ((axes[0], r"$E_{total}/8\pi\kappa_b$"), (axes[1], r"$E_b/8\pi\kappa_b$")):
+        ax.set_xlabel(r"$\chi_{eff}$")
+        ax.set_ylabel(lab)
+        ax.set_xlim(0, 1)
+    if tasks:
+        axes[0].legend(fontsize=7, title="open: not converged", title_fontsize=7)
+    fig.suptitle(title if tasks else (title + ": no finished task" if title else "no finished task"))
     fig.tight_layout()
     try:
         _save(fig, path)

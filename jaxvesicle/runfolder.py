@@ -35,7 +35,7 @@ import warnings
 
 __all__ = ["RunFolderError", "LockError", "StaleLockWarning", "RUN_MARKERS", "RUN_OUTPUTS", "LOCK_NAME",
            "MAX_NAME_LENGTH", "check_folder_name", "safe_folder_name", "default_out", "check_out", "check_start",
-           "run_files", "run_folder"]
+           "run_files", "run_folder", "folder_lock"]
 
 LOCK_NAME = ".jaxvesicle.lock"
 """The lock file of a folder being written (JSON: ``pid``, ``host``, ``started``, ``command``)."""
@@ -282,6 +282,28 @@ def run_folder(out, *, resume: bool = False, overwrite: bool = False, resumable:
                 raise RunFolderError(f"{out} already holds a run ({', '.join(found)}). Fix: {ways} (its files "
                                      f"are removed), or give another --out")
             _clear_outputs(out)
+        yield out
+    finally:
+        lock.release()
+
+
+@contextlib.contextmanager
+def folder_lock(out):
+    """Hold the lock of the folder ``out`` (`LOCK_NAME`, as `run_folder` takes it) for the block;
+    yields its path. For a folder that is not itself a run's (``jaxvesicle sweep``'s, whose tasks
+    lock their own subfolders): it checks ``out`` (`check_out`) and makes it, and removes nothing.
+
+    Raises:
+      RunFolderError: ``out`` is a file or lies under one.
+      LockError: another live process holds the lock, or the lock names another host.
+    Warns:
+      StaleLockWarning: the lock was left by a process that is gone (taken over).
+    """
+    out = check_out(out)
+    os.makedirs(out, exist_ok=True)
+    lock = _Lock(out)
+    lock.acquire()
+    try:
         yield out
     finally:
         lock.release()

@@ -31,7 +31,8 @@ UNITS_NOTE = ("reduced units: lengths in the units of the vertices (R_v = 1 in t
               "the euler route, fictitious for fire and precond); *_norm energies are divided by 8 pi kappa_b")
 """What the units of a sidecar mean (its ``units`` entry)."""
 
-UNITS = {"remeshes": "count", "chi_vertex": "dimensionless", "status": "text"}
+UNITS = {"remeshes": "count", "chi_vertex": "dimensionless", "status": "text", "task": "text", "radius": "length",
+         "side": "text", "u": "dimensionless", "level": "index"}
 """Units of the table columns that the run file's `io.UNITS` does not name."""
 
 DESCRIPTIONS = {
@@ -65,8 +66,13 @@ DESCRIPTIONS = {
     "area": "membrane area A",
     "volume": "enclosed volume V",
     "energy_rate": "|E(t) - E(t - T_block)| / (|E(t)| T_block): the relative energy change per unit time",
+    "task": "the sweep's task: the name of its landscape's folder inside the sweep's folder",
+    "radius": "particle radius R_p",
+    "side": "outside (C_r = +R_p) or inside (C_r = -R_p): where the particle sits",
+    "u": "reduced adhesion u; U = u kappa_b / R_p^2",
+    "level": "icosphere level of the membrane mesh (20 4^L triangles)",
 }
-"""Description of every column of landscape.csv and timeseries.csv (patterns: `_PATTERNS`)."""
+"""Description of every column of landscape.csv, timeseries.csv and sweep.csv (patterns: `_PATTERNS`)."""
 
 _PATTERNS = ((re.compile(r"chi_(\d+)$"), "wrapping fraction of particle {0} (0-based; empty before it enters)"),
              (re.compile(r"center_([xyz])$"), "{0} coordinate of the particle's centre (body frame: fixed)"))
