@@ -165,7 +165,7 @@ def task_state(folder, config: LandscapeConfig) -> str:
 
     Raises:
       io.RunFileError: run.h5 is damaged, of another job, or written with other options
-        (`io.check_resume`).
+        (`io.check_resume`); the message names the folder.
       SweepError: the folder holds a run's files but no run.h5.
     """
     from .landscape import RESUME_KEYS, landscape_complete
@@ -178,7 +178,12 @@ def task_state(folder, config: LandscapeConfig) -> str:
     if not os.path.isfile(h5):
         raise SweepError(f"{folder} holds {', '.join(found)} but no run.h5, so it can be neither resumed nor "
                          f"skipped. Fix: rerun with --overwrite (every task starts over), or remove {folder}")
-    io.check_resume(h5, "landscape", dataclasses.asdict(config), required=RESUME_KEYS)
+    try:
+        io.check_resume(h5, "landscape", dataclasses.asdict(config), required=RESUME_KEYS)
+    except io.RunFileError as err:
+        raise io.RunFileError(f"sweep task folder {folder} can be neither resumed nor skipped: {err}. For a "
+                              f"sweep: rerun with the options that made it, give another --out, or --overwrite "
+                              f"to start every task over") from None
     return "finished" if landscape_complete(folder) else "unfinished"
 
 
@@ -322,6 +327,8 @@ def run_sweep(out, grid: dict | None = None, options: dict | None = None, *, sch
         raise SweepError(f"--workers must be a whole number >= 1, got {workers!r}")
     if not (isinstance(connect_timeout, (int, float)) and math.isfinite(connect_timeout) and connect_timeout > 0):
         raise SweepError(f"--scheduler-timeout must be a positive number of seconds, got {connect_timeout!r}")
+    if scheduler is None:
+        _core_sets(workers)  # refuses more workers than cores before anything is made
     distributed = _distributed()
     with runfolder.folder_lock(out) as out:
         found = runfolder.run_files(out)
