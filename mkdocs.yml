@@ -81,6 +81,7 @@ nav:
       - equilibrium: api/equilibrium.md
       - umbrella: api/umbrella.md
       - landscape: api/landscape.md
+      - sweep: api/sweep.md
       - scenes: api/scenes.md
       - shapes: api/shapes.md
       - remesh: api/remesh.md

@@ -260,14 +260,16 @@ def _local_env(k: int, extra: dict | None) -> dict:
     return env
 
 
-def _connect(distributed, scheduler, n_workers, timeout, worker_env):
+def _connect(distributed, scheduler, n_workers, timeout, worker_env, pin=True):
     """``(client, cluster, core_sets)``: a client of the scheduler at ``scheduler``, or of a new
-    LocalCluster of ``n_workers`` pinned workers (``cluster`` then to be closed too)."""
+    LocalCluster of ``n_workers`` workers, pinned to their cores unless not ``pin`` (``cluster``
+    then to be closed too; ``core_sets`` None when unpinned)."""
     if scheduler is None:
-        core_sets = _core_sets(n_workers)
+        core_sets = _core_sets(n_workers) if pin else None
+        k = len(core_sets[0]) if pin else len(_core_sets(1)[0])
         cluster = distributed.LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
                                            dashboard_address=None, silence_logs=logging.ERROR,
-                                           env=_local_env(len(core_sets[0]), worker_env))
+                                           env=_local_env(k, worker_env))
         return distributed.Client(cluster), cluster, core_sets
     try:
         client = distributed.Client(scheduler, timeout=timeout)
@@ -286,7 +288,8 @@ def _read_rows(task: SweepTask, folder: str) -> list:
 
 def run_sweep(out, grid: dict | None = None, options: dict | None = None, *, scheduler: str | None = None,
               workers: int | None = None, devices: str = "auto", overwrite: bool = False,
-              connect_timeout: float = 10.0, worker_env: dict | None = None, progress=None) -> dict:
+              connect_timeout: float = 10.0, worker_env: dict | None = None, pin_workers: bool = True,
+              progress=None) -> dict:
     """Run every landscape of the grid as a task into ``out/<task>``; merge them into ``out/sweep.csv``.
 
     Args:
@@ -302,6 +305,9 @@ def run_sweep(out, grid: dict | None = None, options: dict | None = None, *, sch
         are skipped and interrupted ones resumed.
       connect_timeout: seconds to wait for ``scheduler`` to answer.
       worker_env: extra environment of the LocalCluster's workers (e.g. a JAX compilation cache).
+      pin_workers: pin each LocalCluster worker to its share of the cores (the default); False
+        leaves every worker on every core, each with one XLA device per core (what
+        benchmarks/sweep_workers.py compares against: the workers then oversubscribe the cores).
       progress: called with one line (str) when the sweep starts and as each task ends.
 
     Returns:
@@ -344,7 +350,7 @@ def run_sweep(out, grid: dict | None = None, options: dict | None = None, *, sch
         cluster_name = None
         if todo:
             client, cluster, core_sets = _connect(distributed, scheduler, min(workers, len(todo)), connect_timeout,
-                                                  worker_env)
+                                                  worker_env, pin_workers)
             cluster_name = scheduler or f"LocalCluster({min(workers, len(todo))} workers)"
             try:
                 say(f"sweep: {len(todo)} of {len(tasks)} tasks to run on {cluster_name} "
