@@ -59,8 +59,8 @@ excluded; landscape: the whole run, compiles included), ``note``."""
 GOAL = 0.05
 """Issue #24: a window-step in a batch of 64 at level 5 costs at most 0.05x the lone CPU window-step."""
 
-DEFAULT_BASELINE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "docs", "data",
-                                "gpu_cpu_baseline.csv")
+DEFAULT_BASELINE = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "docs", "data",
+                                "gpu_cpu_baseline.csv"))
 
 
 def read_baseline(path) -> dict:

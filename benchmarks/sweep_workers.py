@@ -26,13 +26,15 @@ import tempfile
 import time
 
 
+DOCS_DATA = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "docs", "data"))
+
+
 def main(argv=None) -> list:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tasks", type=int, default=2)
     ap.add_argument("--level", type=int, default=3)
     ap.add_argument("--max-steps", type=int, default=400)
-    ap.add_argument("--csv", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "docs", "data",
-                                                  "sweep_workers.csv"))
+    ap.add_argument("--csv", default=os.path.join(DOCS_DATA, "sweep_workers.csv"))
     a = ap.parse_args(argv)
     from jaxvesicle import sweep
     from jaxvesicle.umbrella import cpu_core_count
@@ -45,15 +47,17 @@ def main(argv=None) -> list:
             (f"{cores} workers, unpinned", cores, False)]
     load0 = os.getloadavg()[0]
     rows = []
-    print("| sweep | tasks | wall s | task wall s (median) | cores per task | devices per task |\n|---|---:|---:|---:|---:|---:|")
+    print("| sweep | tasks | wall s | task wall s (median) | cores per task | devices per task |\n"
+          "|---|---:|---:|---:|---:|---:|")
     for name, workers, pin in ways:
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
             rec = sweep.run_sweep(os.path.join(tmp, "sw"), grid, options, workers=workers, pin_workers=pin)
             wall = time.perf_counter() - t0
         ts = [t["wall_s"] for t in rec["tasks"]]
-        r = {"sweep": name, "tasks": len(ts), "wall s": f"{wall:.1f}", "task wall s (median)": f"{statistics.median(ts):.1f}",
-             "cores per task": rec["tasks"][0]["cores"], "devices per task": rec["tasks"][0]["devices"]}
+        r = {"sweep": name, "tasks": len(ts), "wall s": f"{wall:.1f}",
+             "task wall s (median)": f"{statistics.median(ts):.1f}", "cores per task": rec["tasks"][0]["cores"],
+             "devices per task": rec["tasks"][0]["devices"]}
         rows.append(r)
         print("| " + " | ".join(str(v) for v in r.values()) + " |", flush=True)
     with open(a.csv, "w", newline="") as fh:

@@ -21,7 +21,8 @@ from .driver import relax_checkpoint_keys
 from .dynamics import ENERGY_NAMES
 from .engine import STATS_NAMES
 
-__all__ = ["landscape_complete", "device_slots", "LANDSCAPE_COLUMNS", "TWO_PARTICLE_COLUMNS", "ONE_PARTICLE_COLUMNS", "DEFAULTS", "LandscapeConfig",
+__all__ = ["landscape_complete",
+           "device_slots", "LANDSCAPE_COLUMNS", "TWO_PARTICLE_COLUMNS", "ONE_PARTICLE_COLUMNS", "DEFAULTS", "LandscapeConfig",
            "parse_targets", "run_landscape"]
 
 LANDSCAPE_COLUMNS = ["chi_target", "chi", "E_total", "E_bending", "E_area", "E_volume", "E_adhesion",
