@@ -292,6 +292,10 @@ def run_sweep(out, grid: dict | None = None, options: dict | None = None, *, sch
               progress=None) -> dict:
     """Run every landscape of the grid as a task into ``out/<task>``; merge them into ``out/sweep.csv``.
 
+    The LocalCluster's workers are new processes (multiprocessing's spawn), which import the
+    calling script again: call this from a script under ``if __name__ == "__main__":`` (the
+    ``jaxvesicle`` command is), as for any Dask LocalCluster or multiprocessing pool.
+
     Args:
       out: the sweep's folder (locked while the sweep runs, `runfolder.folder_lock`; a landscape's
         own folder is refused).

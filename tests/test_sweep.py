@@ -155,3 +155,13 @@ def test_sweep_without_dask_exits_2_with_the_pip_command(tmp_path, monkeypatch, 
     err = capsys.readouterr().err
     assert "not installed" in err and 'pip install "jaxvesicle[cluster]"' in err
     assert not (tmp_path / "sw").exists()
+
+
+def test_plot_sweep_draws_a_line_per_task_and_an_empty_sweep(tmp_path):
+    from jaxvesicle.plots import plot_sweep
+
+    rows = [{"task": t, "chi": c, "E_total_norm": 1 + c, "E_bending_norm": 1 + 2 * c, "converged": c < 0.5}
+            for t in ("A", "B") for c in (0.3, 0.6)]
+    plot_sweep(rows, tmp_path / "s.png", title="two")
+    plot_sweep([], tmp_path / "empty.png", title="none")   # every task failed: the axes alone
+    assert (tmp_path / "s.png").stat().st_size > 0 and (tmp_path / "empty.png").stat().st_size > 0
