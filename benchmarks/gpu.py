@@ -27,9 +27,12 @@ Every batch row is compared with the lone window of its level on the same device
 issue #24: a window-step in a batch of 64 at level 5 at most 0.05x the lone CPU window-step
 (``goal`` column).
 
-Time: the full setting compiles 12 blocks and runs the landscape; ``--budget-s`` (default 270 s)
+Time: the full setting compiles 12 blocks and runs the landscape; ``--budget-s`` (default 240 s)
 skips what is left once it is spent (rows ``skipped: budget``), levels 4 and 5 first, then the
-landscape, then level 6, so the command ends within 5 minutes even where compiling is slow.
+landscape, then level 6; a level is skipped too when 1.5 times the previous level's time would
+overrun the budget. So the command ends within 5 minutes unless the landscape or a level alone
+takes over a minute more than expected (estimate, not measured on a GPU: about 30 s per level,
+compiling four blocks at once, and 1-2 minutes for the landscape).
 ``--small`` is level 2, W = 2, 5 steps, and a one-window landscape of 50 steps, with the analytic
 forces and the vertex adhesion (the exact gradient compiles slower): what the suite runs.
 It prints a Markdown table and writes the CSV in the docs' format (``# command:`` lines, then a
@@ -185,8 +188,9 @@ def main(argv=None) -> list:
                     help="where to write the CSV (default docs/data/gpu_benchmark.csv)")
     ap.add_argument("--compile-threads", type=int, default=min(8, os.cpu_count() or 1),
                     help="compile a level's blocks in this many threads (default min(8, cores))")
-    ap.add_argument("--budget-s", type=float, default=270.0,
-                    help="skip the rows left once this much time is spent (default 270 s)")
+    ap.add_argument("--budget-s", type=float, default=240.0,
+                    help="skip the rows left once this much time is spent, or a level expected to overrun it "
+                         "(default 240 s)")
     a = ap.parse_args(argv)
     levels = a.levels or ([2] if a.small else [4, 5, 6])
     batches = a.batches or ([2] if a.small else [8, 32, 64])
@@ -214,8 +218,10 @@ def main(argv=None) -> list:
     order += [("level", lv) for lv in levels if lv > 5]
     rows = []
 
-    def spent():
-        return time.perf_counter() - t_start > a.budget_s
+    cost = {"level": 0.0}   # the last level's wall time: a finer level is expected to cost more
+
+    def spent(next_cost=0.0):
+        return time.perf_counter() - t_start + next_cost > a.budget_s
 
     def row(**kw):
         r = dict.fromkeys(COLUMNS, "")
@@ -239,11 +245,11 @@ def main(argv=None) -> list:
         sizes = [1] + list(batches)
         how = {W: "single" if W == 1 else batching for W in sizes}
         part = {W: "lone" if W == 1 else "batch" for W in sizes}
-        if spent():
+        if spent(1.5 * cost["level"]):
             for W in sizes:
                 row(part=part[W], level=lv, W=W, batching=how[W], note="skipped: budget")
             continue
-        t0 = time.perf_counter()
+        t0 = time_level = time.perf_counter()
         items = []
         for W in sizes:
             try:
@@ -274,6 +280,7 @@ def main(argv=None) -> list:
                 vs_lone=_f(lone and per / lone, ".3f"), vs_cpu_lone=_f(vs_cpu, ".4f"),
                 goal=goal_verdict(W, lv, vs_cpu), wall_s=f"{run_s:.2f}")
         del items
+        cost["level"] = time.perf_counter() - time_level
     total = time.perf_counter() - t_start
     print(f"total {total:.0f} s (budget {a.budget_s:.0f} s)", flush=True)
     if a.csv:
