@@ -108,7 +108,9 @@ def run_landscape(out: str, config: LandscapeConfig | None = None, *, resume: bo
     schema or job. ``devices``: shard the windows over these JAX devices
     (`umbrella.run_windows`); when their number does not divide the number
     of targets, the last target is repeated to fill the batch and the extra
-    windows are dropped from the results (``padded_windows`` in run.h5).
+    windows are dropped from the results (``padded_windows`` in run.h5). A resume must
+    shard over as many devices as the run did (``devices`` in run.h5: the checkpoint
+    holds the windows in their `device_slots` layout); else ValueError.
 
     The folder is opened with `runfolder.run_folder`: a fresh run into a folder that holds
     a run is refused unless ``overwrite`` (the earlier run's files are then removed), and
@@ -159,6 +161,11 @@ def _run_landscape(out, config, resume, devices, progress) -> list:
     slot_of = device_slots(len(targets) + pad, n_dev)
     order = np.argsort(slot_of)            # the window (target index) in each slot of the batch
     run_targets = [(list(targets) + [targets[-1]] * pad)[i] for i in order]
+    if resume and meta.get("devices", n_dev) != n_dev:  # files before "devices" was stored: the padding check
+        raise ValueError(f"--resume: {h5} was run with its windows sharded over {meta['devices']} device(s), this "
+                         f"call shards them over {n_dev}: the checkpoint holds the windows in that layout "
+                         f"(`device_slots`). Resume on {meta['devices']} device(s) (--devices; for a sweep: the "
+                         f"same --workers on the same machine)")
     if resume and pad != stored_pad:
         raise ValueError(f"--resume: {h5} was run with {stored_pad} padding windows for its devices, this "
                          f"call needs {pad}: resume on the same number of devices (--devices)")
@@ -172,6 +179,7 @@ def _run_landscape(out, config, resume, devices, progress) -> list:
         _check_stored_shapes(h5, state, batch, dtype)
     columns = LANDSCAPE_COLUMNS + (TWO_PARTICLE_COLUMNS if n_part == 2 else ONE_PARTICLE_COLUMNS)
     meta = {"job": "landscape", "options": dataclasses.asdict(config), "targets": targets, "padded_windows": pad,
+            "devices": n_dev,  # the devices the windows are sharded over: their layout in the checkpoint
             "dtype": config.dtype,
             "params": _params_dict(batch.params)}  # every effective model parameter (window 0)
     energy_columns = {"stats_energies": ENERGY_NAMES}

@@ -203,7 +203,9 @@ def run_task(folder, options: dict, *, resume: bool = False, overwrite: bool = F
     Args:
       folder: the task's folder. options: its `config.LandscapeConfig` as a dict.
       resume, overwrite: as `landscape.run_landscape`'s.
-      devices: one of `DEVICE_CHOICES`, resolved here, in the worker's own JAX.
+      devices: one of `DEVICE_CHOICES`, resolved here, in the worker's own JAX. A resumed task
+        runs on as many devices as its checkpoint was sharded over (run.h5 ``devices``), the
+        first of the worker's, when it has them: a rerun with other ``--workers`` resumes too.
       core_sets: a LocalCluster's per-worker core lists: worker ``i`` (its Dask name) pins itself
         to ``core_sets[i]`` before JAX starts. None: the worker's cores as they are.
 
@@ -221,11 +223,26 @@ def run_task(folder, options: dict, *, resume: bool = False, overwrite: bool = F
     from .landscape import run_landscape
 
     devs = _devices(devices)
+    if resume:
+        devs = _checkpoint_devices(folder, devs, jax.devices())
     t0 = time.perf_counter()
     run_landscape(folder, LandscapeConfig(**options), resume=resume, overwrite=overwrite, devices=devs)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return {"wall_s": time.perf_counter() - t0, "host": socket.gethostname(), "pid": os.getpid(), "cores": cores,
             "devices": 1 if devs is None else len(list(devs)), "backend": jax.default_backend()}
+
+
+def _checkpoint_devices(folder, devs, pool):
+    """The devices to resume the landscape in ``folder`` on: as many as its checkpoint's windows
+    were sharded over (run.h5 ``devices``, their layout in the checkpoint), the first of ``pool``,
+    when that differs from ``devs`` and ``pool`` has them (a rerun with other ``--workers``);
+    else ``devs`` (too few: `landscape.run_landscape` refuses, naming the count)."""
+    meta = io.check_resume(os.path.join(os.fspath(folder), "run.h5"), "landscape")
+    n = meta.get("devices")
+    have = 1 if devs is None else len(list(devs))
+    if n is None or n == have or n > len(pool):
+        return devs
+    return None if n == 1 else list(pool)[:n]
 
 
 def _distributed():

@@ -4,13 +4,14 @@ merged sweep.csv / sweep.json / sweep.png, and its refusals (exit 2) before anyt
 import csv
 import json
 import os
+import shutil
 import sys
 
 import pytest
 
 from jaxvesicle import io, runfolder, sweep
 from jaxvesicle.cli import EXIT_CODES, main
-from jaxvesicle.landscape import LANDSCAPE_COLUMNS, landscape_complete
+from jaxvesicle.landscape import LANDSCAPE_COLUMNS, landscape_complete, run_landscape
 
 pytest.importorskip("distributed")   # the `cluster` extra (in `test`, so CI has it)
 
@@ -69,6 +70,16 @@ def test_sweep_runs_each_task_in_its_folder_and_a_rerun_skips_finished_and_resum
     assert (out / "sweep.png").stat().st_size > 0
     assert json.loads((out / "sweep.json").read_text())["columns"][0]["name"] == "task"
 
+    # a checkpoint holds its windows in the layout of its devices: a resume over another number of
+    # devices (a rerun with other --workers) is refused before anything is built
+    moved = tmp_path / "moved"
+    shutil.copytree(out / names[0], moved)
+    meta, arrays, history, _ = io.read_run(moved / "run.h5")
+    assert meta["devices"] == half   # the worker sharded its windows over its cores (one: unsharded)
+    io.write_run(moved / "run.h5", {**meta, "devices": 3}, arrays, history)
+    with pytest.raises(ValueError, match="sharded over 3 device.*this call shards them over 1"):
+        run_landscape(str(moved), resume=True, devices=None)
+
     # the inside task killed after its last checkpoint; two new tasks (u = 3) whose folders another
     # process holds locked, so they fail in their worker: the rerun skips, resumes, reports the failures
     blocks = _unfinish(out / names[1])
@@ -86,6 +97,9 @@ def test_sweep_runs_each_task_in_its_folder_and_a_rerun_skips_finished_and_resum
     assert landscape_complete(out / names[1])
     _, _, history, _ = io.read_run(out / names[1] / "run.h5")
     assert len(history) == blocks   # resumed from its checkpoint: its finished windows ran no block again
+    # the one worker has every core, but resumed on the checkpoint's devices (its windows' layout)
+    resumed = rec["tasks"][2]
+    assert resumed["cores"] == len(os.sched_getaffinity(0)) and resumed["devices"] == half
 
     # a third run of the first grid does no work: every task skipped, no cluster started
     rc = main(["sweep", *grid, *TINY, "--out", str(out)])
