@@ -18,7 +18,11 @@ def _rows(path):
         return list(csv.DictReader(line for line in fh if not line.startswith("#")))
 
 
-def test_gpu_benchmark_small_setting_times_the_batch_and_the_landscape_against_a_cpu_baseline(tmp_path):
+def test_gpu_benchmark_small_setting_times_the_batch_and_the_landscape_against_a_cpu_baseline(tmp_path, monkeypatch):
+    # the landscape's run is `landscape.run_landscape` (tested in test_landscape.py; here it would
+    # double the test's time): stubbed, so that the rows and ratios around it are what is tested.
+    # test_gpu_benchmark_small_setting_runs_end_to_end (--runslow) runs it for real.
+    monkeypatch.setattr(gpu, "run_landscape", lambda small: (5.0, 1, 0, 50) if small else pytest.fail("not small"))
     base = tmp_path / "base.csv"
     base.write_text("# command: python benchmarks/gpu.py (a made-up baseline)\n"
                     + ",".join(gpu.COLUMNS) + "\n"
@@ -37,7 +41,7 @@ def test_gpu_benchmark_small_setting_times_the_batch_and_the_landscape_against_a
     assert float(batch["ms_per_block"]) == pytest.approx(2 * 5 * per, abs=0.006)   # as printed: 0.01 ms, 1e-4 ms
     assert float(batch["vs_lone"]) == pytest.approx(per / float(lone["ms_per_window_step"]), rel=5e-3, abs=1e-3)
     assert float(batch["vs_cpu_lone"]) == pytest.approx(per / 0.5, rel=5e-3, abs=1e-3)
-    assert float(land["vs_cpu_lone"]) == pytest.approx(float(land["wall_s"]) / 10.0, rel=1e-2)
+    assert land["wall_s"] == "5.0" and land["vs_cpu_lone"] == "0.500"
     assert land["steps"] == 50 and land["note"].startswith("0/1 converged")
     # the CSV it writes is a baseline it reads
     assert gpu.read_baseline(str(out))["lone"] == {2: float(lone["ms_per_window_step"])}
@@ -55,3 +59,11 @@ def test_gpu_benchmark_goal_is_the_batch_of_64_at_level_5():
     assert gpu.goal_verdict(64, 5, 0.04) == "met (<= 0.05)"
     assert gpu.goal_verdict(64, 5, 0.06) == "missed (<= 0.05)"
     assert gpu.goal_verdict(32, 5, 0.01) == gpu.goal_verdict(64, 4, 0.01) == gpu.goal_verdict(64, 5, None) == ""
+
+
+@pytest.mark.slow
+def test_gpu_benchmark_small_setting_runs_end_to_end(tmp_path):
+    rows = gpu.main(["--small", "--csv", str(tmp_path / "gpu.csv"), "--baseline", str(tmp_path / "none.csv")])
+    land = rows[-1]
+    assert land["part"] == "landscape" and land["W"] == 1 and land["steps"] == 50 and float(land["wall_s"]) > 0
+    assert land["note"] == "0/1 converged"
