@@ -21,7 +21,8 @@ from .driver import relax_checkpoint_keys
 from .dynamics import ENERGY_NAMES
 from .engine import STATS_NAMES
 
-__all__ = ["device_slots", "LANDSCAPE_COLUMNS", "TWO_PARTICLE_COLUMNS", "ONE_PARTICLE_COLUMNS", "DEFAULTS", "LandscapeConfig",
+__all__ = ["landscape_complete",
+           "device_slots", "LANDSCAPE_COLUMNS", "TWO_PARTICLE_COLUMNS", "ONE_PARTICLE_COLUMNS", "DEFAULTS", "LandscapeConfig",
            "parse_targets", "run_landscape"]
 
 LANDSCAPE_COLUMNS = ["chi_target", "chi", "E_total", "E_bending", "E_area", "E_volume", "E_adhesion",
@@ -84,6 +85,21 @@ LANDSCAPE_TIMINGS = ("setup_s",) + engine.LOOP_TIMINGS + ("final_s", "outputs_s"
 """The parts of a landscape's wall time (seconds) in ``landscape.json``'s ``"timings"``."""
 
 
+def landscape_complete(out) -> bool:
+    """Whether the folder ``out`` holds a finished landscape: `run_landscape` wrote its last
+    outputs, the final table into ``run.h5`` (`io.read_table` finds it) and then ``landscape.png``
+    (``landscape.csv`` before both). An interrupted run has at most its checkpoints in run.h5
+    (no table) and is resumed with ``resume=True``; a run.h5 that is damaged raises
+    `io.RunFileError` (it is never taken for finished).
+    """
+    out = os.fspath(out)
+    h5 = os.path.join(out, "run.h5")
+    if not os.path.isfile(h5):
+        return False
+    return (io.read_table(h5) is not None and os.path.isfile(os.path.join(out, "landscape.csv"))
+            and os.path.isfile(os.path.join(out, "landscape.png")))
+
+
 def run_landscape(out: str, config: LandscapeConfig | None = None, *, resume: bool = False,
                   overwrite: bool = False, devices=None, progress=None, timings: dict | None = None) -> list:
     """Run the landscape job into the folder ``out``; returns the CSV rows.
@@ -96,7 +112,9 @@ def run_landscape(out: str, config: LandscapeConfig | None = None, *, resume: bo
     schema or job. ``devices``: shard the windows over these JAX devices
     (`umbrella.run_windows`); when their number does not divide the number
     of targets, the last target is repeated to fill the batch and the extra
-    windows are dropped from the results (``padded_windows`` in run.h5).
+    windows are dropped from the results (``padded_windows`` in run.h5). A resume must
+    shard over as many devices as the run did (``devices`` in run.h5: the checkpoint
+    holds the windows in their `device_slots` layout); else ValueError.
 
     The folder is opened with `runfolder.run_folder`: a fresh run into a folder that holds
     a run is refused unless ``overwrite`` (the earlier run's files are then removed), and
@@ -154,6 +172,11 @@ def _run_landscape(out, config, resume, devices, progress, timings) -> list:
     slot_of = device_slots(len(targets) + pad, n_dev)
     order = np.argsort(slot_of)            # the window (target index) in each slot of the batch
     run_targets = [(list(targets) + [targets[-1]] * pad)[i] for i in order]
+    if resume and meta.get("devices", n_dev) != n_dev:  # files before "devices" was stored: the padding check
+        raise ValueError(f"--resume: {h5} was run with its windows sharded over {meta['devices']} device(s), this "
+                         f"call shards them over {n_dev}: the checkpoint holds the windows in that layout "
+                         f"(`device_slots`). Resume on {meta['devices']} device(s) (--devices; for a sweep: the "
+                         f"same --workers on the same machine)")
     if resume and pad != stored_pad:
         raise ValueError(f"--resume: {h5} was run with {stored_pad} padding windows for its devices, this "
                          f"call needs {pad}: resume on the same number of devices (--devices)")
@@ -168,6 +191,7 @@ def _run_landscape(out, config, resume, devices, progress, timings) -> list:
     timings["setup_s"] = time.perf_counter() - t_setup
     columns = LANDSCAPE_COLUMNS + (TWO_PARTICLE_COLUMNS if n_part == 2 else ONE_PARTICLE_COLUMNS)
     meta = {"job": "landscape", "options": dataclasses.asdict(config), "targets": targets, "padded_windows": pad,
+            "devices": n_dev,  # the devices the windows are sharded over: their layout in the checkpoint
             "dtype": config.dtype,
             "params": _params_dict(batch.params)}  # every effective model parameter (window 0)
     energy_columns = {"stats_energies": ENERGY_NAMES}
