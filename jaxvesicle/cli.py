@@ -289,7 +289,7 @@ def _cmd_landscape(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
-    from . import sweep
+    from . import cache, sweep
     from .landscape import DEFAULTS
 
     grid = {a: getattr(args, a) for a in sweep.SWEEP_AXES if getattr(args, a, None) is not None}
@@ -298,7 +298,7 @@ def _cmd_sweep(args) -> int:
     say = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     summary = sweep.run_sweep(args.out, grid, options, scheduler=args.scheduler, workers=args.workers,
                               devices=args.devices, overwrite=args.overwrite, connect_timeout=args.scheduler_timeout,
-                              progress=say)
+                              progress=say, cache_dir=cache.enabled())
     if not args.quiet:
         w = max(len(t["task"]) for t in summary["tasks"])
         print(f"{'task':<{w}}  {'action':<8} {'converged':>9} {'wall_s':>7}")
@@ -594,6 +594,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="start every task over (each task folder's run removed first); without it finished "
                          "tasks are skipped and interrupted ones resumed")
     ps.add_argument("--quiet", action="store_true", help="no progress lines and no table")
+    _cache_options(ps)
     ps.set_defaults(func=_cmd_sweep)
 
     prun = sub.add_parser("run", help="run a scene file or a shipped scene (see `jaxvesicle scenes`)",

@@ -197,7 +197,7 @@ def _devices(devices: str):
 
 
 def run_task(folder, options: dict, *, resume: bool = False, overwrite: bool = False, devices: str = "auto",
-             core_sets=None) -> dict:
+             core_sets=None, cache_dir=None) -> dict:
     """Run one landscape into ``folder`` (`landscape.run_landscape`); what a sweep's worker calls.
 
     Args:
@@ -208,6 +208,8 @@ def run_task(folder, options: dict, *, resume: bool = False, overwrite: bool = F
         first of the worker's, when it has them: a rerun with other ``--workers`` resumes too.
       core_sets: a LocalCluster's per-worker core lists: worker ``i`` (its Dask name) pins itself
         to ``core_sets[i]`` before JAX starts. None: the worker's cores as they are.
+      cache_dir: the user cache folder the worker uses (`cache.enable`: tasks of one level share
+        their compiled programs and starts); None: none.
 
     Returns:
       ``{"wall_s", "host", "pid", "cores", "devices", "backend"}``: the task's wall time (s), where
@@ -222,6 +224,10 @@ def run_task(folder, options: dict, *, resume: bool = False, overwrite: bool = F
 
     from .landscape import run_landscape
 
+    if cache_dir is not None:
+        from . import cache
+
+        cache.enable(cache_dir)
     devs = _devices(devices)
     if resume:
         devs = _checkpoint_devices(folder, devs, jax.devices())
@@ -306,7 +312,7 @@ def _read_rows(task: SweepTask, folder: str) -> list:
 def run_sweep(out, grid: dict | None = None, options: dict | None = None, *, scheduler: str | None = None,
               workers: int | None = None, devices: str = "auto", overwrite: bool = False,
               connect_timeout: float = 10.0, worker_env: dict | None = None, pin_workers: bool = True,
-              progress=None) -> dict:
+              progress=None, cache_dir=None) -> dict:
     """Run every landscape of the grid as a task into ``out/<task>``; merge them into ``out/sweep.csv``.
 
     The LocalCluster's workers are new processes (multiprocessing's spawn), which import the
@@ -330,6 +336,8 @@ def run_sweep(out, grid: dict | None = None, options: dict | None = None, *, sch
         leaves every worker on every core, each with one XLA device per core (what
         benchmarks/sweep_workers.py compares against: the workers then oversubscribe the cores).
       progress: called with one line (str) when the sweep starts and as each task ends.
+      cache_dir: the user cache folder of the tasks (`run_task`; the command line passes its own,
+        `cache.enabled`); None: the tasks run uncached.
 
     Returns:
       The sweep's record, as stored in sweep.json under ``parameters``: ``grid``, ``options``,
@@ -381,6 +389,7 @@ def run_sweep(out, grid: dict | None = None, options: dict | None = None, *, sch
                     resume = state[t.name] == "unfinished"
                     fut = client.submit(run_task, folders[t.name], dataclasses.asdict(t.config), resume=resume,
                                         overwrite=overwrite, devices=devices, core_sets=core_sets,
+                                        cache_dir=None if cache_dir is None else os.fspath(cache_dir),
                                         key=f"jaxvesicle-sweep-{t.name}-{os.getpid()}-{time.time_ns()}",
                                         pure=False, retries=0)
                     futures[fut] = (t, "resumed" if resume else "ran")
