@@ -2,7 +2,7 @@
 
 * ``index.md`` is the README, with its ``docs/...`` links made relative to the
   site (one source for the manual's front page);
-* ``changelog.md`` is CHANGELOG.md;
+* ``changelog.md`` is CHANGELOG.md; a docs page's link to ``../README.md`` goes to ``index.md``;
 * ``notebooks/NN_name.ipynb`` are the notebooks (rendered by mkdocs-jupyter,
   not executed: they are committed without outputs and the test suite runs
   them). They keep their repository path, because mkdocs-jupyter reads a
@@ -41,3 +41,9 @@ def on_files(files, config):
         files.append(File(f"notebooks/{nb.name}", src_dir=str(ROOT), dest_dir=config.site_dir,
                           use_directory_urls=config.use_directory_urls))
     return files
+
+
+def on_page_markdown(markdown, page, config, files):
+    """A docs page's ``](../README.md...)`` link (it resolves in the repository) goes to the site's
+    front page, which is the README."""
+    return markdown.replace("](../README.md", "](index.md")

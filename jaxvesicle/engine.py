@@ -409,11 +409,11 @@ class LoopResult:
       diverged window (-1 otherwise); n_cycles ``(W,)``: remeshes; e_pre ``(W, cycles + 1)``:
       the last pre-remesh energies of the equilibrium test; last_nfd ``(W,)``: the normal
       force density of the last block; n_blocks; compile_s: wall time of the first block
-      (compilation included); wall_s: of the whole loop. timings: where the wall time went, in
-      seconds (`LOOP_TIMINGS`: ``start_s`` the start energies, ``compile_s`` the first block,
-      ``blocks_s`` the other jitted blocks up to their statistics on the host, ``judge_s`` the
-      convergence tests, ``callback_s`` the ``on_block`` calls, ``remesh_s`` the host remeshing,
-      ``checkpoint_s`` the ``checkpoint`` calls).
+      (compilation included); wall_s: of the whole loop.
+      timings: where the wall time went, in seconds, by the keys of `LOOP_TIMINGS` (the start
+        energies, the first block, the other jitted blocks up to their statistics on the host,
+        the convergence tests, the ``on_block`` calls, the host remeshing, the ``checkpoint``
+        calls).
     """
 
     carry: object
