@@ -151,23 +151,26 @@ class Params:
     chi_target: jax.Array  # (P,)
     k_chi: jax.Array
     k_ev: jax.Array
+    kT: jax.Array          # thermal energy of the Brownian route (0: deterministic)
 
 
 def make_params(*, kappa_b=0.01, H0=0.0, kappa_G=0.0, kappa_a=1.0, A0=4.0 * jnp.pi,
                 kappa_v=0.0, V0=4.0 / 3.0 * jnp.pi, gamma=1.0, dt=0.01, gamma_p=100.0,
                 mobility=None, radius=(), u=2.0, rho=0.01, chi_target=None, k_chi=DEFAULT_K_CHI,
-                k_ev=DEFAULT_K_EV, dtype=jnp.float64) -> Params:
+                k_ev=DEFAULT_K_EV, kT=0.0, dtype=jnp.float64) -> Params:
     """`Params` with the paper's Table 1 defaults; validates before tracing.
 
     ``radius`` is a sequence of particle radii (P,); ``u`` (reduced adhesion,
     ``U = u kappa_b / R_p^2``), ``rho``, ``chi_target``, ``gamma_p`` (particle
     drag, Table 1: 100) and ``mobility`` are scalars or (P,). ``mobility``
     (= 1/gamma_p; 0 holds a particle fixed in the space frame) overrides
-    ``gamma_p`` when given.
+    ``gamma_p`` when given. ``kT`` (energy, >= 0) is the temperature of the Brownian route
+    (`integrators.Brownian`); the other routes ignore it, and kT = 0 is the deterministic
+    dynamics. A traced value: a sweep over kT does not recompile.
 
     Raises:
-      ValueError: non-positive moduli, radii, rho, dt, gamma or gamma_p, or a
-        target chi outside (0, 1).
+      ValueError: non-positive moduli, radii, rho, dt, gamma or gamma_p, a negative or
+        non-finite kT, or a target chi outside (0, 1).
     """
     import numpy as np
 
@@ -182,7 +185,7 @@ def make_params(*, kappa_b=0.01, H0=0.0, kappa_G=0.0, kappa_a=1.0, A0=4.0 * jnp.
                       ("gamma", gamma), ("dt", dt)):
         if not np.isfinite(val) or val <= 0:
             raise ValueError(f"{name} must be positive and finite, got {val!r}")
-    for name, val in (("kappa_v", kappa_v), ("k_chi", k_chi), ("k_ev", k_ev)):
+    for name, val in (("kappa_v", kappa_v), ("k_chi", k_chi), ("k_ev", k_ev), ("kT", kT)):
         if not np.isfinite(val) or val < 0:
             raise ValueError(f"{name} must be non-negative and finite, got {val!r}")
     if (radius <= 0).any() or not np.isfinite(radius).all():
@@ -212,7 +215,7 @@ def make_params(*, kappa_b=0.01, H0=0.0, kappa_G=0.0, kappa_a=1.0, A0=4.0 * jnp.
     return Params(kappa_b=c(kappa_b), H0=c(H0), kappa_G=c(kappa_G), kappa_a=c(kappa_a), A0=c(A0),
                   kappa_v=c(kappa_v), V0=c(V0), gamma=c(gamma), dt=c(dt), mobility=c(mobility),
                   radius=c(radius), U=c(U), rho=c(rho), chi_target=c(chi_target),
-                  k_chi=c(k_chi), k_ev=c(k_ev))
+                  k_chi=c(k_chi), k_ev=c(k_ev), kT=c(kT))
 
 
 @pytree

@@ -342,7 +342,8 @@ class BlockReport:
         faces ``(W, F, 3)``: the connectivity the block ran on. n_flipped ``(W,)``: edge flips
         of all remeshes so far. wall_s: seconds since the loop started. request ``(W,)``: the
         windows the equilibrium test remeshes after this block; e_pre ``(W, cycles + 1)``:
-        their recorded pre-remesh energies (NaN: not yet).
+        their recorded pre-remesh energies (NaN: not yet). carry: the integrator's carry after
+        the block (a route that records samples, `integrators.Brownian`, holds them there).
     """
 
     block: int
@@ -361,6 +362,7 @@ class BlockReport:
     wall_s: float
     request: np.ndarray
     e_pre: np.ndarray
+    carry: object = None
 
 
 @dataclasses.dataclass
@@ -583,7 +585,8 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
     block = batched_block(integrator, int(opts.block_steps), terms, batching=batching,
                           devices=None if devices is None else tuple(devices), skip_inactive=skip)
     place = window_placer(devices, W)
-    carry = jax.vmap(integrator.init)(state, params)
+    init_batch = getattr(integrator, "init_batch", None)  # windows with their own keys (Brownian)
+    carry = init_batch(state, params) if init_batch is not None else jax.vmap(integrator.init)(state, params)
     dts = np.asarray(params.dt, np.float64).reshape(W)  # each window's nominal step (stall test)
     if resume is not None:
         carry, stats, faces, status, n_blocks, loop = _restore(integrator, carry, resume, W)
@@ -633,7 +636,7 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
                                  block_time=block_time, eff_used=eff_used,
                                  eff=loop["eff"].copy(), repaired=repair.copy(), active=active, faces=faces,
                                  n_flipped=loop["n_flipped"].copy(), wall_s=_time.perf_counter() - t_start,
-                                 request=request.copy(), e_pre=loop["e_pre"].copy()))
+                                 request=request.copy(), e_pre=loop["e_pre"].copy(), carry=carry))
         carry, faces, failed = _remesh(carry, faces, status, repair, request, st.n_inverted, integrator, params,
                                        opts, n_blocks, loop, old_carry)
         if failed.any():  # the remesh could not repair them: back to the block's start

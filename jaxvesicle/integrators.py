@@ -18,11 +18,19 @@ putting a solver's constants on the solver object) has
 * ``to_arrays(carry)`` / ``from_arrays(arrays, like)``: the carry as named numpy
   arrays (checkpoints: `io`), and back.
 
+Optional (the `Brownian` route has them): ``init_batch(state, params) -> carry`` for a batch
+with a leading window axis (where windows need something of their own, e.g. a random key;
+`engine.run_loop` uses it when present, else ``vmap(init)``), and sampling: an integrator with
+``record_every > 0`` is advanced by `run_block` in chunks of ``record_every`` steps, after each
+of which ``record(carry, faces, params, terms)`` gives one sample row; the block's
+``(n_steps / record_every, K)`` rows go into the carry by ``with_records(carry, rows)``.
+
 The constants are fields, so a variant is a value: ``Fire(f_dec=0.2)``. Integrators are
 hashable and are static arguments of the jitted `run_block` (a new value compiles once).
 `ROUTES` maps the command line's ``--route NAME`` to an object; `route` looks one up.
 
-Routes: `Euler` (the paper's forward Euler, eq. 18: physical time), `Fire` (the FIRE
+Routes: `Euler` (the paper's forward Euler, eq. 18: physical time), `Brownian` (the same
+dynamics at a temperature ``params.kT``: overdamped Langevin, physical time), `Fire` (the FIRE
 minimiser: same forces and equilibria, fictitious time) and `SmoothedHeavyBall`
 (``"precond"``: a smoothed heavy-ball flow for particle-free membranes, stable at a larger
 dt, fictitious time).
@@ -40,7 +48,7 @@ import numpy as np
 from . import dynamics as D
 from .geometry import dot_last, mean_edge_length
 
-__all__ = ["Euler", "Fire", "FireState", "SmoothedHeavyBall", "PrecondState", "ROUTES", "PARTICLE_ROUTES",
+__all__ = ["Euler", "Brownian", "BrownianState", "brownian_noise", "record_names", "Fire", "FireState", "SmoothedHeavyBall", "PrecondState", "ROUTES", "PARTICLE_ROUTES",
            "route", "run_block", "graph_smoother", "EULER", "FIRE", "PRECOND"]
 
 
@@ -110,6 +118,169 @@ class Euler:
     def from_arrays(self, arrays, like):
         _need(arrays, ("x", "centers", "step", "time"), self.name)
         return _state_from(arrays, like)
+
+
+# --------------------------------------------------------------------------
+# Brownian: the paper's dynamics at a temperature kT
+
+
+def brownian_noise(key, step, shape, dtype=jnp.float64):
+    """Standard normal numbers ``(shape)`` of global step ``step`` (counter-based).
+
+    ``jax.random.normal(fold_in(key, step))``: the numbers of a step depend only on the
+    window's key and the step count, never on how the steps were cut into blocks, so a run
+    resumed from a checkpoint (key and step stored) draws exactly the numbers of an
+    uninterrupted one. ``key``: a raw ``uint32[2]`` key; ``step``: integer scalar (traced).
+    """
+    return jax.random.normal(jax.random.fold_in(key, step), shape, dtype)
+
+
+def record_names(n_particles: int) -> tuple:
+    """The columns of a `Brownian` sample row: ``step``, ``chi_0 .. chi_{P-1}``, the seven
+    energies of `dynamics.ENERGY_NAMES` (``E_total`` without the bias), ``area``, ``volume``."""
+    return ("step",) + tuple(f"chi_{i}" for i in range(n_particles)) + D.ENERGY_NAMES + ("area", "volume")
+
+
+@D.pytree
+@dataclasses.dataclass(frozen=True)
+class BrownianState:
+    """Carry of the Brownian route.
+
+    Attributes:
+      state: the `dynamics.State` (physical time).
+      key: ``uint32[2]`` the window's random key (fixed; the step count is the counter).
+      records: ``(R, K)`` the sample rows of the last block (`record_names`; R =
+        ``records_per_block``, 0 when not recording).
+    """
+
+    state: D.State
+    key: jax.Array
+    records: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Brownian:
+    """Overdamped Langevin dynamics (Euler–Maruyama) at the temperature ``params.kT``:
+
+        x += dt f / gamma + sqrt(2 kT dt / gamma) xi,      xi ~ N(0, 1) per vertex and axis,
+
+    and, in the space frame, each particle ``c += dt mu_p (f_p + f_ev) + sqrt(2 kT dt mu_p) xi_p``
+    with its own noise (``mu_p = 1/gamma_p``; a particle with ``mu_p = 0`` stays put). With
+    ``kT = 0`` a step is `Euler`'s, bit for bit (the noise is multiplied by 0).
+
+    Mobility convention: every vertex has the same scalar mobility ``1/gamma`` (the paper's
+    eq. 18; no hydrodynamics, no area weighting), so the Fokker–Planck equation of the vertex
+    coordinates ``X`` (3V numbers) is ``dP/dt = div[(1/gamma)(grad E P + kT grad P)]``, whose
+    stationary solution is ``P ~ exp(-E(X)/kT)`` when the force is ``-grad E``: the constant
+    mobility makes the drift and the noise satisfy the fluctuation–dissipation relation with no
+    spurious drift (no Itô correction is needed). That holds for ``force_mode = "autodiff"``
+    (the exact gradient of the discrete energy); the analytic bending force of eq. (8) is not
+    exactly ``-grad E_b`` (docs/validation.md) and samples a nearby measure. Projecting the
+    forces on the vertex normals would make the mobility a position-dependent projector, for
+    which isotropic noise is wrong: `check_terms` refuses ``normal_forces``. The sampled measure
+    is the one of the vertex coordinates; Euler–Maruyama biases it by O(dt).
+
+    Attributes:
+      seed: the base of the windows' keys: window w gets ``fold_in(PRNGKey(seed), w)``
+        (`init_batch`). Not part of the compiled program (``compare=False``): another seed does
+        not recompile.
+      record_every: record one sample row (`record_names`) every this many steps (0: none).
+      records_per_block: rows per block (``block_steps / record_every``; fixes the shape of
+        ``BrownianState.records``).
+    """
+
+    seed: int = dataclasses.field(default=0, compare=False)
+    record_every: int = 0
+    records_per_block: int = 0
+    name = "brownian"
+    takes_particles = True
+    adaptive = False
+
+    def __post_init__(self):
+        for f in ("record_every", "records_per_block"):
+            v = getattr(self, f)
+            if int(v) != v or v < 0:
+                raise ValueError(f"{f} must be an integer >= 0, got {v!r}")
+        if (self.record_every > 0) != (self.records_per_block > 0):
+            raise ValueError("record_every and records_per_block must both be positive (recording) or both 0, "
+                             f"got {self.record_every!r} and {self.records_per_block!r}")
+        if int(self.seed) != self.seed or self.seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+
+    def _empty_records(self, state: D.State):
+        k = len(record_names(state.centers.shape[-2]))
+        return jnp.zeros(state.x.shape[:-2] + (self.records_per_block, k), state.x.dtype)
+
+    def init(self, state: D.State, params: D.Params) -> BrownianState:
+        """One window's carry, with the key of window 0."""
+        return BrownianState(state=state, key=jax.random.fold_in(jax.random.PRNGKey(int(self.seed)), 0),
+                             records=self._empty_records(state))
+
+    def init_batch(self, state: D.State, params: D.Params) -> BrownianState:
+        """The carry of W windows (leading axis): window w's key is ``fold_in(PRNGKey(seed), w)``."""
+        W = state.x.shape[0]
+        base = jax.random.PRNGKey(int(self.seed))
+        keys = jax.vmap(lambda w: jax.random.fold_in(base, w))(jnp.arange(W))
+        return BrownianState(state=state, key=keys, records=self._empty_records(state))
+
+    def prepare(self, carry, faces, params):
+        return None
+
+    def step(self, carry: BrownianState, faces, p: D.Params, t: D.Terms, aux=None) -> BrownianState:
+        s = carry.state
+        fx, fc = D.compute_forces(s.x, s.centers, faces, p, t)
+        k = jax.random.fold_in(carry.key, s.step)
+        xi = brownian_noise(k, 0, s.x.shape, s.x.dtype)
+        x = s.x + p.dt * fx / p.gamma + jnp.sqrt(2.0 * p.kT * p.dt / p.gamma) * xi
+        if t.frame == "space":
+            xc = brownian_noise(k, 1, s.centers.shape, s.x.dtype)
+            mu = p.mobility[:, None]
+            c = s.centers + p.dt * mu * fc + jnp.sqrt(2.0 * p.kT * p.dt * mu) * xc
+        else:
+            c = s.centers
+        new = D.State(x=x, centers=c, step=s.step + 1, time=s.time + p.dt)
+        return dataclasses.replace(carry, state=new)
+
+    def record(self, carry: BrownianState, faces, p: D.Params, t: D.Terms):
+        """One sample row ``(K,)`` of the carry's state (`record_names`)."""
+        s = carry.state
+        from .geometry import compute_geometry
+
+        g = compute_geometry(s.x, faces)
+        e, chi = D.energy_terms(s.x, s.centers, faces, p, t, g)
+        return jnp.concatenate([s.step.astype(s.x.dtype)[None], chi, e, g.area[None], g.volume[None]])
+
+    def with_records(self, carry: BrownianState, rows) -> BrownianState:
+        return dataclasses.replace(carry, records=rows)
+
+    def state_of(self, carry: BrownianState) -> D.State:
+        return carry.state
+
+    def with_state(self, carry: BrownianState, state: D.State) -> BrownianState:
+        return dataclasses.replace(carry, state=state)
+
+    def restart(self, carry, mask):
+        return carry
+
+    def stalled(self, block_time, block_steps, dt) -> bool:
+        return False
+
+    def check_terms(self, terms: D.Terms) -> None:
+        if terms.normal_forces:
+            raise ValueError("route 'brownian' needs the full 3-D forces (forces='full'): with the forces projected "
+                             "on the vertex normals, isotropic noise does not sample exp(-E/kT) "
+                             "(integrators.Brownian)")
+
+    def to_arrays(self, carry: BrownianState) -> dict:
+        out = _state_arrays(carry.state)
+        out.update(brownian_key=np.asarray(carry.key), brownian_records=np.asarray(carry.records))
+        return out
+
+    def from_arrays(self, arrays, like: BrownianState) -> BrownianState:
+        _need(arrays, ("brownian_key", "brownian_records"), self.name)
+        return BrownianState(state=_state_from(arrays, like.state),
+                             key=jnp.asarray(arrays["brownian_key"], like.key.dtype),
+                             records=jnp.asarray(arrays["brownian_records"], like.records.dtype))
 
 
 # --------------------------------------------------------------------------
@@ -404,7 +575,8 @@ EULER, FIRE, PRECOND = Euler(), Fire(), SmoothedHeavyBall()
 ROUTES = {"euler": EULER, "fire": FIRE, "precond": PRECOND}
 """``--route NAME`` -> integrator: ``"euler"`` is the paper's forward Euler (eq. 18, physical
 time); ``"fire"`` the FIRE minimiser and ``"precond"`` the smoothed heavy-ball flow (same
-forces, same equilibria, fictitious time)."""
+forces, same equilibria, fictitious time). `Brownian` is not a route name: it is an object
+with its own seed and sampling stride (`thermal`, ``jaxvesicle landscape --temperature``)."""
 
 PARTICLE_ROUTES = tuple(k for k, v in ROUTES.items() if v.takes_particles)
 """The route names that take particles (``"euler"``, ``"fire"``)."""
@@ -449,6 +621,22 @@ def run_block(carry, faces, params: D.Params, *, integrator, n_steps: int, terms
       global step.
     """
     aux = integrator.prepare(carry, faces, params)
-    carry, bad = D.frozen_scan(lambda c: integrator.step(c, faces, params, terms, aux), carry,
-                               integrator.state_of, n_steps)
+    step = lambda c: integrator.step(c, faces, params, terms, aux)  # noqa: E731
+    every = int(getattr(integrator, "record_every", 0))
+    if every:   # sampling: chunks of record_every steps, one sample row after each
+        n_rec = int(integrator.records_per_block)
+        if n_rec * every != n_steps:
+            raise ValueError(f"a sampling block of {n_steps} steps needs records_per_block * record_every = "
+                             f"{n_steps}, got {n_rec} * {every}")
+
+        def chunk(c, _):
+            c, bad = D.frozen_scan(step, c, integrator.state_of, every)
+            return c, (bad, integrator.record(c, faces, params, terms))
+
+        carry, (bads, rows) = jax.lax.scan(chunk, carry, None, length=n_rec)
+        hit = bads >= 0   # a frozen chunk stays frozen (same step, same numbers): the first one counts
+        bad = jnp.where(jnp.any(hit), bads[jnp.argmax(hit)], jnp.asarray(-1, bads.dtype))
+        carry = integrator.with_records(carry, rows)
+    else:
+        carry, bad = D.frozen_scan(step, carry, integrator.state_of, n_steps)
     return carry, D.block_stats(integrator.state_of(carry), faces, params, terms, bad)
