@@ -284,7 +284,29 @@ def _cmd_landscape(args) -> int:
                   f"force field is discontinuous), so their energies are constrained states, not equilibria "
                   f"(docs/numerics.md: \"FIRE stalls at the contact line\")")
         print(f"wrote {args.out}/landscape.csv, landscape.json, landscape.png, window_*.vtu, windows.pvd, run.h5")
+        if stored.get("temperature", 0.0) > 0:
+            _print_free_energy(args.out)
     return 0
+
+
+def _print_free_energy(out: str) -> None:
+    """The thermal stage's tables, as the landscape job wrote them (free_energy.csv, thermal_windows.csv)."""
+    import csv
+    import os
+
+    with open(os.path.join(out, "thermal_windows.csv")) as fh:
+        wrows = list(csv.DictReader(fh))
+    print(f"{'chi*':>6} {'<chi>':>7} {'sd':>7} {'n':>6} {'tau':>8} {'ess':>7}  status")
+    for r in wrows:
+        print(f"{float(r['chi_target']):6.3f} {float(r['chi_mean']):7.4f} {float(r['chi_std']):7.4f} "
+              f"{int(r['n_samples']):6d} {float(r['tau']):8.3g} {float(r['ess']):7.1f}  {r['status']}")
+    with open(os.path.join(out, "free_energy.csv")) as fh:
+        frows = list(csv.DictReader(fh))
+    dmax = max((float(r["dF"]) / float(r["F"]) * float(r["F_norm"]) if float(r["F"]) else 0.0) for r in frows)
+    print(f"F(chi): {len(frows)} bins, chi {float(frows[0]['chi']):.3f} .. {float(frows[-1]['chi']):.3f}, "
+          f"largest dF / 8 pi kappa_b = {dmax:.3g}")
+    print(f"wrote {out}/free_energy.csv, thermal_windows.csv, free_energy.png (samples in run.h5: "
+          "state/thermal_samples)")
 
 
 def _cmd_scenes(args) -> int:
@@ -512,6 +534,20 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--repair-inverted", action="store_true", default=None,
                     help="remesh a window whose block ended with inverted triangles and go on if that "
                          "repairs them (default off: the window stops; docs/numerics.md)")
+    pl.add_argument("--temperature", type=float, metavar="KT",
+                    help="kT [energy]: after the zero-temperature landscape, sample each window by Brownian "
+                         "dynamics at this temperature and combine the samples by MBAR into F(chi) "
+                         "(free_energy.csv, thermal_windows.csv, free_energy.png; needs pymbar: the [thermal] "
+                         "extra). 5e-4 is kappa_b = 20 kT with Table 1; default 0 (no sampling)")
+    pl.add_argument("--seed", type=int, help=f"base of the windows' random keys; default {LD['seed']}")
+    pl.add_argument("--equilibrate-steps", dest="equilibrate_steps", type=int,
+                    help=f"thermal steps before sampling [steps]; default {LD['equilibrate_steps']}")
+    pl.add_argument("--sample-steps", dest="sample_steps", type=int,
+                    help=f"thermal steps sampled per window [steps]; default {LD['sample_steps']}")
+    pl.add_argument("--record-every", dest="record_every", type=int,
+                    help=f"steps between samples (divides --block-steps) [steps]; default {LD['record_every']}")
+    pl.add_argument("--sample-dt", dest="sample_dt", type=float,
+                    help=f"time step of the thermal sampling [time]; default {LD['sample_dt']}")
     pl.add_argument("--out", default="runs/landscape", help="output folder")
     pl.add_argument("--resume", action="store_true", help="continue the run in --out from run.h5")
     pl.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)

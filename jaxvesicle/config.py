@@ -245,6 +245,25 @@ class LandscapeConfig:
     dt: float | None = None
     """Time step (time; None: `dynamics.make_params`' Table 1 default 0.01; FIRE's starting step,
     which it grows up to 10 dt)."""
+    temperature: float = 0.0
+    """kT (energy, >= 0). 0: the zero-temperature landscape only. > 0: after it, each window is
+    sampled from its relaxed state by Brownian dynamics at this kT (`thermal.sample_windows`) and
+    the samples are combined by MBAR into F(chi) (free_energy.csv). The physical value with Table
+    1's kappa_b = 0.01 is 5e-4 (kappa_b = 20 kT, `thermal.DEFAULT_KT`)."""
+    seed: int = 0
+    """Base of the windows' random keys (window w: ``fold_in(PRNGKey(seed), w)``; integer >= 0)."""
+    equilibrate_steps: int = 2000
+    """Thermal steps per window before sampling starts (steps; whole blocks)."""
+    sample_steps: int = 20000
+    """Thermal steps per window that are sampled (steps; whole blocks)."""
+    record_every: int = 10
+    """Steps between recorded samples (chi, the energy terms, area, volume); divides block_steps."""
+    sample_dt: float = 0.002
+    """Time step of the thermal sampling (time). Table 1's 0.01 is too large for the full 3-D
+    forces at the contact line: measured at level 3 (R_p = 0.3 outside, kT = 0), the chi* = 0.5
+    window detached within 100 steps and inverted triangles at block 17; at 0.002 both windows
+    tried (chi* = 0.3, 0.5) held chi within 0.01 of their targets for 2,000 steps, at kT = 0 and
+    at 5e-4."""
 
     def __post_init__(self):
         self.validate()
@@ -333,6 +352,29 @@ class LandscapeConfig:
         if self.particles == 1 and self.particle_frame != "body":
             raise ValueError("--particle-frame space is for two particles; a single particle's windows are run in "
                              "the body frame (the particle fixed). Fix: drop --particle-frame")
+        self._validate_thermal()
+
+    def _validate_thermal(self) -> None:
+        _number(self, "temperature", strict=False, example=5e-4)
+        _number(self, "sample_dt", example=0.002)
+        for name, lo in (("seed", 0), ("equilibrate_steps", 0), ("sample_steps", 1), ("record_every", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}. Fix: e.g. {name}="
+                                 f"{next(f.default for f in dataclasses.fields(self) if f.name == name)}")
+            object.__setattr__(self, name, int(v))
+        if self.block_steps % self.record_every:
+            raise ValueError(f"--record-every {self.record_every} must divide --block-steps {self.block_steps} "
+                             f"(samples are recorded inside the jitted blocks). Fix: e.g. --record-every 10")
+        for name in ("sample_steps", "equilibrate_steps"):
+            v = getattr(self, name)
+            if v % self.block_steps:
+                raise ValueError(f"--{name.replace('_', '-')} {v} is not a whole number of blocks of "
+                                 f"{self.block_steps} steps. Fix: a multiple of {self.block_steps}")
+        if self.temperature > 0 and self.sample_steps // self.record_every < 10:
+            raise ValueError(f"--sample-steps {self.sample_steps} with --record-every {self.record_every} gives "
+                             f"{self.sample_steps // self.record_every} samples per window; MBAR needs more. Fix: "
+                             f"at least {10 * self.record_every} sample steps")
 
 
 @dataclasses.dataclass(frozen=True)

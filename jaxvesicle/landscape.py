@@ -131,6 +131,8 @@ def _run_landscape(out, config, resume, devices, progress) -> list:
                                required=RESUME_KEYS)
         _, state, history, _ = io.read_run(h5)
         config = LandscapeConfig(**meta["options"])
+        if "thermal_counts" in state:   # interrupted in the thermal stage: the landscape is done
+            return _resume_thermal(out, h5, config, state, history, devices, progress)
         stored_pad = int(meta["padded_windows"])
     elif config is None:
         config = LandscapeConfig()
@@ -180,6 +182,7 @@ def _run_landscape(out, config, resume, devices, progress) -> list:
         repair_inverted=config.repair_inverted, devices=devices,
         callback=None if progress is None else (lambda info: progress(_in_target_order(info, slot_of))),
         checkpoint=checkpoint, resume=state, padding=order >= len(targets))
+    slot_rows = rows
     rows = [rows[slot_of[i]] for i in range(len(targets))]  # target order, without the padding windows
     if n_part == 1:
         for r in rows:
@@ -196,4 +199,128 @@ def _run_landscape(out, config, resume, devices, progress) -> list:
     plot_landscape(rows, os.path.join(out, "landscape.png"),
                    title=f"{'two particles, ' if n_part == 2 else ''}R_p = {config.radius} {config.side}, "
                          f"level {config.level}" + (", wrapped start" if config.start == "wrapped" else ""))
+    if config.temperature > 0:
+        import jax.numpy as jnp
+
+        from .dynamics import State
+
+        tb = dataclasses.replace(
+            batch, state=State(x=jnp.asarray(np.stack([r["x"] for r in slot_rows]), dtype),
+                               centers=jnp.asarray(np.stack([r["centers"] for r in slot_rows]), dtype),
+                               step=jnp.zeros((len(slot_rows),), batch.state.step.dtype),
+                               time=jnp.zeros((len(slot_rows),), dtype)),
+            faces=np.stack([np.asarray(r["faces"], np.int32) for r in slot_rows]))
+        _thermal_stage(out, h5, config, meta, tb, table, history, slot_of, order >= len(targets), devices,
+                       progress, resume=None, start_block=len(history))
     return table
+
+
+THERMAL_UNITS = {"thermal_samples": "mixed (columns: step, chi, energies, area, volume)", "thermal_counts": "1",
+                 "thermal_start_block": "1", "thermal_slots": "1", "brownian_key": "1", "brownian_records": "mixed", "free_energy": "energy (columns chi: 1, F, dF, F_norm: 1)"}
+"""Units of the thermal stage's arrays in run.h5 (``state/``)."""
+
+
+def _thermal_batch(config, state):
+    """The sampled windows rebuilt for a resume of the thermal stage: the stored options' model
+    with the stored state's shapes and window slots (the carry itself comes from the checkpoint)."""
+    import jax.numpy as jnp
+
+    from .dynamics import State
+
+    targets = parse_targets(config.targets)
+    slot_of = np.asarray(state["thermal_slots"]).astype(int)
+    order = np.argsort(slot_of)
+    pad = slot_of.size - len(targets)
+    run_targets = [(list(targets) + [targets[-1]] * pad)[i] for i in order]
+    dtype = {"float64": jnp.float64, "float32": jnp.float32}[config.dtype]
+    make = umbrella.single_particle_windows if config.particles == 1 else umbrella.two_particle_windows
+    batch = make(run_targets, radius=config.radius, side=config.side, level=config.level, u=config.u,
+                 rho=config.rho, k_chi=config.k_chi, force_mode=config.force_mode, dtype=dtype,
+                 adhesion_rule=config.adhesion, normal_forces=config.forces == "normal", kappa_a=config.kappa_a,
+                 **({"start": config.start} if config.particles == 1 else {"frame": config.particle_frame}),
+                 **({} if config.dt is None else {"dt": config.dt}))
+    st = State(x=jnp.asarray(state["x"], dtype), centers=jnp.asarray(state["centers"], dtype),
+               step=jnp.asarray(state["step"]), time=jnp.asarray(state["time"], dtype))
+    return dataclasses.replace(batch, state=st, faces=np.asarray(state["faces"], np.int32)), slot_of, order >= len(targets)
+
+
+def _resume_thermal(out, h5, config, state, history, devices, progress) -> list:
+    meta = io.check_resume(h5, "landscape", dataclasses.asdict(config), required=RESUME_KEYS)
+    table = io.read_table(h5)
+    batch, slot_of, padding = _thermal_batch(config, state)
+    _thermal_stage(out, h5, config, meta, batch, table, history, slot_of, padding, devices, progress, resume=state,
+                   start_block=int(state["thermal_start_block"]))
+    return table
+
+
+def _thermal_stage(out, h5, config, meta, batch, table, history, slot_of, padding, devices, progress, *, resume,
+                   start_block) -> None:
+    """Sample the relaxed windows at ``config.temperature`` and write free_energy.csv,
+    thermal_windows.csv, free_energy.png and the samples into run.h5 (`thermal`)."""
+    import warnings
+
+    from . import thermal
+    from .energies import energy_norm
+    from .plots import plot_free_energy
+
+    thermal.require_pymbar()   # before the sampling, not after it
+    t0 = time.perf_counter()
+    columns = {"stats_energies": ENERGY_NAMES}
+    last = {}
+
+    def checkpoint(arrays):
+        arrays = dict(arrays, thermal_start_block=np.asarray(start_block),
+                      thermal_slots=np.asarray(slot_of))
+        history.append({"block": start_block + int(arrays["n_blocks"]),
+                        "chi": arrays["chi"].astype(float).mean(axis=1)[slot_of],
+                        "E_total": np.asarray(arrays["stats_energies"])[slot_of, ENERGY_NAMES.index("E_total")]
+                        .astype(float),
+                        "energy_rate": arrays["rates"].astype(float)[slot_of],
+                        "wall_s": time.perf_counter() - t0})
+        io.write_run(h5, meta, arrays, history, table=table, units=THERMAL_UNITS, columns=columns)
+        last["arrays"] = arrays
+
+    res = thermal.sample_windows(
+        batch, kT=config.temperature, dt=config.sample_dt, seed=config.seed, equilibrate_steps=config.equilibrate_steps,
+        sample_steps=config.sample_steps, record_every=config.record_every, block_steps=config.block_steps,
+        remesh_every=thermal.DEFAULT_REMESH_EVERY, devices=devices, padding=padding, checkpoint=checkpoint, resume=resume,
+        callback=None if progress is None else (lambda info: progress(dict(_in_target_order(info, slot_of),
+                                                                           stage="thermal"))))
+    columns["thermal_samples"] = res.names
+    W = len(table)
+    chis = [res.column("chi_0", slot_of[i]) if config.particles == 1 else
+            res.samples[slot_of[i]][:, [res.names.index(f"chi_{p}") for p in range(config.particles)]].mean(axis=1)
+            for i in range(W)]
+    targets = np.array([r["chi_target"] for r in table])
+    interval = config.record_every * config.sample_dt
+    wrows = []
+    for i in range(W):
+        st = thermal.window_statistics(chis[i], interval=interval)
+        s = slot_of[i]
+        wrows.append({"chi_target": float(targets[i]), "chi_mean": st["mean"], "chi_std": st["std"],
+                      "n_samples": st["n"], "g": st["g"], "tau": st["tau"], "ess": st["ess"],
+                      "status": "sampled" if str(res.status[s]) == "step budget" else str(res.status[s]),
+                      "E_area_mean": float(np.mean(res.column("E_area", s))) if st["n"] else float("nan"),
+                      "E_volume_mean": float(np.mean(res.column("E_volume", s))) if st["n"] else float("nan")})
+    _, warn = thermal.check_overlap(chis, targets, k_chi=config.k_chi, kT=config.temperature)
+    for w in warn:
+        warnings.warn(w, thermal.OverlapWarning, stacklevel=2)
+    kappa_b = float(meta["params"]["kappa_b"])
+    ok = [i for i in range(W) if len(chis[i]) > 0]
+    fe = thermal.free_energy_profile([chis[i] for i in ok], targets[ok], k_chi=config.k_chi, kT=config.temperature,
+                                     kappa_b=kappa_b)
+    fe_rows = fe.rows()
+    io.write_csv(os.path.join(out, "free_energy.csv"), fe_rows, thermal.FREE_ENERGY_COLUMNS)
+    io.write_csv(os.path.join(out, "thermal_windows.csv"), wrows, thermal.WINDOW_COLUMNS)
+    params = {k: meta[k] for k in ("options", "targets", "params")}
+    sidecar.write_sidecar(os.path.join(out, "free_energy.csv"), job="landscape", columns=thermal.FREE_ENERGY_COLUMNS,
+                          parameters=dict(params, overlap_warnings=warn))
+    sidecar.write_sidecar(os.path.join(out, "thermal_windows.csv"), job="landscape", columns=thermal.WINDOW_COLUMNS,
+                          parameters=params)
+    arrays = dict(last.get("arrays") or resume or {})
+    if arrays:
+        arrays["free_energy"] = np.array([[r[k] for k in thermal.FREE_ENERGY_COLUMNS] for r in fe_rows])
+        columns["free_energy"] = thermal.FREE_ENERGY_COLUMNS
+        io.write_run(h5, meta, arrays, history, table=table, units=THERMAL_UNITS, columns=columns)
+    plot_free_energy(fe_rows, table, os.path.join(out, "free_energy.png"), norm=float(energy_norm(kappa_b)),
+                     title=f"R_p = {config.radius} {config.side}, level {config.level}, kT = {config.temperature:g}")

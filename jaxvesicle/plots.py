@@ -9,7 +9,7 @@ import numpy as np
 
 from ._atomic import atomic_path
 
-__all__ = ["plot_landscape", "plot_mesh", "plot_timeseries"]
+__all__ = ["plot_landscape", "plot_free_energy", "plot_mesh", "plot_timeseries"]
 
 
 def _plt():
@@ -50,6 +50,48 @@ def plot_landscape(rows: list, path, *, title: str = "") -> None:
     axes[1].axhline(1.0, ls=":", color="0.5")
     axes[1].axhline(2.0, ls=":", color="0.5")
     axes[0].legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    try:
+        _save(fig, path)
+    finally:
+        plt.close(fig)
+
+
+def plot_free_energy(free_energy: list, landscape: list, path, *, norm: float, title: str = "") -> None:
+    """The finite-temperature F(chi) beside the zero-temperature landscape E(chi).
+
+    ``free_energy``: rows ``chi, F_norm, dF`` (free_energy.csv; dF in energy units, divided by
+    ``norm`` = 8 pi kappa_b for the plot);
+    ``landscape``: rows ``chi, E_total_norm, converged`` (landscape.csv). Left: the
+    zero-temperature landscape; right: F / 8 pi kappa_b with one-sigma error bars and the
+    zero-temperature E_total / 8 pi kappa_b shifted to F's minimum over the chi range they share.
+    """
+    plt = _plt()
+    fe = sorted(free_energy, key=lambda r: r["chi"])
+    ls = sorted(landscape, key=lambda r: r["chi"])
+    chi = np.array([r["chi"] for r in fe])
+    F = np.array([r["F_norm"] for r in fe])
+    dF = np.array([r["dF"] for r in fe]) / norm
+    c0 = np.array([r["chi"] for r in ls])
+    e0 = np.array([r["E_total_norm"] for r in ls])
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.8))
+    axes[0].plot(c0, e0, "o-", color="tab:blue", label="kT = 0 (converged windows)")
+    axes[0].set_ylabel(r"$E_{total}/8\pi\kappa_b$")
+    axes[0].set_title("zero temperature", fontsize=9)
+    axes[1].errorbar(chi, F, yerr=dF, fmt=".-", color="tab:orange", capsize=2, label="F (MBAR)")
+    if c0.size and chi.size:
+        inside = (c0 >= chi.min()) & (c0 <= chi.max())
+        if inside.any():
+            shift = np.interp(c0[inside], chi, F) - e0[inside]
+            axes[1].plot(c0, e0 + np.mean(shift), "o--", color="tab:blue", mfc="none", label="E (kT = 0), shifted")
+    axes[1].set_ylabel(r"$F/8\pi\kappa_b$")
+    axes[1].set_title("finite temperature", fontsize=9)
+    for ax in axes:
+        ax.set_xlabel(r"$\chi$")
+        ax.set_xlim(0, 1)
+        ax.legend(fontsize=8)
     if title:
         fig.suptitle(title)
     fig.tight_layout()

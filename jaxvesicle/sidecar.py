@@ -31,10 +31,22 @@ UNITS_NOTE = ("reduced units: lengths in the units of the vertices (R_v = 1 in t
               "the euler route, fictitious for fire and precond); *_norm energies are divided by 8 pi kappa_b")
 """What the units of a sidecar mean (its ``units`` entry)."""
 
-UNITS = {"remeshes": "count", "chi_vertex": "dimensionless", "status": "text"}
+UNITS = {"remeshes": "count", "chi_vertex": "dimensionless", "status": "text", "F": "energy", "dF": "energy",
+         "F_norm": "dimensionless", "chi_mean": "dimensionless", "chi_std": "dimensionless", "n_samples": "count",
+         "g": "dimensionless", "tau": "time", "ess": "count", "E_area_mean": "energy", "E_volume_mean": "energy"}
 """Units of the table columns that the run file's `io.UNITS` does not name."""
 
 DESCRIPTIONS = {
+    "F": "free energy F(chi) at the run's kT, relative to its lowest bin (MBAR over the sampled windows)",
+    "dF": "one standard error of F (MBAR's analytic estimate from uncorrelated samples)",
+    "F_norm": "F / (8 pi kappa_b)",
+    "chi_mean": "mean of the window's sampled chi", "chi_std": "standard deviation of the window's sampled chi",
+    "n_samples": "samples recorded after the equilibration",
+    "g": "statistical inefficiency of chi (pymbar.timeseries): samples per independent sample",
+    "tau": "autocorrelation time of chi, (g - 1) / 2 sample intervals",
+    "ess": "effective sample size n_samples / g",
+    "E_area_mean": "mean of the area penalty over the samples", "E_volume_mean": "mean of the volume penalty "
+                                                                                "over the samples",
     "chi_target": "the window's umbrella target chi* of the wrapping fraction",
     "chi": "the reached wrapping fraction chi = -E_adhesion / (4 pi U R_p^2), by the run's adhesion rule "
            "(two particles: their mean)",

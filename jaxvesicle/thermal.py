@@ -39,10 +39,21 @@ from . import energies as E
 from . import engine
 from . import integrators as I
 
-__all__ = ["DEFAULT_KT", "PHYSICAL_KT_RATIO", "OVERLAP_MIN", "SampleResult", "thermal_terms", "sample_windows",
+__all__ = ["OverlapWarning", "DEFAULT_KT", "DEFAULT_DT", "DEFAULT_REMESH_EVERY", "PHYSICAL_KT_RATIO", "OVERLAP_MIN", "SampleResult", "thermal_terms", "sample_windows",
            "window_statistics", "check_overlap", "free_energy_profile", "FreeEnergy", "equipartition",
            "double_well_windows", "double_well_free_energy", "require_pymbar", "FREE_ENERGY_COLUMNS",
            "WINDOW_COLUMNS"]
+
+class OverlapWarning(UserWarning):
+    """Two neighbouring umbrella windows whose chi histograms barely overlap (`check_overlap`)."""
+
+
+DEFAULT_DT = 0.002
+"""Time step of the sampling (time): Table 1's 0.01 is too large for the full 3-D forces at the
+contact line (`config.LandscapeConfig.sample_dt` gives the measurement)."""
+
+DEFAULT_REMESH_EVERY = 5
+"""Blocks between the host remeshes of a sampled window (flips and tangential averaging)."""
 
 PHYSICAL_KT_RATIO = 20.0
 """kappa_b / kT of a lipid membrane (kappa_b ~ 20 kT)."""
@@ -120,7 +131,7 @@ class SampleResult:
         return self.samples[w][:, self.names.index(name)]
 
 
-def sample_windows(batch, *, kT: float = DEFAULT_KT, seed: int = 0, equilibrate_steps: int = 2000,
+def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_DT, seed: int = 0, equilibrate_steps: int = 2000,
                    sample_steps: int = 20000, record_every: int = 10, block_steps: int = 100,
                    remesh_every: int = 5, averaging="tangential", flips: bool = True, devices=None,
                    batching=None, checkpoint: Callable | None = None, resume: dict | None = None,
@@ -132,6 +143,7 @@ def sample_windows(batch, *, kT: float = DEFAULT_KT, seed: int = 0, equilibrate_
         `thermal_terms`); every window runs ``equilibrate_steps + sample_steps`` steps of
         `integrators.Brownian` (Euler–Maruyama at Table 1's dt unless the batch says otherwise).
       kT: temperature (energy, >= 0; `DEFAULT_KT` = kappa_b / 20 with Table 1).
+      dt: the time step (time; `DEFAULT_DT`; None: the batch's own).
       seed: window w's noise is keyed by ``fold_in(PRNGKey(seed), w)``.
       equilibrate_steps: steps whose samples are dropped (steps; a multiple of ``block_steps``).
       sample_steps: steps sampled after them (steps; a multiple of ``block_steps``).
@@ -164,6 +176,10 @@ def sample_windows(batch, *, kT: float = DEFAULT_KT, seed: int = 0, equilibrate_
     terms = thermal_terms(batch.terms)
     W = batch.targets.shape[0]
     params = dataclasses.replace(batch.params, kT=jnp.full((W,), kT, batch.params.dt.dtype))
+    if dt is not None:
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be positive and finite (time), got {dt!r}")
+        params = dataclasses.replace(params, dt=jnp.full((W,), dt, batch.params.dt.dtype))
     start_step = np.asarray(batch.state.step).reshape(W)
     opts = engine.LoopOptions(block_steps=int(block_steps),
                               max_steps=int(start_step.max()) + int(equilibrate_steps) + int(sample_steps),
