@@ -356,12 +356,13 @@ def free_energy_profile(chis, targets, *, k_chi: float, kT: float, kappa_b: floa
     u_kn = 0.5 * k_chi * (x_n[None, :] - targets[:, None]) ** 2 / kT
     edges = (np.linspace(x_n.min(), x_n.max() + 1e-12, int(bins) + 1) if np.ndim(bins) == 0
              else np.asarray(bins, np.float64))
-    fes = pymbar.FES(u_kn, N_k)
-    fes.generate_fes(np.zeros_like(x_n), x_n, fes_type="histogram", histogram_parameters={"bin_edges": edges})
     centres = 0.5 * (edges[1:] + edges[:-1])
     counts, _ = np.histogram(x_n, edges)
     ok = counts >= min_count
-    out = fes.get_fes(centres[ok], reference_point="from-lowest", uncertainty_method="analytical")
+    with jax.numpy_rank_promotion("allow"):   # pymbar's JAX solver relies on implicit rank promotion
+        fes = pymbar.FES(u_kn, N_k)
+        fes.generate_fes(np.zeros_like(x_n), x_n, fes_type="histogram", histogram_parameters={"bin_edges": edges})
+        out = fes.get_fes(centres[ok], reference_point="from-lowest", uncertainty_method="analytical")
     F = kT * np.asarray(out["f_i"], np.float64)
     dF = kT * np.asarray(out["df_i"], np.float64)
     F = F - np.nanmin(F)
