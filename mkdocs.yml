@@ -51,6 +51,7 @@ nav:
       - Scene files: scene-files.md
       - Validation: validation.md
       - Differentiable equilibria: differentiable.md
+      - Finite temperature: thermal.md
       - Numerics: numerics.md
       - Performance: performance.md
       - Lab notes: lab-notes.md
@@ -67,6 +68,7 @@ nav:
       - Landscape: notebooks/02_landscape.ipynb
       - Biconcave vesicle: notebooks/03_biconcave.ipynb
       - Differentiable equilibria: notebooks/04_differentiable.ipynb
+      - Finite temperature: notebooks/05_thermal.ipynb
   - API reference:
       - jaxvesicle: api/jaxvesicle.md
       - mesh: api/mesh.md
@@ -81,6 +83,7 @@ nav:
       - equilibrium: api/equilibrium.md
       - umbrella: api/umbrella.md
       - landscape: api/landscape.md
+      - thermal: api/thermal.md
       - scenes: api/scenes.md
       - shapes: api/shapes.md
       - remesh: api/remesh.md

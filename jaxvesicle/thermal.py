@@ -318,7 +318,7 @@ class FreeEnergy:
                 for c, f, d, n in zip(self.chi, self.F, self.dF, self.F_norm)]
 
 
-def free_energy_profile(chis, targets, *, k_chi: float, kT: float, kappa_b: float = 0.01, bins=30,
+def free_energy_profile(chis, targets, *, k_chi: float, kT: float, kappa_b: float = 0.01, bins=None,
                         min_count: int = 5, subsample: bool = True) -> FreeEnergy:
     """MBAR free energy of chi from biased windows (``pymbar.FES``, histogram).
 
@@ -331,7 +331,8 @@ def free_energy_profile(chis, targets, *, k_chi: float, kT: float, kappa_b: floa
       chis: W arrays of chi samples (time series); targets: ``(W,)`` chi*.
       k_chi: umbrella stiffness (energy); kT: temperature (energy, > 0).
       kappa_b: for F_norm = F / (8 pi kappa_b).
-      bins: the number of bins between the smallest and largest sample, or the bin edges.
+      bins: the number of bins between the smallest and largest sample, or the bin edges; None:
+        one bin per 20 uncorrelated samples, between 5 and 40.
       min_count: bins with fewer uncorrelated samples are dropped.
       subsample: False uses every sample (correlated; the uncertainty is then too small).
 
@@ -345,6 +346,8 @@ def free_energy_profile(chis, targets, *, k_chi: float, kT: float, kappa_b: floa
     targets = np.asarray(targets, np.float64).reshape(-1)
     if len(chis) != targets.size:
         raise ValueError(f"{len(chis)} sample series for {targets.size} targets")
+    if targets.size == 0:
+        raise ValueError("no windows to combine (every window diverged before it was sampled?)")
     keep = []
     for c in chis:
         c = np.asarray(c, np.float64).reshape(-1)
@@ -354,11 +357,16 @@ def free_energy_profile(chis, targets, *, k_chi: float, kT: float, kappa_b: floa
         raise ValueError(f"windows chi* = {targets[N_k == 0].tolist()} have no samples")
     x_n = np.concatenate(keep)
     u_kn = 0.5 * k_chi * (x_n[None, :] - targets[:, None]) ** 2 / kT
+    if bins is None:
+        bins = int(np.clip(x_n.size // 20, 5, 40))
     edges = (np.linspace(x_n.min(), x_n.max() + 1e-12, int(bins) + 1) if np.ndim(bins) == 0
              else np.asarray(bins, np.float64))
     centres = 0.5 * (edges[1:] + edges[:-1])
     counts, _ = np.histogram(x_n, edges)
     ok = counts >= min_count
+    if not ok.any():
+        raise ValueError(f"no bin of chi holds {min_count} uncorrelated samples ({x_n.size} in all, "
+                         f"{len(edges) - 1} bins): sample longer or use fewer bins")
     with jax.numpy_rank_promotion("allow"):   # pymbar's JAX solver relies on implicit rank promotion
         fes = pymbar.FES(u_kn, N_k)
         fes.generate_fes(np.zeros_like(x_n), x_n, fes_type="histogram", histogram_parameters={"bin_edges": edges})

@@ -722,11 +722,115 @@ DIFFERENTIABLE = [
 ]
 
 
+# --------------------------------------------------------------------------
+# (e) finite temperature: umbrella sampling and MBAR
+
+THERMAL = [
+    ("md", """
+        # Finite temperature: F(χ) with error bars
+
+        Umbrella sampling at a temperature kT (`jaxvesicle.thermal`, docs/thermal.md): each
+        window runs overdamped Langevin dynamics (`integrators.Brownian`,
+        `x += dt f/γ + sqrt(2 kT dt/γ) ξ`), records χ every few steps inside the jitted block, and
+        MBAR (pymbar) combines the windows into F(χ) with its uncertainty. First the pipeline on a
+        toy with a known answer (a particle in a double well), then the membrane.
+    """),
+    ("code", """
+        # Small settings (the test suite runs these; about 40 s on a 2-core CPU)
+        TOY_STEPS = 20_000          # steps per toy window
+        LEVEL = 3                   # icosphere level of the membrane (paper: 4-5)
+        TARGETS = [0.40, 0.43, 0.46]   # membrane windows chi*
+        K_CHI = 5.0                 # umbrella stiffness (energy); windows of width sqrt(kT/k_chi)
+        KT = 5e-4                   # kappa_b = 20 kT with Table 1's kappa_b = 0.01
+        SAMPLE_STEPS = 1_500        # thermal steps sampled per membrane window
+    """),
+    ("md", """
+        **For paper quality** set `LEVEL = 4`, `TARGETS` every 0.02 over the range of interest
+        (at kT = 5e-4 and k_chi = 5 a window is about 0.01 wide in χ, so windows 0.1 apart do not
+        overlap: `check_overlap` says so), and `SAMPLE_STEPS = 20_000` or more; or run
+        `jaxvesicle landscape --temperature 5e-4 --k-chi 5 --targets 0.36:0.52:0.02`, which
+        samples from each window's converged zero-temperature state.
+    """),
+    ("code", """
+        %matplotlib inline
+        import time
+
+        import matplotlib.pyplot as plt
+        import numpy as np
+
+        from jaxvesicle import thermal as T
+        from jaxvesicle import umbrella
+
+        T0 = time.perf_counter()
+        barrier, kT_toy, k_toy = 2.0, 0.5, 30.0
+        toy_targets = np.linspace(-1.5, 1.5, 13)
+        xs = T.double_well_windows(toy_targets, barrier=barrier, k_chi=k_toy, kT=kT_toy, n_steps=TOY_STEPS)
+        edges = np.linspace(-1.3, 1.3, 21)
+        toy = T.free_energy_profile(list(xs), toy_targets, k_chi=k_toy, kT=kT_toy, bins=edges)
+        exact = T.double_well_free_energy(toy.chi, barrier=barrier)
+        exact = exact - exact[np.argmin(toy.F)]
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        for w in range(len(toy_targets)):
+            ax.hist(xs[w], bins=60, histtype="step", density=True, alpha=0.5)
+        ax.set_xlabel("x"); ax.set_title("the toy's umbrella windows: histograms overlap")
+        plt.tight_layout(); plt.show()
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        ax.errorbar(toy.chi, toy.F / kT_toy, yerr=toy.dF / kT_toy, fmt="o", ms=3, capsize=2, label="MBAR")
+        ax.plot(toy.chi, exact / kT_toy, "-", label="exact potential")
+        ax.set_xlabel("x"); ax.set_ylabel("F / kT"); ax.legend(); ax.set_title("double well: F recovered")
+        plt.tight_layout(); plt.show()
+        z = (toy.F - exact) / np.where(toy.dF > 0, toy.dF, np.inf)
+        print(f"toy: max |F - exact| / dF = {np.max(np.abs(z)):.2f} over {toy.chi.size} bins "
+              f"({time.perf_counter() - T0:.0f} s)")
+    """),
+    ("md", """
+        **The membrane.** Windows of a R_p = 0.3 particle outside the vesicle, started wrapped to
+        their χ*, sampled at kT by `thermal.sample_windows` (the full 3-D forces, the exact
+        gradient and the triangle-quadrature adhesion: the conditions under which the dynamics
+        samples exp(−E/kT); the host remeshes between blocks). Per window: the statistical
+        inefficiency g, the effective sample size, and whether neighbours overlap.
+    """),
+    ("code", """
+        batch = umbrella.single_particle_windows(TARGETS, level=LEVEL, k_chi=K_CHI, adhesion_rule="quad4",
+                                                 force_mode="autodiff")
+        res = T.sample_windows(batch, kT=KT, equilibrate_steps=500, sample_steps=SAMPLE_STEPS, record_every=10)
+        chis = [res.column("chi_0", w) for w in range(len(TARGETS))]
+        for t, c, s in zip(TARGETS, chis, res.status):
+            st = T.window_statistics(c, interval=10 * res.dt)
+            print(f"chi* = {t:.2f}: <chi> = {st['mean']:.4f} +- {st['std']:.4f}  g = {st['g']:.1f}  "
+                  f"ess = {st['ess']:.0f}  tau = {st['tau']:.3f}  ({s})")
+        overlaps, warnings = T.check_overlap(chis, TARGETS, k_chi=K_CHI, kT=KT)
+        print("neighbour overlaps:", np.round(overlaps, 3))
+        for w in warnings:
+            print("warning:", w)
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        for t, c in zip(TARGETS, chis):
+            ax.plot(np.arange(c.size) * 10 * res.dt, c, lw=0.8, label=f"chi* = {t}")
+        ax.set_xlabel("time"); ax.set_ylabel("chi"); ax.legend(fontsize=7); ax.set_title("sampled chi")
+        plt.tight_layout(); plt.show()
+    """),
+    ("code", """
+        fe = T.free_energy_profile(chis, TARGETS, k_chi=K_CHI, kT=KT, kappa_b=0.01)
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        ax.errorbar(fe.chi, fe.F_norm, yerr=fe.dF / (8 * np.pi * 0.01), fmt="o-", ms=3, capsize=2)
+        ax.set_xlabel("chi"); ax.set_ylabel("F / 8 pi kappa_b"); ax.set_title(f"membrane F(chi) at kT = {KT}")
+        plt.tight_layout(); plt.show()
+        area = [res.column("area", w) for w in range(len(TARGETS))]
+        eq = T.equipartition(area[0], stiffness=float(batch.params.kappa_a[0]), reference=float(batch.params.A0[0]),
+                             kT=KT)
+        print(f"area equipartition (kappa_a/A0) Var(A) / (kT/2) = {eq['ratio']:.2f} from ess = {eq['ess']:.0f} "
+              "(the area mode of Table 1's kappa_a = 1 relaxes in ~3,000 steps: far more steps are needed)")
+        print(f"notebook ran in {time.perf_counter() - T0:.1f} s")
+    """),
+]
+
+
 NOTEBOOKS = {
     "01_geometry.ipynb": GEOMETRY,
     "02_landscape.ipynb": LANDSCAPE,
     "03_biconcave.ipynb": BICONCAVE,
     "04_differentiable.ipynb": DIFFERENTIABLE,
+    "05_thermal.ipynb": THERMAL,
 }
 
 

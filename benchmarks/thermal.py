@@ -1,0 +1,230 @@
+"""Finite-temperature umbrella sampling: speed, and the membrane's F(chi) against the kT = 0 landscape.
+
+Run:  python benchmarks/thermal.py speed [--levels 3 4] [--windows 4] [--blocks 3]
+      python benchmarks/thermal.py profile [--level 3] [--targets 0.36:0.52:0.02] [--k-chi 5]
+                                           [--kts 1e-3 5e-4] [--seeds 0 1] [--sample-steps 10000]
+
+``speed``: for each level, W single-particle windows (R_p = 0.3 outside, wrapped start) sampled by
+`integrators.Brownian` in one batch of the default batching; the first block (compilation) is
+timed apart, then ``--blocks`` blocks of 100 steps with ``block_until_ready``. It prints, per
+level, steps and samples (one per 10 steps) per second per window, and writes
+docs/data/thermal_speed.csv.
+
+``profile``: the zero-temperature windows (the equilibrium preset, FIRE, to convergence or 10,000
+steps), then from their relaxed states the sampling at each kT (and each seed at the last kT),
+MBAR's F(chi), and the comparison with E(chi) of the kT = 0 landscape: the RMS of F - E over the
+bins (after the best constant shift, weighted by 1/dF^2), in units of 8 pi kappa_b and of dF; for
+two seeds the RMS of (F_1 - F_2) / sqrt(dF_1^2 + dF_2^2); the area equipartition
+(kappa_a / A0) Var(A) / (kT / 2) of each window; and the wall time to an F(chi) whose largest
+dF is below 0.02 x 8 pi kappa_b (MBAR on the first n samples of every window, n growing, plus the
+measured sampling rate). Writes docs/data/thermal_profile.csv (one row per bin and run) and
+docs/data/thermal_summary.csv.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import os
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+DATA = os.path.join(HERE, "..", "docs", "data")
+
+
+def _write(path, rows):
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    print(f"wrote {os.path.relpath(path)}")
+
+
+def speed(a):
+    import jax
+
+    from jaxvesicle import engine, thermal as T, umbrella as U
+    from jaxvesicle import integrators as I
+
+    rows = []
+    targets = list(np.linspace(0.3, 0.6, a.windows))
+    print(f"jax {jax.__version__}, backend {jax.default_backend()}, cores {U.cpu_core_count()}, "
+          f"W = {a.windows}, 100 steps per block, a sample every 10 steps")
+    print("| level | vertices | compile_s | block_s | steps/s per window | samples/s per window |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    for level in a.levels:
+        b = U.single_particle_windows(targets, level=level, adhesion_rule="quad4", force_mode="autodiff")
+        terms = T.thermal_terms(b.terms)
+        integ = I.Brownian(record_every=10, records_per_block=10)
+        params = dataclasses.replace(b.params, kT=b.params.dt * 0 + T.DEFAULT_KT, dt=b.params.dt * 0 + T.DEFAULT_DT)
+        batching = engine.default_batching()
+        block = engine.batched_block(integ, 100, terms, batching=batching, skip_inactive=batching == "map")
+        carry = integ.init_batch(b.state, params)
+        faces = jax.numpy.asarray(b.faces)
+        extra = (jax.numpy.ones(len(targets), bool),) if batching == "map" else ()
+        t0 = time.perf_counter()
+        carry, st = block(carry, faces, params, *extra)
+        jax.block_until_ready(carry)
+        compile_s = time.perf_counter() - t0
+        times = []
+        for _ in range(a.blocks):
+            t0 = time.perf_counter()
+            carry, st = block(carry, faces, params, *extra)
+            jax.block_until_ready(carry)
+            times.append(time.perf_counter() - t0)
+        blk = float(np.median(times))
+        steps = 100 / blk
+        V = b.state.x.shape[1]
+        rows.append({"level": level, "vertices": V, "windows": len(targets), "batching": batching,
+                     "compile_s": round(compile_s, 2), "block_s": round(blk, 3),
+                     "steps_per_s_per_window": round(steps / len(targets), 1),
+                     "samples_per_s_per_window": round(steps / len(targets) / 10, 2)})
+        r = rows[-1]
+        print(f"| {level} | {V} | {r['compile_s']} | {r['block_s']} | {r['steps_per_s_per_window']} | "
+              f"{r['samples_per_s_per_window']} |")
+    _write(os.path.join(DATA, "thermal_speed.csv"), rows)
+
+
+def _compare(fe, chi0, e0, norm):
+    """RMS of F - E (E interpolated at the bins inside the landscape's range), after the weighted
+    best shift: in units of 8 pi kappa_b and of dF."""
+    inside = (fe.chi >= chi0.min()) & (fe.chi <= chi0.max()) & (fe.dF > 0)
+    e = np.interp(fe.chi[inside], chi0, e0)
+    d = fe.F[inside] - e
+    w = 1.0 / fe.dF[inside] ** 2
+    d = d - np.sum(w * d) / np.sum(w)
+    return float(np.sqrt(np.mean(d ** 2)) / norm), float(np.sqrt(np.mean((d / fe.dF[inside]) ** 2))), int(inside.sum())
+
+
+def profile(a):
+    import jax.numpy as jnp
+
+    from jaxvesicle import energies as E
+    from jaxvesicle import thermal as T, umbrella as U
+    from jaxvesicle.config import parse_targets
+    from jaxvesicle.dynamics import State
+
+    targets = parse_targets(a.targets)
+    pre = U.PRESETS["equilibrium"]
+    b = U.single_particle_windows(targets, level=a.level, k_chi=a.k_chi, adhesion_rule=pre.adhesion_rule,
+                                  force_mode=pre.force_mode, normal_forces=pre.normal_forces)
+    t0 = time.perf_counter()
+    rows = U.run_windows(b, route=pre.route, test=pre.test, f_tol=pre.f_tol, max_steps=a.zero_t_steps,
+                         remesh_every=pre.remesh_blocks(b.faces.shape[1]))
+    zt = time.perf_counter() - t0
+    norm = float(E.energy_norm(0.01))
+    chi0 = np.array([r["chi"] for r in rows])
+    e0 = np.array([r["E_total"] for r in rows])
+    order = np.argsort(chi0)
+    chi0, e0 = chi0[order], e0[order]
+    print(f"kT = 0: {sum(r['converged'] for r in rows)}/{len(rows)} converged in {zt:.0f} s; "
+          + " ".join(f"{c:.3f}:{e / norm:.4f}" for c, e in zip(chi0, e0)))
+    W = len(targets)
+    start = dataclasses.replace(b, state=State(
+        x=jnp.asarray(np.stack([r["x"] for r in rows])), centers=jnp.asarray(np.stack([r["centers"] for r in rows])),
+        step=jnp.zeros((W,), b.state.step.dtype), time=jnp.zeros((W,))),
+        faces=np.stack([r["faces"] for r in rows]))
+    runs = [(kT, a.seeds[0]) for kT in a.kts] + [(a.kts[-1], s) for s in a.seeds[1:]]
+    prof, summ, fes = [], [], {}
+    A0 = float(np.asarray(b.params.A0)[0])
+    ka = float(np.asarray(b.params.kappa_a)[0])
+    for kT, seed in runs:
+        t0 = time.perf_counter()
+        res = T.sample_windows(start, kT=kT, seed=seed, equilibrate_steps=a.equilibrate_steps,
+                               sample_steps=a.sample_steps, record_every=10)
+        wall = time.perf_counter() - t0
+        chis = [res.column("chi_0", w) for w in range(W)]
+        ok = [w for w in range(W) if len(chis[w]) > 10]
+        if len(ok) < 2:
+            print(f"kT = {kT}, seed {seed}: {len(ok)} windows sampled ({[str(s) for s in res.status]}); skipped")
+            summ.append({"kT": kT, "seed": seed, "status": ";".join(sorted({str(s) for s in res.status}))})
+            continue
+        t1 = time.perf_counter()
+        fe = T.free_energy_profile([chis[w] for w in ok], np.asarray(targets)[ok], k_chi=a.k_chi, kT=kT)
+        mbar_s = time.perf_counter() - t1
+        fes[(kT, seed)] = fe
+        ov, warn = T.check_overlap([chis[w] for w in ok], np.asarray(targets)[ok], k_chi=a.k_chi, kT=kT)
+        rms_norm, rms_z, nb = _compare(fe, chi0, e0, norm)
+        eq = [T.equipartition(res.column("area", w), stiffness=ka, reference=A0, kT=kT) for w in ok]
+        stats = [T.window_statistics(c, interval=10 * T.DEFAULT_DT) for c in chis]
+        # wall time to max dF < 0.02 x 8 pi kappa_b: MBAR on the first n samples of each window
+        n_all = min(len(chis[w]) for w in ok)
+        t_goal = float("nan")
+        rate = (a.equilibrate_steps + a.sample_steps) / max(wall - res.compile_s, 1e-9)   # steps/s, all windows
+        for frac in (0.05, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0):
+            n = max(int(frac * n_all), 20)
+            try:
+                f2 = T.free_energy_profile([chis[w][:n] for w in ok], np.asarray(targets)[ok], k_chi=a.k_chi, kT=kT)
+            except Exception:   # noqa: BLE001 - too few samples for MBAR: not yet
+                continue
+            if np.nanmax(f2.dF) / norm < 0.02:
+                t_goal = res.compile_s + (a.equilibrate_steps + 10 * n) / rate + mbar_s
+                break
+        srow = {"kT": kT, "seed": seed, "level": a.level, "windows": W, "k_chi": a.k_chi,
+                "sample_steps": a.sample_steps, "status": ";".join(sorted({str(s) for s in res.status})),
+                "wall_s": round(wall, 1), "compile_s": round(res.compile_s, 1), "mbar_s": round(mbar_s, 1),
+                "steps_per_s_per_window": round(rate, 1), "bins": len(fe.chi),
+                "max_dF_norm": round(float(np.nanmax(fe.dF) / norm), 5),
+                "rms_F_minus_E_norm": round(rms_norm, 5), "rms_F_minus_E_over_dF": round(rms_z, 2), "bins_compared": nb,
+                "min_overlap": round(float(ov.min()), 3) if ov.size else float("nan"), "overlap_warnings": len(warn),
+                "mean_g": round(float(np.mean([s["g"] for s in stats])), 1),
+                "min_ess": round(float(min(s["ess"] for s in stats)), 1),
+                "area_equipartition": round(float(np.mean([e["ratio"] for e in eq])), 3),
+                "area_equipartition_err": round(float(np.sqrt(np.sum([e["error"] ** 2 for e in eq])) / len(eq)), 3),
+                "wall_s_to_dF_0.02": round(t_goal, 1)}
+        summ.append(srow)
+        print(srow, flush=True)
+        for c, f, d in zip(fe.chi, fe.F, fe.dF):
+            prof.append({"kT": kT, "seed": seed, "chi": float(c), "F_norm": float(f / norm), "dF_norm": float(d / norm),
+                         "E0_norm": float(np.interp(c, chi0, e0) / norm) if chi0.min() <= c <= chi0.max() else ""})
+    if len(a.seeds) > 1:
+        f1, f2 = fes[(a.kts[-1], a.seeds[0])], fes[(a.kts[-1], a.seeds[1])]
+        common = np.intersect1d(np.round(f1.chi, 9), np.round(f2.chi, 9))
+        print("seeds: the bins differ (each run bins its own range); comparing on the shared interpolation")
+        lo, hi = max(f1.chi.min(), f2.chi.min()), min(f1.chi.max(), f2.chi.max())
+        x = f1.chi[(f1.chi >= lo) & (f1.chi <= hi)]
+        F2, d2 = np.interp(x, f2.chi, f2.F), np.interp(x, f2.chi, f2.dF)
+        sel = (f1.chi >= lo) & (f1.chi <= hi)
+        d = f1.F[sel] - F2
+        s = np.sqrt(f1.dF[sel] ** 2 + d2 ** 2)
+        w = 1 / np.maximum(s, 1e-12) ** 2
+        d = d - np.sum(w * d) / np.sum(w)
+        z = d[s > 0] / s[s > 0]
+        print(f"two seeds at kT = {a.kts[-1]}: {len(z)} bins, RMS z = {np.sqrt(np.mean(z ** 2)):.2f}, "
+              f"max |z| = {np.max(np.abs(z)):.2f} ({len(common)} identical bin centres)")
+        summ.append({"kT": a.kts[-1], "seed": f"{a.seeds[0]} vs {a.seeds[1]}",
+                     "rms_F_minus_E_over_dF": round(float(np.sqrt(np.mean(z ** 2))), 2), "bins_compared": len(z),
+                     "status": f"two seeds: RMS z of F1 - F2, max |z| = {np.max(np.abs(z)):.2f}"})
+    _write(os.path.join(DATA, "thermal_profile.csv"), prof)
+    keys = list(dict.fromkeys(k for r in summ for k in r))
+    _write(os.path.join(DATA, "thermal_summary.csv"), [{k: r.get(k, "") for k in keys} for r in summ])
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    s = sub.add_parser("speed")
+    s.add_argument("--levels", type=int, nargs="+", default=[3, 4])
+    s.add_argument("--windows", type=int, default=4)
+    s.add_argument("--blocks", type=int, default=3)
+    p = sub.add_parser("profile")
+    p.add_argument("--level", type=int, default=3)
+    p.add_argument("--targets", default="0.36:0.52:0.02")
+    p.add_argument("--k-chi", type=float, default=5.0)
+    p.add_argument("--kts", type=float, nargs="+", default=[1e-3, 5e-4])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    p.add_argument("--equilibrate-steps", type=int, default=2000)
+    p.add_argument("--sample-steps", type=int, default=10000)
+    p.add_argument("--zero-t-steps", type=int, default=20000)
+    a = ap.parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    (speed if a.cmd == "speed" else profile)(a)
+
+
+if __name__ == "__main__":
+    main()
