@@ -112,8 +112,19 @@ def profile(a):
     b = U.single_particle_windows(targets, level=a.level, k_chi=a.k_chi, adhesion_rule=pre.adhesion_rule,
                                   force_mode=pre.force_mode, normal_forces=pre.normal_forces)
     t0 = time.perf_counter()
-    rows = U.run_windows(b, route=pre.route, test=pre.test, f_tol=pre.f_tol, max_steps=a.zero_t_steps,
-                         remesh_every=pre.remesh_blocks(b.faces.shape[1]))
+    if a.zero_t_cache and os.path.exists(a.zero_t_cache):
+        import pickle
+
+        with open(a.zero_t_cache, "rb") as fh:
+            rows = pickle.load(fh)
+    else:
+        rows = U.run_windows(b, route=pre.route, test=pre.test, f_tol=pre.f_tol, max_steps=a.zero_t_steps,
+                             remesh_every=pre.remesh_blocks(b.faces.shape[1]))
+        if a.zero_t_cache:
+            import pickle
+
+            with open(a.zero_t_cache, "wb") as fh:
+                pickle.dump(rows, fh)
     zt = time.perf_counter() - t0
     norm = float(E.energy_norm(0.01))
     chi0 = np.array([r["chi"] for r in rows])
@@ -165,7 +176,7 @@ def profile(a):
                 break
         srow = {"kT": kT, "seed": seed, "level": a.level, "windows": W, "k_chi": a.k_chi,
                 "sample_steps": a.sample_steps, "status": ";".join(sorted({str(s) for s in res.status})),
-                "wall_s": round(wall, 1), "compile_s": round(res.compile_s, 1), "mbar_s": round(mbar_s, 1),
+                "repairs": int(np.sum(res.loop.repairs)), "wall_s": round(wall, 1), "compile_s": round(res.compile_s, 1), "mbar_s": round(mbar_s, 1),
                 "steps_per_s_per_window": round(rate, 1), "bins": len(fe.chi),
                 "max_dF_norm": round(float(np.nanmax(fe.dF) / norm), 5),
                 "rms_F_minus_E_norm": round(rms_norm, 5), "rms_F_minus_E_over_dF": round(rms_z, 2), "bins_compared": nb,
@@ -219,6 +230,7 @@ def main(argv=None):
     p.add_argument("--equilibrate-steps", type=int, default=2000)
     p.add_argument("--sample-steps", type=int, default=10000)
     p.add_argument("--zero-t-steps", type=int, default=20000)
+    p.add_argument("--zero-t-cache", default=None, help="pickle of the kT = 0 windows (reused when it exists)")
     a = ap.parse_args(argv)
     import jax
 

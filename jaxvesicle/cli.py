@@ -251,22 +251,33 @@ def _cmd_landscape(args) -> int:
                "auto": umbrella.auto_devices}[args.devices]()
     # the bar counts the steps of the furthest window against the per-window budget (the
     # windows run side by side in one batch), so its ETA is that of the step budget
-    bar = None if args.quiet else _bar(stored["max_steps"], "landscape")
+    bars = {"bar": None if args.quiet else _bar(stored["max_steps"], "landscape"), "thermal": False}
 
     def progress(info):
+        bar = bars["bar"]
         if bar is None:
             return
         import numpy as np
 
-        bar.set_postfix(_landscape_postfix(info), refresh=False)
+        if info.get("stage") == "thermal":   # the sampling stage: a bar of its own steps
+            if not bars["thermal"]:
+                bar.close()
+                bar = bars["bar"] = _bar(stored.get("equilibrate_steps", 0) + stored.get("sample_steps", 0),
+                                         f"sampling at kT = {stored.get('temperature', 0.0):g}")
+                bars["thermal"] = True
+            status = [s.partition(":")[0] for s in info["status"]]
+            bar.set_postfix({"block": info["block"], "diverged": status.count("diverged"),
+                             "chi": " ".join(f"{c:.3f}" for c in info["chi"])}, refresh=False)
+        else:
+            bar.set_postfix(_landscape_postfix(info), refresh=False)
         bar.update(int(np.max(info["step"])) - bar.n)
 
     try:
         rows = landscape.run_landscape(args.out, config, resume=args.resume, overwrite=args.overwrite,
                                        devices=devices, progress=progress)
     finally:
-        if bar is not None:
-            bar.close()
+        if bars["bar"] is not None:
+            bars["bar"].close()
     if not args.quiet:
         print(f"{'chi*':>6} {'chi':>7} {'E_tot/8pikb':>12} {'E_b/8pikb':>10}  status")
         for r in rows:

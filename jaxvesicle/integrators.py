@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import dynamics as D
-from .geometry import dot_last, mean_edge_length
+from .geometry import compute_geometry, dot_last, mean_edge_length
 
 __all__ = ["Euler", "Brownian", "BrownianState", "brownian_noise", "record_names", "Fire", "FireState", "SmoothedHeavyBall", "PrecondState", "ROUTES", "PARTICLE_ROUTES",
            "route", "run_block", "graph_smoother", "EULER", "FIRE", "PRECOND"]
@@ -244,8 +244,6 @@ class Brownian:
     def record(self, carry: BrownianState, faces, p: D.Params, t: D.Terms):
         """One sample row ``(K,)`` of the carry's state (`record_names`)."""
         s = carry.state
-        from .geometry import compute_geometry
-
         g = compute_geometry(s.x, faces)
         e, chi = D.energy_terms(s.x, s.centers, faces, p, t, g)
         return jnp.concatenate([s.step.astype(s.x.dtype)[None], chi, e, g.area[None], g.volume[None]])

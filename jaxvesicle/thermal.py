@@ -133,7 +133,8 @@ class SampleResult:
 
 def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_DT, seed: int = 0, equilibrate_steps: int = 2000,
                    sample_steps: int = 20000, record_every: int = 10, block_steps: int = 100,
-                   remesh_every: int = 5, averaging="tangential", flips: bool = True, devices=None,
+                   remesh_every: int = 5, averaging="tangential", flips: bool = True,
+                   repair_inverted: bool = True, devices=None,
                    batching=None, checkpoint: Callable | None = None, resume: dict | None = None,
                    padding=None, callback: Callable | None = None) -> SampleResult:
     """Run W umbrella windows at temperature ``kT`` and record their samples.
@@ -151,6 +152,11 @@ def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_
       block_steps, remesh_every, averaging, flips: the host loop's blocks and remesh
         (`engine.LoopOptions`); the remesh moves vertices between blocks (docs/thermal.md says
         what that does to the sampled measure).
+      repair_inverted: a block that ends with inverted triangles (finite positions) is remeshed at
+        once and the window goes on if that repairs it (`engine.LoopOptions`); the count is
+        ``loop.repairs``. On by default: at kT = 1e-3 (kappa_b = 10 kT) all nine level-3 windows
+        of R_p = 0.3 outside stopped on one inverted triangle within 7-42 blocks without it
+        (docs/thermal.md).
       devices, batching, padding: as `umbrella.run_windows`.
       checkpoint / resume: as `engine.run_loop`; the checkpoint dict also holds the samples kept
         so far (``thermal_samples (W, N, K)`` NaN-padded, ``thermal_counts (W,)``), so a resumed
@@ -184,7 +190,7 @@ def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_
     opts = engine.LoopOptions(block_steps=int(block_steps),
                               max_steps=int(start_step.max()) + int(equilibrate_steps) + int(sample_steps),
                               remesh_every=int(remesh_every), averaging=averaging, flips=flips,
-                              e_tol=0.0, rate_from_start=False, test="rate")   # e_tol 0: run to the end
+                              repair_inverted=bool(repair_inverted), e_tol=0.0, rate_from_start=False, test="rate")   # e_tol 0: run to the end
     names = I.record_names(terms.n_particles)
     kept: list = [[] for _ in range(W)]
     if resume is not None and "thermal_samples" in resume:
@@ -297,10 +303,14 @@ class FreeEnergy:
     """F(chi) on a grid.
 
     Attributes:
-      chi ``(B,)``: bin centres; F ``(B,)`` (energy) relative to its lowest bin; dF ``(B,)``: one
-      standard error of F - F_min (MBAR, analytic); F_norm ``(B,)`` = F / (8 pi kappa_b);
-      counts ``(B,)``: uncorrelated samples per bin; edges ``(B+1,)``; f_k ``(W,)``: the
-      windows' reduced free energies; n_uncorrelated ``(W,)``.
+      chi: ``(B,)`` bin centres.
+      F: ``(B,)`` free energy (energy), relative to its lowest bin.
+      dF: ``(B,)`` one standard error of F - F_min (MBAR, analytic).
+      F_norm: ``(B,)`` F / (8 pi kappa_b).
+      counts: ``(B,)`` uncorrelated samples per bin.
+      edges: ``(B + 1,)`` bin edges.
+      f_k: ``(W,)`` the windows' reduced free energies (MBAR).
+      n_uncorrelated: ``(W,)`` uncorrelated samples per window.
     """
 
     chi: np.ndarray
