@@ -216,6 +216,7 @@ def _run_landscape(out, config, resume, devices, progress) -> list:
 
 
 THERMAL_UNITS = {"thermal_samples": "mixed (columns: step, chi, energies, area, volume)", "thermal_counts": "1",
+                 "thermal_first": "steps",
                  "thermal_start_block": "1", "thermal_slots": "1", "brownian_key": "1", "brownian_records": "mixed", "free_energy": "energy (columns chi: 1, F, dF, F_norm: 1)"}
 """Units of the thermal stage's arrays in run.h5 (``state/``)."""
 

@@ -159,7 +159,8 @@ def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_
         (docs/thermal.md).
       devices, batching, padding: as `umbrella.run_windows`.
       checkpoint / resume: as `engine.run_loop`; the checkpoint dict also holds the samples kept
-        so far (``thermal_samples (W, N, K)`` NaN-padded, ``thermal_counts (W,)``), so a resumed
+        so far (``thermal_samples (W, N, K)`` NaN-padded, ``thermal_counts (W,)``) and the first
+        sampled step ``thermal_first (W,)``, so a resumed
         run returns the samples of an uninterrupted one, bit for bit.
       callback: called after every block with ``{"block", "step" (W,), "status", "chi" (W,)}``.
 
@@ -186,9 +187,14 @@ def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be positive and finite (time), got {dt!r}")
         params = dataclasses.replace(params, dt=jnp.full((W,), dt, batch.params.dt.dtype))
-    start_step = np.asarray(batch.state.step).reshape(W)
+    # the first sampled step of each window: from the start's step count, or (resume) as stored,
+    # since the resumed batch's state is then the checkpoint's, not the start's
+    if resume is not None and "thermal_first" in resume:
+        first = np.asarray(resume["thermal_first"]).astype(np.int64).reshape(W)
+    else:
+        first = np.asarray(batch.state.step).astype(np.int64).reshape(W) + int(equilibrate_steps)
     opts = engine.LoopOptions(block_steps=int(block_steps),
-                              max_steps=int(start_step.max()) + int(equilibrate_steps) + int(sample_steps),
+                              max_steps=int(first.max()) + int(sample_steps),
                               remesh_every=int(remesh_every), averaging=averaging, flips=flips,
                               repair_inverted=bool(repair_inverted), e_tol=0.0, rate_from_start=False, test="rate")   # e_tol 0: run to the end
     names = I.record_names(terms.n_particles)
@@ -196,7 +202,6 @@ def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_
     if resume is not None and "thermal_samples" in resume:
         rows, counts = np.asarray(resume["thermal_samples"]), np.asarray(resume["thermal_counts"])
         kept = [[rows[w, :counts[w]]] for w in range(W)]
-    first = start_step + int(equilibrate_steps)
 
     def on_block(rep: engine.BlockReport):
         rec = np.asarray(rep.carry.records)
@@ -219,7 +224,7 @@ def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_
         pad = np.full((W, max(int(n.max(initial=0)), 1), len(names)), np.nan)
         for w, r in enumerate(rows):
             pad[w, :len(r)] = r
-        arrays = dict(arrays, thermal_samples=pad, thermal_counts=n)
+        arrays = dict(arrays, thermal_samples=pad, thermal_counts=n, thermal_first=first)
         checkpoint(arrays)
 
     res = engine.run_loop(integ, batch.state, np.asarray(batch.faces), params, terms, batch.targets, opts,

@@ -237,7 +237,10 @@ def test_sampling_resumes_bit_identically():
                              checkpoint=lambda a: saved.append(a), **SPHERE)
     mid = saved[3]   # after block 4 of 7: equilibration done, two blocks sampled
     assert int(np.asarray(mid["thermal_counts"])[0]) == 10
-    again = T.sample_windows(batch, equilibrate_steps=200, sample_steps=500, seed=4, resume=mid, **SPHERE)
+    # as the landscape job does, the resumed batch's state is the checkpoint's (its step count is not 0)
+    at_mid = dataclasses.replace(batch, state=D.State(x=jnp.asarray(mid["x"]), centers=jnp.asarray(mid["centers"]),
+                                                      step=jnp.asarray(mid["step"]), time=jnp.asarray(mid["time"])))
+    again = T.sample_windows(at_mid, equilibrate_steps=200, sample_steps=500, seed=4, resume=mid, **SPHERE)
     for w in range(2):
         assert np.array_equal(whole.samples[w], again.samples[w])
     assert np.array_equal(np.asarray(whole.loop.state.x), np.asarray(again.loop.state.x))
@@ -270,3 +273,38 @@ def test_landscape_cli_with_temperature_writes_free_energy(tmp_path):
     _, state, _, _ = io.read_run(str(out / "run.h5"))
     assert state["thermal_samples"].shape[:2] == (3, 100)
     assert state["free_energy"].shape == (len(rows), 4)
+
+
+@pytest.mark.slow
+def test_thermal_stage_resumes_after_a_crash_to_the_same_free_energy(tmp_path, monkeypatch):
+    """A crash inside the third sampling block; --resume then gives the uninterrupted run's
+    free_energy.csv and thermal_windows.csv, byte for byte (level 2, the paper preset's windows)."""
+    from jaxvesicle import landscape
+
+    opts = LandscapeConfig(level=2, targets="0.3,0.35", max_steps=200, block_steps=20, remesh_every=5,
+                           preset="paper", route="fire", k_chi=2.0, temperature=5e-4, equilibrate_steps=40,
+                           sample_steps=200, record_every=10)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", T.OverlapWarning)
+        landscape.run_landscape(str(tmp_path / "full"), opts)
+        real = engine.batched_block
+        calls = {"n": 0}
+
+        def crashing(integrator, n_steps, terms, **kw):
+            fn = real(integrator, n_steps, terms, **kw)
+
+            def wrapped(*a):
+                if integrator.name == "brownian":
+                    calls["n"] += 1
+                    if calls["n"] == 3:
+                        raise RuntimeError("simulated crash in sampling block 3")
+                return fn(*a)
+            return wrapped
+
+        monkeypatch.setattr(engine, "batched_block", crashing)
+        with pytest.raises(RuntimeError, match="simulated crash"):
+            landscape.run_landscape(str(tmp_path / "cut"), opts)
+        monkeypatch.setattr(engine, "batched_block", real)
+        landscape.run_landscape(str(tmp_path / "cut"), resume=True)
+    for name in ("free_energy.csv", "thermal_windows.csv", "landscape.csv"):
+        assert (tmp_path / "full" / name).read_bytes() == (tmp_path / "cut" / name).read_bytes(), name
