@@ -302,7 +302,8 @@ def _thermal_stage(out, h5, config, meta, batch, table, history, slot_of, paddin
                       "n_samples": st["n"], "g": st["g"], "tau": st["tau"], "ess": st["ess"],
                       "status": "sampled" if str(res.status[s]) == "step budget" else str(res.status[s]),
                       "E_area_mean": float(np.mean(res.column("E_area", s))) if st["n"] else float("nan"),
-                      "E_volume_mean": float(np.mean(res.column("E_volume", s))) if st["n"] else float("nan")})
+                      "E_volume_mean": float(np.mean(res.column("E_volume", s))) if st["n"] else float("nan"),
+                      "repairs": int(res.loop.repairs[s])})
     _, warn = thermal.check_overlap(chis, targets, k_chi=config.k_chi, kT=config.temperature)
     for w in warn:
         warnings.warn(w, thermal.OverlapWarning, stacklevel=2)

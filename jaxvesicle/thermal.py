@@ -72,11 +72,12 @@ uncertainty dF (one standard error, MBAR's analytic estimate from uncorrelated s
 F_norm = F / (8 pi kappa_b)."""
 
 WINDOW_COLUMNS = ["chi_target", "chi_mean", "chi_std", "n_samples", "g", "tau", "ess", "status",
-                  "E_area_mean", "E_volume_mean"]
+                  "E_area_mean", "E_volume_mean", "repairs"]
 """Columns of thermal_windows.csv: per window its target, the mean and standard deviation of chi
 over the samples, their number, the statistical inefficiency g, the autocorrelation time tau (in
 time units: ``(g - 1) / 2`` sample intervals of ``record_every * dt``), the effective sample size
-ess = n_samples / g, the status, and the mean area and volume penalties (energy)."""
+ess = n_samples / g, the status, the mean area and volume penalties (energy) and the number of
+remeshes that repaired inverted triangles (`sample_windows`' ``repair_inverted``)."""
 
 
 def require_pymbar():
