@@ -17,8 +17,9 @@ bins (after the best constant shift, weighted by 1/dF^2), in units of 8 pi kappa
 two seeds the RMS of (F_1 - F_2) / sqrt(dF_1^2 + dF_2^2); the area equipartition
 (kappa_a / A0) Var(A) / (kT / 2) of each window; and the wall time to an F(chi) whose largest
 dF is below 0.02 x 8 pi kappa_b (MBAR on the first n samples of every window, n growing, plus the
-measured sampling rate). Writes docs/data/thermal_profile.csv (one row per bin and run) and
-docs/data/thermal_summary.csv.
+measured sampling rate). Writes benchmarks/data/thermal_profile.csv (one row per bin and run) and
+benchmarks/data/thermal_summary.csv (one row per run; docs/data/thermal_validation.csv is its table
+in docs/lab-notes.md).
 """
 
 from __future__ import annotations
@@ -32,11 +33,14 @@ import time
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-DATA = os.path.join(HERE, "..", "docs", "data")
+DATA = os.path.join(HERE, "..", "docs", "data")   # tables the docs render (docs/gen_tables.py)
+RAW = os.path.join(HERE, "data")                    # the full outputs
 
 
-def _write(path, rows):
+def _write(path, rows, comments=()):
     with open(path, "w", newline="") as fh:
+        for c in comments:
+            fh.write(f"# {c}\n")
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
@@ -76,16 +80,21 @@ def speed(a):
             jax.block_until_ready(carry)
             times.append(time.perf_counter() - t0)
         blk = float(np.median(times))
-        steps = 100 / blk
+        steps = 100 / blk   # every window of the batch advances 100 steps per block
         V = b.state.x.shape[1]
         rows.append({"level": level, "vertices": V, "windows": len(targets), "batching": batching,
                      "compile_s": round(compile_s, 2), "block_s": round(blk, 3),
-                     "steps_per_s_per_window": round(steps / len(targets), 1),
-                     "samples_per_s_per_window": round(steps / len(targets) / 10, 2)})
+                     "steps_per_s_per_window": round(steps, 1),
+                     "samples_per_s_per_window": round(steps / 10, 2),
+                     "window_steps_per_s": round(steps * len(targets), 1)})
         r = rows[-1]
         print(f"| {level} | {V} | {r['compile_s']} | {r['block_s']} | {r['steps_per_s_per_window']} | "
               f"{r['samples_per_s_per_window']} |")
-    _write(os.path.join(DATA, "thermal_speed.csv"), rows)
+    _write(os.path.join(DATA, "thermal_speed.csv"), rows,
+           comments=[f"command: python benchmarks/thermal.py speed --levels {' '.join(map(str, a.levels))} "
+                     f"--windows {a.windows} --blocks {a.blocks}",
+                     f"note: jax {jax.__version__}, {jax.default_backend()}, {U.cpu_core_count()} cores, float64, "
+                     "kT = 5e-4, dt = 0.002; median block of the batch, compilation apart (first block)"])
 
 
 def _compare(fe, chi0, e0, norm):
@@ -209,9 +218,9 @@ def profile(a):
         summ.append({"kT": a.kts[-1], "seed": f"{a.seeds[0]} vs {a.seeds[1]}",
                      "rms_F_minus_E_over_dF": round(float(np.sqrt(np.mean(z ** 2))), 2), "bins_compared": len(z),
                      "status": f"two seeds: RMS z of F1 - F2, max |z| = {np.max(np.abs(z)):.2f}"})
-    _write(os.path.join(DATA, "thermal_profile.csv"), prof)
+    _write(os.path.join(RAW, "thermal_profile.csv"), prof)
     keys = list(dict.fromkeys(k for r in summ for k in r))
-    _write(os.path.join(DATA, "thermal_summary.csv"), [{k: r.get(k, "") for k in keys} for r in summ])
+    _write(os.path.join(RAW, "thermal_summary.csv"), [{k: r.get(k, "") for k in keys} for r in summ])
 
 
 def main(argv=None):
