@@ -70,7 +70,7 @@ def parse_targets(text) -> list:
     if isinstance(text, (list, tuple)):
         try:
             vals = [float(t) for t in text]
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise ValueError(f"--targets must be numbers, got {list(text)!r}") from None
     elif ":" in str(text):
         parts = str(text).split(":")
