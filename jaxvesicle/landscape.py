@@ -289,9 +289,9 @@ def _thermal_stage(out, h5, config, meta, batch, table, history, slot_of, paddin
                                                                            stage="thermal"))))
     columns["thermal_samples"] = res.names
     W = len(table)
-    chis = [res.column("chi_0", slot_of[i]) if config.particles == 1 else
-            res.samples[slot_of[i]][:, [res.names.index(f"chi_{p}") for p in range(config.particles)]].mean(axis=1)
-            for i in range(W)]
+    cols = [res.names.index(f"chi_{p}") for p in range(config.particles)]
+    per_particle = [res.samples[slot_of[i]][:, cols] for i in range(W)]       # (N, P) per window
+    chis = [c.mean(axis=1) for c in per_particle]
     targets = np.array([r["chi_target"] for r in table])
     interval = config.record_every * config.sample_dt
     wrows = []
@@ -309,8 +309,8 @@ def _thermal_stage(out, h5, config, meta, batch, table, history, slot_of, paddin
         warnings.warn(w, thermal.OverlapWarning, stacklevel=2)
     kappa_b = float(meta["params"]["kappa_b"])
     ok = [i for i in range(W) if len(chis[i]) > 0]
-    fe = thermal.free_energy_profile([chis[i] for i in ok], targets[ok], k_chi=config.k_chi, kT=config.temperature,
-                                     kappa_b=kappa_b)
+    fe = thermal.free_energy_profile([per_particle[i] for i in ok], targets[ok], k_chi=config.k_chi,
+                                     kT=config.temperature, kappa_b=kappa_b)
     fe_rows = fe.rows()
     io.write_csv(os.path.join(out, "free_energy.csv"), fe_rows, thermal.FREE_ENERGY_COLUMNS)
     io.write_csv(os.path.join(out, "thermal_windows.csv"), wrows, thermal.WINDOW_COLUMNS)

@@ -338,13 +338,15 @@ def free_energy_profile(chis, targets, *, k_chi: float, kT: float, kappa_b: floa
                         min_count: int = 5, subsample: bool = True) -> FreeEnergy:
     """MBAR free energy of chi from biased windows (``pymbar.FES``, histogram).
 
-    The reduced energy of sample n in state k is ``u_kn = k_chi/2 (chi_n - chi*_k)^2 / kT``
-    (the unbiased part of the energy is common to all states and cancels); the target state is
-    the unbiased one (``u_n = 0``). Each window is first subsampled to uncorrelated samples
+    The reduced energy of sample n in state k is ``u_kn = sum_p k_chi/2 (chi_np - chi*_k)^2 / kT``
+    (every particle biased to the window's target; the unbiased part of the energy is common to
+    all states and cancels); the target state is the unbiased one (``u_n = 0``), and F is a
+    function of the particles' mean chi. Each window is first subsampled to uncorrelated samples
     (`window_statistics`), so that MBAR's analytic uncertainties hold.
 
     Args:
-      chis: W arrays of chi samples (time series); targets: ``(W,)`` chi*.
+      chis: W arrays of chi samples (time series): ``(N_w,)``, or ``(N_w, P)`` with P particles;
+        targets: ``(W,)`` chi*.
       k_chi: umbrella stiffness (energy); kT: temperature (energy, > 0).
       kappa_b: for F_norm = F / (8 pi kappa_b).
       bins: the number of bins between the smallest and largest sample, or the bin edges; None:
@@ -366,13 +368,16 @@ def free_energy_profile(chis, targets, *, k_chi: float, kT: float, kappa_b: floa
         raise ValueError("no windows to combine (every window diverged before it was sampled?)")
     keep = []
     for c in chis:
-        c = np.asarray(c, np.float64).reshape(-1)
-        keep.append(c[window_statistics(c)["indices"]] if subsample and c.size >= 4 else c)
-    N_k = np.array([k.size for k in keep])
+        c = np.asarray(c, np.float64)
+        c = c.reshape(-1, 1) if c.ndim <= 1 else c.reshape(c.shape[0], -1)   # (N, P)
+        m = c.mean(axis=1)
+        keep.append(c[window_statistics(m)["indices"]] if subsample and m.size >= 4 else c)
+    N_k = np.array([k.shape[0] for k in keep])
     if (N_k == 0).any():
         raise ValueError(f"windows chi* = {targets[N_k == 0].tolist()} have no samples")
-    x_n = np.concatenate(keep)
-    u_kn = 0.5 * k_chi * (x_n[None, :] - targets[:, None]) ** 2 / kT
+    c_n = np.concatenate(keep, axis=0)                  # (N, P)
+    x_n = c_n.mean(axis=1)                              # the coordinate of F: the particles' mean chi
+    u_kn = 0.5 * k_chi * np.sum((c_n[None, :, :] - targets[:, None, None]) ** 2, axis=2) / kT
     if bins is None:
         bins = int(np.clip(x_n.size // 20, 5, 40))
     edges = (np.linspace(x_n.min(), x_n.max() + 1e-12, int(bins) + 1) if np.ndim(bins) == 0

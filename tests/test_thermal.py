@@ -308,3 +308,34 @@ def test_thermal_stage_resumes_after_a_crash_to_the_same_free_energy(tmp_path, m
         landscape.run_landscape(str(tmp_path / "cut"), resume=True)
     for name in ("free_energy.csv", "thermal_windows.csv", "landscape.csv"):
         assert (tmp_path / "full" / name).read_bytes() == (tmp_path / "cut" / name).read_bytes(), name
+
+
+def test_two_particle_windows_are_reweighted_with_both_biases():
+    """Two independent toy coordinates per window, each biased to the window's target: MBAR on
+    their mean with the summed bias gives the free energy of the mean of two independent double-well
+    coordinates (checked against the exact convolution), not the single coordinate's. The barrier is
+    half a kT: a window biases both coordinates to the same target, so the direction x - y must be
+    sampled by the fluctuations alone (with a barrier of several kT, the states of one coordinate in
+    each well are never visited: a hidden barrier that no reweighting repairs)."""
+    barrier, kT, k_chi = 0.25, 0.5, 10.0
+    targets = np.linspace(-1.2, 1.2, 9)
+    a = T.double_well_windows(targets, barrier=barrier, k_chi=k_chi, kT=kT, n_steps=40_000, seed=3)
+    b = T.double_well_windows(targets, barrier=barrier, k_chi=k_chi, kT=kT, n_steps=40_000, seed=4)
+    pairs = [np.stack([a[w], b[w]], axis=1) for w in range(targets.size)]
+    edges = np.linspace(-1.0, 1.0, 11)
+    fe = T.free_energy_profile(pairs, targets, k_chi=k_chi, kT=kT, bins=edges)
+    # exact: P(m) of m = (x + y)/2 with x, y independent, each ~ exp(-U/kT)
+    x = np.linspace(-2.5, 2.5, 2001)
+    p = np.exp(-T.double_well_free_energy(x, barrier=barrier) / kT)
+    m = 0.5 * (x[:, None] + x[None, :])
+    w = p[:, None] * p[None, :]
+    hist, _ = np.histogram(m.ravel(), edges, weights=w.ravel())
+    exact = -kT * np.log(hist)
+    ref = int(np.argmin(fe.F))
+    z = np.delete((fe.F - (exact - exact[ref])) / fe.dF.clip(1e-12), ref)
+    assert np.max(np.abs(z)) < 4.0, z
+    # the test can tell: reweighting the mean with one bias k/2 (mean - chi*)^2 misses by > 4 sigma
+    one = T.free_energy_profile([q.mean(axis=1) for q in pairs], targets, k_chi=k_chi, kT=kT, bins=edges)
+    r1 = int(np.argmin(one.F))
+    z1 = np.delete((one.F - (exact - exact[r1])) / one.dF.clip(1e-12), r1)
+    assert np.max(np.abs(z1)) > 4.0, z1
