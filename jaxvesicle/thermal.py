@@ -292,7 +292,11 @@ def check_overlap(chis, targets, *, k_chi: float, kT: float, threshold: float = 
     for i in range(len(c) - 1):
         o = _overlap(c[i], c[i + 1], edges)
         ov.append(o)
-        if o < threshold:
+        empty = [f"{t[j]:g}" for j in (i, i + 1) if c[j].size < 2]
+        if empty:
+            warn.append(f"windows chi* = {t[i]:g} and {t[i + 1]:g} cannot be compared: chi* = {' and '.join(empty)} "
+                        f"has fewer than 2 samples (did it diverge? see its status)")
+        elif o < threshold:
             sd = [float(np.std(x)) if x.size > 1 else 0.0 for x in c[i:i + 2]]
             spacing = t[i + 1] - t[i]
             fix_sp = 2.0 * min(sd)

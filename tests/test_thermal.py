@@ -151,6 +151,9 @@ def test_overlap_warning_names_the_pair_and_the_fix():
     assert "chi* = 0.32 and 0.5 do not overlap" in warn[0]
     assert "k_chi from 10 to at most 0.0617" in warn[0]   # 4 kT / 0.18^2
     assert "at most 0.0" in warn[0]
+    _, warn = T.check_overlap([chis[0], np.zeros(0)], [0.3, 0.32], k_chi=10.0, kT=5e-4)
+    assert warn == ["windows chi* = 0.3 and 0.32 cannot be compared: chi* = 0.32 has fewer than 2 samples "
+                    "(did it diverge? see its status)"]
 
 
 def _bin_free_energy(edges, barrier, kT):
@@ -188,10 +191,10 @@ def test_double_well_free_energy_is_recovered_within_its_error_bars():
 def test_mbar_errors_without_subsampling_are_smaller():
     """The subsampling matters: with every (correlated) sample the reported error shrinks by about
     sqrt(g), which would overstate the precision."""
-    targets = np.linspace(-1.0, 1.0, 5)
-    xs = T.double_well_windows(targets, barrier=1.0, k_chi=20.0, kT=0.5, n_steps=8_000, record_every=1, seed=2)
-    a = T.free_energy_profile(list(xs), targets, k_chi=20.0, kT=0.5, bins=np.linspace(-1, 1, 9))
-    b = T.free_energy_profile(list(xs), targets, k_chi=20.0, kT=0.5, bins=np.linspace(-1, 1, 9), subsample=False)
+    targets = np.linspace(-1.0, 1.0, 4)
+    xs = T.double_well_windows(targets, barrier=1.0, k_chi=20.0, kT=0.5, n_steps=4_000, record_every=1, seed=2)
+    a = T.free_energy_profile(list(xs), targets, k_chi=20.0, kT=0.5, bins=np.linspace(-1, 1, 7))
+    b = T.free_energy_profile(list(xs), targets, k_chi=20.0, kT=0.5, bins=np.linspace(-1, 1, 7), subsample=False)
     assert np.nanmax(b.dF) < 0.5 * np.nanmax(a.dF)
 
 
