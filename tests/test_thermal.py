@@ -342,3 +342,12 @@ def test_two_particle_windows_are_reweighted_with_both_biases():
     r1 = int(np.argmin(one.F))
     z1 = np.delete((one.F - (exact - exact[r1])) / one.dF.clip(1e-12), r1)
     assert np.max(np.abs(z1)) > 4.0, z1
+
+
+def test_free_energy_plot_marks_unconverged_zero_temperature_windows(tmp_path):
+    from jaxvesicle.plots import plot_free_energy
+
+    fe = [{"chi": c, "F": f, "dF": 1e-4, "F_norm": f / 0.25} for c, f in ((0.40, 0.004), (0.45, 0.0), (0.5, 0.002))]
+    ls = [{"chi": 0.42, "E_total_norm": 1.05, "converged": True}, {"chi": 0.48, "E_total_norm": 1.04, "converged": False}]
+    plot_free_energy(fe, ls, tmp_path / "f.png", norm=0.25, title="t")
+    assert (tmp_path / "f.png").stat().st_size > 1000
