@@ -554,7 +554,8 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
     """Run W windows to convergence, divergence or the step budget (module docstring).
 
     Args:
-      integrator: a route of `integrators` (``integrators.route(name)``).
+      integrator: a route of `integrators` (``integrators.route(name)``), or an integrator object
+        such as `integrators.Brownian` (whose ``init_batch`` gives each window its own key).
       state: `dynamics.State` with a leading window axis (x ``(W, V, 3)``, centers ``(W, P, 3)``,
         step and time ``(W,)``); faces: ``(W, F, 3)`` int (host); params: `dynamics.Params` with
         leaf shapes ``(W, ...)``; terms: the shared static `dynamics.Terms`.

@@ -5,6 +5,12 @@ runs them with checkpoints after every block into ``OUT/run.h5`` (`io`: the
 named loop state, the per-block history and at the end the landscape table),
 and writes the results. A run interrupted at any point resumes from
 ``run.h5`` (``resume=True``) to the same result.
+
+With ``config.temperature > 0`` a second stage follows: every window is sampled from its relaxed
+state by Brownian dynamics (`thermal.sample_windows`, checkpointed into the same run.h5, whose
+state then holds ``thermal_samples``), and the samples are combined by MBAR into free_energy.csv
+(`thermal.FREE_ENERGY_COLUMNS`), with thermal_windows.csv, free_energy.png and an
+`thermal.OverlapWarning` for every pair of neighbouring windows that do not overlap.
 """
 
 from __future__ import annotations

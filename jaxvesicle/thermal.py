@@ -82,11 +82,18 @@ remeshes that repaired inverted triangles (`sample_windows`' ``repair_inverted``
 
 def require_pymbar():
     """The ``pymbar`` module, or an ImportError that names the extra to install."""
+    import logging
+
+    quiet = logging.getLogger("pymbar.timeseries")
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)   # its import logs a general disclaimer on every run; later warnings stay
     try:
         import pymbar
     except ImportError as err:  # pragma: no cover - exercised where pymbar is absent
         raise ImportError("free energies need pymbar: pip install 'jaxvesicle[thermal]' (or pip install pymbar)") \
             from err
+    finally:
+        quiet.setLevel(level)
     return pymbar
 
 
