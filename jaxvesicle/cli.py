@@ -550,7 +550,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "dynamics at this temperature and combine the samples by MBAR into F(chi) "
                          "(free_energy.csv, thermal_windows.csv, free_energy.png; needs pymbar: the [thermal] "
                          "extra). 5e-4 is kappa_b = 20 kT with Table 1; default 0 (no sampling)")
-    pl.add_argument("--seed", type=int, help=f"base of the windows' random keys; default {LD['seed']}")
+    pl.add_argument("--seed", type=int, help=f"base of the windows' random keys [integer >= 0]; default {LD['seed']}")
     pl.add_argument("--equilibrate-steps", dest="equilibrate_steps", type=int,
                     help=f"thermal steps before sampling [steps]; default {LD['equilibrate_steps']}")
     pl.add_argument("--sample-steps", dest="sample_steps", type=int,
