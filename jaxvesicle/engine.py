@@ -375,7 +375,8 @@ class BlockReport:
         faces ``(W, F, 3)``: the connectivity the block ran on. n_flipped ``(W,)``: edge flips
         of all remeshes so far. wall_s: seconds since the loop started. request ``(W,)``: the
         windows the equilibrium test remeshes after this block; e_pre ``(W, cycles + 1)``:
-        their recorded pre-remesh energies (NaN: not yet).
+        their recorded pre-remesh energies (NaN: not yet). carry: the integrator's carry after
+        the block (a route that records samples, `integrators.Brownian`, holds them there).
     """
 
     block: int
@@ -394,6 +395,7 @@ class BlockReport:
     wall_s: float
     request: np.ndarray
     e_pre: np.ndarray
+    carry: object = None
 
 
 @dataclasses.dataclass
@@ -594,7 +596,8 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
     """Run W windows to convergence, divergence or the step budget (module docstring).
 
     Args:
-      integrator: a route of `integrators` (``integrators.route(name)``).
+      integrator: a route of `integrators` (``integrators.route(name)``), or an integrator object
+        such as `integrators.Brownian` (whose ``init_batch`` gives each window its own key).
       state: `dynamics.State` with a leading window axis (x ``(W, V, 3)``, centers ``(W, P, 3)``,
         step and time ``(W,)``); faces: ``(W, F, 3)`` int (host); params: `dynamics.Params` with
         leaf shapes ``(W, ...)``; terms: the shared static `dynamics.Terms`.
@@ -629,7 +632,8 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
     rebalance = skip and n_dev > 1 and opts.rebalance
     t_start = _time.perf_counter()
     tm = dict.fromkeys(LOOP_TIMINGS, 0.0)
-    carry = jax.vmap(integrator.init)(state, params)
+    init_batch = getattr(integrator, "init_batch", None)  # windows with their own keys (Brownian)
+    carry = init_batch(state, params) if init_batch is not None else jax.vmap(integrator.init)(state, params)
     dts = np.asarray(params.dt, np.float64).reshape(W)  # each window's nominal step (stall test)
     if resume is not None:
         carry, stats, faces, status, n_blocks, loop = _restore(integrator, carry, resume, W)
@@ -695,7 +699,7 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
                                  block_time=block_time, eff_used=eff_used,
                                  eff=loop["eff"].copy(), repaired=repair.copy(), active=active, faces=faces,
                                  n_flipped=loop["n_flipped"].copy(), wall_s=_time.perf_counter() - t_start,
-                                 request=request.copy(), e_pre=loop["e_pre"].copy()))
+                                 request=request.copy(), e_pre=loop["e_pre"].copy(), carry=carry))
         t4 = _time.perf_counter()
         tm["callback_s"] += t4 - t3
         carry, faces, failed = _remesh(carry, faces, status, repair, request, st.n_inverted, integrator, params,
