@@ -35,7 +35,7 @@ def read(name):
 
 def machine(meta) -> str:
     note = " ".join(meta.get("note", []))
-    load = re.findall(r"load average[^;,.]*?(\d+(?:\.\d+)?)", note)
+    load = re.findall(r"load average[^;,]*?(\d+(?:\.\d+)?)", note)
     cores = re.search(r"(\d+) cores", note)
     where = "GPU" if "backend gpu" in note or "backend cuda" in note else "CPU"
     return (f"{where}, {cores.group(1) if cores else 2} cores"
@@ -46,6 +46,8 @@ def rows():
     out = []
     meta, tt = read("time_to_landscape")
     for r in tt:
+        if "fixed slots" in r["setting"]:
+            continue   # a benchmark variant, not what a user runs
         out.append([f"default landscape (level 4, 9 windows), {r['setting']} cache", f"{r['wall s']} s wall, "
                     f"{r['converged']} converged", machine(meta), "time_to_landscape.csv"])
     meta, t5 = read("time_to_landscape_level5")
@@ -56,22 +58,20 @@ def rows():
     for r in kp:
         if r["level"] == "5":
             out.append(["all analytic forces, level 5 (forces.total)",
-                        f"{r['fused ms']} ms, {r['fused / numba']}x the numba E_b loop", machine(meta),
+                        f"{r['fused ms']} ms", machine(meta),
                         "kernel_paths.csv"])
             out.append(["public per-term forces summed in one jit, level 5", f"{r['per-term sum / fused']}x the fused",
                         machine(meta), "kernel_paths.csv"])
             out.append(["equilibrium-mode step forces, level 5", f"{r['equilibrium step forces ms']} ms",
                         machine(meta), "kernel_paths.csv"])
     meta, peers = read("peers")
+    ratio = "speed-up (Mem3DG / jaxvesicle)"
     for r in peers:
-        if r.get("part") == "evaluation" and r.get("ratio"):
-            out.append([f"one force evaluation against Mem3DG, level {r['level']}", f"{r['ratio']}x faster",
-                        machine(meta), "peers.csv"])
-    meta, gpu = read("gpu_cpu_baseline")
-    for r in gpu:
-        if r["part"] == "lone" and r["level"] == "5":
-            out.append(["one window-step, level 5 (lone window)", f"{float(r['ms_per_window_step']):.1f} ms",
-                        machine(meta), "gpu_cpu_baseline.csv"])
+        m = r.get("measurement", "")
+        if (m.startswith("one force evaluation") and r["level"] in ("4", "5", "6")) or m.startswith("time to equilibrium"):
+            what = ("one force evaluation" if m.startswith("one force") else "time to the relaxed v = 0.9 prolate")
+            out.append([f"{what} against Mem3DG, level {r['level']}", f"{r[ratio]} faster", machine(meta),
+                        "peers.csv"])
     return out
 
 
