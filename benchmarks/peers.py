@@ -39,10 +39,15 @@ the speed-up is the median of the per-batch ratios of medians.
     relax``'s defaults: the precond route at dt = 0.05, host remeshing, converged when
     max |f.n|/A < 0.05 and the relative energy rate < 1e-5 on two consecutive 100-step
     blocks; compiled first by a one-block run, reported apart) against Mem3DG's conjugate
-    gradient with backtracking line search (its equilibrium route; no remeshing, as Mem3DG
-    runs without mesh mutation here), stopped by its own flag: its error norm ``v . f`` (the
-    squared norm of the force, about) below ``--mem3dg-tol`` (default: ``(f_tol A0)^2 / V``,
-    an RMS force per area equal to jaxvesicle's f_tol). Each final E_b / (8 pi kappa_b) is
+    gradient with backtracking line search (its equilibrium route, faster than its Euler with
+    line search: at level 3, 2.4 s against 8.6 s; no remeshing, as Mem3DG runs without mesh
+    mutation here; first try of the line search ``0.1 l^2 / kappa_b``, l the mean edge, which
+    halved the time of 0.5 l^2 / kappa_b at level 3), stopped when its error norm (``|f|^2``,
+    tested after every 100 steps; the conjugate gradient's binding does not expose its own
+    EXIT flag) is below ``--mem3dg-tol``, by default ``(f_tol A0)^2 / (10 V)``: an RMS force
+    per mean vertex area of f_tol / sqrt(10) = 0.016, about the largest normal force density
+    jaxvesicle's run ends with. The table also gives the time after which each E_total stays
+    within 0.1% of its final value. Each final E_b / (8 pi kappa_b) is
     compared with the axisymmetric reference ``../shared/reference/shapes_h0.csv`` (v = 0.9,
     prolate branch), not with the other's: Mem3DG's discrete bending energy is not
     jaxvesicle's. The relax rows also give each final state's max |f.n|/A by its own forces.
@@ -66,6 +71,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import math
 import os
@@ -82,7 +88,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import jaxvesicle as jv  # enables float64
+import jaxvesicle  # noqa: F401 - enables float64
 from jaxvesicle import dynamics as D
 from jaxvesicle import driver
 from jaxvesicle.config import RELAX_DEFAULT_DT, RELAX_PRESETS
@@ -193,6 +199,11 @@ def compile_timed(fn, args):
     return compiled, time.perf_counter() - t0
 
 
+def mem3dg_times(worker, cmd, key, n, **kw):
+    """The worker's per-call times (s) of ``n`` calls of ``cmd`` on system ``key``."""
+    return worker.call(cmd, key=key, n=n, **kw)["times"]
+
+
 def timed_calls(fn, n):
     out = []
     for _ in range(n):
@@ -293,10 +304,11 @@ def main(argv=None):
                     help="Mem3DG's relaxation route: conjugate gradient or Euler, both with its "
                          "backtracking line search (default: cg)")
     ap.add_argument("--mem3dg-dt", type=float, default=None,
-                    help="Mem3DG's characteristic step (the line search's first try; default: 0.5 l^2 / kappa_b "
+                    help="Mem3DG's characteristic step (the line search's first try; default: 0.1 l^2 / kappa_b "
                          "with l the mean edge length of the start)")
     ap.add_argument("--mem3dg-tol", type=float, default=None,
-                    help="Mem3DG's tolerance on its error norm (default: (f_tol A0)^2 / V)")
+                    help="Mem3DG's tolerance on its error norm |f|^2 (default: (f_tol A0)^2 / (10 V): an RMS "
+                         "force per mean vertex area of f_tol / sqrt(10))")
     ap.add_argument("--csv", default=str(DEFAULT_CSV), help=f"CSV to write (default: {DEFAULT_CSV.relative_to(ROOT)})")
     args = ap.parse_args(argv)
     if args.repeats < 1 or args.batches < 1:
@@ -314,11 +326,9 @@ def main(argv=None):
     worker, hello = start_mem3dg(args.mem3dg_python)
     if worker is None:
         print(how_to_get_it(args.mem3dg_python, hello))
-        m3dg_name = f"Mem3DG ({SKIPPED})"
     else:
         print(f"Mem3DG:  pymem3dg {hello['pymem3dg']} (numpy {hello['numpy']}, python {hello['python']}) "
               f"from {args.mem3dg_python}")
-        m3dg_name = f"Mem3DG {hello['pymem3dg']}"
     print(f"model:   v = {V_REDUCED} prolate start, kappa_b = {KAPPA_B}, kappa_a = {KAPPA_A}, "
           f"kappa_v = {KAPPA_V}, float64; {args.batches} alternating batches of {per_batch} calls\n", flush=True)
 
@@ -360,17 +370,18 @@ def main(argv=None):
                                    kappa_v=KAPPA_V, V0=V0, forces_out=fpath)
                 f_m = np.load(fpath)
                 fj = np.asarray(f_jax)
-                rel = np.linalg.norm(f_m - fj) / np.linalg.norm(fj)
+                # the normal parts: the tangential ones belong to each discretisation (they only slide
+                # vertices within the membrane) and differ between the two
+                n = np.asarray(compute_geometry(x, faces).vertex_normal)
+                fnj, fnm = np.sum(fj * n, axis=1), np.sum(f_m * n, axis=1)
+                rel = np.linalg.norm(fnm - fnj) / np.linalg.norm(fnj)
                 e = np.asarray(e_jax)
                 check = (f"E_b {e[0]:.6f} / {info['E_bending']:.6f}, E_a {e[1]:.3e} / {info['E_area']:.3e}, "
-                         f"E_v {e[2]:.3e} / {info['E_volume']:.3e} (jaxvesicle / Mem3DG); "
-                         f"|f_Mem3DG - f_jaxvesicle| / |f_jaxvesicle| = {rel:.2e}")
+                         f"E_v {e[2]:.3e} / {info['E_volume']:.3e} (jaxvesicle / Mem3DG); normal forces "
+                         f"|f.n_Mem3DG - f.n_jaxvesicle| / |f.n_jaxvesicle| = {rel:.2e}")
 
-                def m_eval(n, level=level):
-                    return worker.call("eval", key=level, n=n)["times"]
-
-                def m_step(n, level=level):
-                    return worker.call("step", key=level, n=n, dt=STEP_DT)["times"]
+                m_eval = functools.partial(mem3dg_times, worker, "eval", level)
+                m_step = functools.partial(mem3dg_times, worker, "step", level, dt=STEP_DT)
 
             # warm-up both sides once, then the alternating batches
             jax_eval(2)
@@ -404,7 +415,7 @@ def main(argv=None):
 
     total = time.perf_counter() - t_start
     load_end = load()
-    table = csv_rows(rows, relax_rows, m3dg_name)
+    table = csv_rows(rows, relax_rows)
     print()
     print(markdown(table))
     print(f"\ntotal time: {total:.0f} s; load {load_start} at the start, {load_end} at the end")
@@ -412,7 +423,9 @@ def main(argv=None):
             f"average {load_start} at the start and {load_end} at the end; medians of {args.batches} alternating "
             f"batches of {per_batch} calls per side; speed-up = median of the per-batch ratios "
             f"(Mem3DG / jaxvesicle); {time.strftime('%Y-%m-%d', time.gmtime())}")
-    if worker is None:
+    if worker is not None:
+        note += f"; Mem3DG = pymem3dg {hello['pymem3dg']} built from its sdist ({RECIPE}) without OpenMP (its default): one thread, where XLA may use both cores"
+    else:
         note += f"; Mem3DG not available ({hello}): its cells are {SKIPPED}, see {RECIPE}"
     write_csv(args.csv, table, command, note)
     print(f"CSV written to {args.csv}")
@@ -431,8 +444,9 @@ def relax_both(level, worker, args, ref, tmp):
     warm = time.perf_counter() - t0
     res = driver.reduced_volume_vesicle(V_REDUCED, max_steps=args.relax_max_steps, **kw)
     last = res.last
-    out = dict(level=level, V=V, ref=ref, jax_wall=res.wall_time_s, jax_compile=warm, jax_steps=last["step"],
-               jax_status=res.reason, jax_eb=last["E_bending"] / eight_pi_k, jax_v=last["reduced_volume"],
+    jax_hist = [(h["wall_s"], h["E_total"]) for h in res.history]
+    out = dict(level=level, V=V, ref=ref, jax_wall=res.wall_time_s, jax_t01=time_within(jax_hist), jax_compile=warm,
+               jax_steps=last["step"], jax_status=res.reason, jax_eb=last["E_bending"] / eight_pi_k, jax_v=last["reduced_volume"],
                jax_fn=last["max_normal_force_density"], m3dg=None)
     print(f"  level {level}: jaxvesicle {RELAX_ROUTE} {res.reason} in {last['step']} steps, {res.wall_time_s:.2f} s "
           f"(first one-block run, compile included: {warm:.1f} s); E_b/8pi kappa_b = {out['jax_eb']:.5f} "
@@ -444,13 +458,13 @@ def relax_both(level, worker, args, ref, tmp):
     np.savez(mpath, vertices=mesh.vertices, faces=mesh.faces)
     edges = mesh.vertices[mesh.faces] - np.roll(mesh.vertices[mesh.faces], 1, axis=1)
     mean_edge = float(np.mean(np.linalg.norm(edges, axis=-1)))
-    dt = args.mem3dg_dt if args.mem3dg_dt is not None else 0.5 * mean_edge ** 2 / KAPPA_B
-    tol = args.mem3dg_tol if args.mem3dg_tol is not None else (F_TOL * A0) ** 2 / V
+    dt = args.mem3dg_dt if args.mem3dg_dt is not None else 0.1 * mean_edge ** 2 / KAPPA_B
+    tol = args.mem3dg_tol if args.mem3dg_tol is not None else (F_TOL * A0) ** 2 / (10.0 * V)
     m = worker.call("relax", mesh=mpath, out=os.path.join(tmp, f"relaxed{level}.npz"), kappa_b=KAPPA_B,
                     kappa_a=KAPPA_A, A0=A0, kappa_v=KAPPA_V, V0=V0, route=args.mem3dg_route, dt=dt, tolerance=tol,
                     block_steps=100, max_steps=args.relax_max_steps)
-    out["m3dg"] = dict(wall=m["wall_s"], setup=m["setup_s"], steps=m["steps"], status=m["status"],
-                       eb=m["E_bending"] / eight_pi_k, v=m["reduced_volume"], fn=m["max_normal_force_density"],
+    out["m3dg"] = dict(wall=m["wall_s"], t01=time_within([(t, e) for t, e, _ in m["history"]]), setup=m["setup_s"],
+                       steps=m["steps"], status=m["status"], eb=m["E_bending"] / eight_pi_k, v=m["reduced_volume"], fn=m["max_normal_force_density"],
                        route=args.mem3dg_route, dt=dt, tol=tol)
     mm = out["m3dg"]
     print(f"  level {level}: Mem3DG {args.mem3dg_route} {mm['status']} in {mm['steps']} steps, {mm['wall']:.2f} s "
@@ -459,10 +473,21 @@ def relax_both(level, worker, args, ref, tmp):
     return out
 
 
+def time_within(history, rel=1e-3):
+    """The first wall time of ``history [(t, E)]`` from which E stays within ``rel`` of its last value."""
+    e_end = history[-1][1]
+    t = history[-1][0]
+    for tk, ek in reversed(history):
+        if abs(ek - e_end) > rel * abs(e_end):
+            break
+        t = tk
+    return t
+
+
 HEADER = ["measurement", "level", "V", "jaxvesicle", "Mem3DG", "speed-up (Mem3DG / jaxvesicle)"]
 
 
-def csv_rows(rows, relax_rows, m3dg_name):
+def csv_rows(rows, relax_rows):
     """The table: one row per evaluation / step measurement, two per relaxation."""
     out = []
     names = {"evaluation": "one force evaluation, ms", "step": "one forward-Euler step, ms"}
@@ -477,6 +502,9 @@ def csv_rows(rows, relax_rows, m3dg_name):
         m_t = SKIPPED if m is None else f"{m['wall']:.1f} ({m['route']}, {m['status']}, {m['steps']:,} steps)"
         ratio = SKIPPED if m is None else f"{m['wall'] / r['jax_wall']:.1f}x"
         out.append(["time to equilibrium, s", str(r["level"]), f"{r['V']:,}", jax_t, m_t, ratio])
+        out.append(["time to E_total within 0.1% of its final value, s", str(r["level"]), f"{r['V']:,}",
+                    f"{r['jax_t01']:.2f}", SKIPPED if m is None else f"{m['t01']:.1f}",
+                    SKIPPED if m is None else f"{m['t01'] / r['jax_t01']:.1f}x"])
 
         def shape(eb, v, fn):
             return f"{eb:.4f} ({100 * (eb / r['ref'] - 1):+.2f}%), v = {v:.4f}, max f.n/A {fn:.2g}"

@@ -22,7 +22,7 @@ The model is jaxvesicle's particle-free vesicle written in Mem3DG's terms:
 Commands (``cmd``): ``hello``; ``setup`` (build one level's system on a mesh file; returns its
 energies and writes its forces to ``forces_out``); ``eval`` (time ``n`` full evaluations);
 ``step`` (time ``n`` single steps of Mem3DG's forward Euler, from the setup positions);
-``relax`` (run an integrator in blocks until its own convergence flag; returns the wall
+``relax`` (run an integrator in blocks until its error norm is below the tolerance; returns the wall
 time, the steps and the energies); ``quit``.
 """
 
@@ -148,8 +148,8 @@ def cmd_step(msg):
 def cmd_relax(msg):
     """Relax from the mesh file with Mem3DG's integrator ``route`` (``"cg"``: its conjugate
     gradient with backtracking line search, ``"euler"``: forward Euler with backtracking) in
-    blocks of ``block_steps`` until its convergence flag (``EXIT``: its error norm below
-    ``tolerance``) or ``max_steps``. Setup (the system, the integrator) is timed apart."""
+    blocks of ``block_steps`` until its error norm ``|f|^2`` is below ``tolerance`` (tested after
+    every block) or ``max_steps``. Setup (the system, the integrator) is timed apart."""
     t_setup = time.perf_counter()
     x, faces = _load(msg["mesh"])
     geo = dg.Geometry(faces, x)
@@ -162,7 +162,7 @@ def cmd_relax(msg):
     integ.isBacktrack = True
     integ.ifPrintToConsole = False
     setup_s = time.perf_counter() - t_setup
-    block, max_steps = int(msg["block_steps"]), int(msg["max_steps"])
+    block, max_steps, tolerance = int(msg["block_steps"]), int(msg["max_steps"]), float(msg["tolerance"])
     steps, history, status = 0, [], "step budget"
     t0 = time.perf_counter()
     while steps < max_steps:
@@ -170,7 +170,11 @@ def cmd_relax(msg):
         steps += block
         e = s.getEnergy()
         history.append((time.perf_counter() - t0, e.potentialEnergy, e.spontaneousCurvatureEnergy))
-        if integ.EXIT:
+        # Its error norm: v . f with the step direction v (src/solver/integrator/*.cpp), which is f
+        # itself for Euler; the conjugate gradient's binding does not expose its EXIT flag, so the
+        # test is made here on the forces of the block's last step, |f|^2 < tolerance.
+        f = np.asarray(s.getForces().getMechanicalForceVec())
+        if float(np.sum(f * f)) < tolerance:
             status = "converged"
             break
         if not np.isfinite(e.potentialEnergy):
