@@ -58,13 +58,18 @@ how to get it, times jaxvesicle alone, marks the Mem3DG cells "skipped" and exit
 Run from the repository root::
 
     python benchmarks/peers.py                                   # levels 3-6, relax at level 4
-    python benchmarks/peers.py --levels 4 5 --repeats 40 --relax-levels 4 5
+    python benchmarks/peers.py --levels 4 5 --repeats 40 --skip-relax
+    python benchmarks/peers.py --levels 5 --relax-levels 5 --relax-max-steps 40000 --relax-max-wall 1200
     python benchmarks/peers.py --mem3dg-python /path/to/venv/bin/python --csv out.csv
     M3DG_PYTHON=/path/to/venv/bin/python python benchmarks/peers.py --skip-relax
 
-The default run takes about 5-8 minutes on 2 loaded cores. It writes ``--csv``
-(``docs/data/peers.csv`` by default; ``# command:`` and ``# note:`` lines first, the table
-of docs/performance.md "Peers side by side": run ``python docs/gen_tables.py`` after it).
+The default run took 371 s on the shared 2-core machine at load 3-5 (260 s of it Mem3DG's
+relaxation). ``--relax-levels 5`` with ``--relax-max-wall SECONDS`` caps Mem3DG's relaxation
+there (a run stopped by the cap gives a lower bound of the speed-up, marked ">=").
+
+It writes ``--csv`` (``docs/data/peers.csv`` by default; ``# command:`` and ``# note:`` lines
+first, the table of docs/performance.md "Peers side by side": run ``python docs/gen_tables.py``
+after it).
 """
 
 from __future__ import annotations
@@ -297,6 +302,9 @@ def main(argv=None):
     ap.add_argument("--skip-relax", action="store_true", help="skip the time to equilibrium")
     ap.add_argument("--relax-max-steps", type=int, default=20_000,
                     help="step budget of each relaxation, either code (default: 20000)")
+    ap.add_argument("--relax-max-wall", type=float, default=None,
+                    help="wall-clock budget (s) of Mem3DG's relaxation; a run that stops on it gives a lower "
+                         "bound of the speed-up (default: none)")
     ap.add_argument("--mem3dg-python", default=os.environ.get("M3DG_PYTHON", DEFAULT_M3DG_PYTHON),
                     help=f"python of Mem3DG's own virtual environment (default: $M3DG_PYTHON or "
                          f"{DEFAULT_M3DG_PYTHON}); recipe: {RECIPE}")
@@ -462,7 +470,7 @@ def relax_both(level, worker, args, ref, tmp):
     tol = args.mem3dg_tol if args.mem3dg_tol is not None else (F_TOL * A0) ** 2 / (10.0 * V)
     m = worker.call("relax", mesh=mpath, out=os.path.join(tmp, f"relaxed{level}.npz"), kappa_b=KAPPA_B,
                     kappa_a=KAPPA_A, A0=A0, kappa_v=KAPPA_V, V0=V0, route=args.mem3dg_route, dt=dt, tolerance=tol,
-                    block_steps=100, max_steps=args.relax_max_steps)
+                    block_steps=100, max_steps=args.relax_max_steps, max_wall_s=args.relax_max_wall)
     out["m3dg"] = dict(wall=m["wall_s"], t01=time_within([(t, e) for t, e, _ in m["history"]]), setup=m["setup_s"],
                        steps=m["steps"], status=m["status"], eb=m["E_bending"] / eight_pi_k, v=m["reduced_volume"], fn=m["max_normal_force_density"],
                        route=args.mem3dg_route, dt=dt, tol=tol)
@@ -500,11 +508,13 @@ def csv_rows(rows, relax_rows):
         m = r["m3dg"]
         jax_t = f"{r['jax_wall']:.2f} ({RELAX_ROUTE}, {r['jax_status']}, {r['jax_steps']:,} steps)"
         m_t = SKIPPED if m is None else f"{m['wall']:.1f} ({m['route']}, {m['status']}, {m['steps']:,} steps)"
-        ratio = SKIPPED if m is None else f"{m['wall'] / r['jax_wall']:.1f}x"
+        # a Mem3DG run stopped by a budget took at least that long: the ratio is a lower bound
+        bound = "" if m is None or m["status"] == "converged" else ">= "
+        ratio = SKIPPED if m is None else f"{bound}{m['wall'] / r['jax_wall']:.1f}x"
         out.append(["time to equilibrium, s", str(r["level"]), f"{r['V']:,}", jax_t, m_t, ratio])
         out.append(["time to E_total within 0.1% of its final value, s", str(r["level"]), f"{r['V']:,}",
                     f"{r['jax_t01']:.2f}", SKIPPED if m is None else f"{m['t01']:.1f}",
-                    SKIPPED if m is None else f"{m['t01'] / r['jax_t01']:.1f}x"])
+                    SKIPPED if m is None else "n/a (not converged)" if bound else f"{m['t01'] / r['jax_t01']:.1f}x"])
 
         def shape(eb, v, fn):
             return f"{eb:.4f} ({100 * (eb / r['ref'] - 1):+.2f}%), v = {v:.4f}, max f.n/A {fn:.2g}"

@@ -149,7 +149,7 @@ def cmd_relax(msg):
     """Relax from the mesh file with Mem3DG's integrator ``route`` (``"cg"``: its conjugate
     gradient with backtracking line search, ``"euler"``: forward Euler with backtracking) in
     blocks of ``block_steps`` until its error norm ``|f|^2`` is below ``tolerance`` (tested after
-    every block) or ``max_steps``. Setup (the system, the integrator) is timed apart."""
+    every block), ``max_steps`` or ``max_wall_s`` seconds. Setup (the system, the integrator) is timed apart."""
     t_setup = time.perf_counter()
     x, faces = _load(msg["mesh"])
     geo = dg.Geometry(faces, x)
@@ -165,7 +165,11 @@ def cmd_relax(msg):
     block, max_steps, tolerance = int(msg["block_steps"]), int(msg["max_steps"]), float(msg["tolerance"])
     steps, history, status = 0, [], "step budget"
     t0 = time.perf_counter()
+    max_wall = float(msg.get("max_wall_s") or np.inf)
     while steps < max_steps:
+        if time.perf_counter() - t0 > max_wall:
+            status = "wall budget"
+            break
         integ.step(block)
         steps += block
         e = s.getEnergy()
