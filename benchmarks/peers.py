@@ -518,7 +518,7 @@ def csv_rows(rows, relax_rows):
 
         def shape(eb, v, fn):
             return f"{eb:.4f} ({100 * (eb / r['ref'] - 1):+.2f}%), v = {v:.4f}, max f.n/A {fn:.2g}"
-        out.append([f"E_b/8 pi kappa_b at equilibrium (reference {r['ref']:.4f})", str(r["level"]), f"{r['V']:,}",
+        out.append([f"E_b/8 pi kappa_b at the end of the run (reference {r['ref']:.4f})", str(r["level"]), f"{r['V']:,}",
                     shape(r["jax_eb"], r["jax_v"], r["jax_fn"]),
                     SKIPPED if m is None else shape(m["eb"], m["v"], m["fn"]), ""])
     return out
