@@ -511,6 +511,8 @@ def csv_rows(rows, relax_rows):
         # a Mem3DG run stopped by a budget took at least that long: the ratio is a lower bound
         bound = "" if m is None or m["status"] == "converged" else ">= "
         ratio = SKIPPED if m is None else f"{bound}{m['wall'] / r['jax_wall']:.1f}x"
+        if r["jax_status"] != "converged" and m is not None:  # no bound then: jaxvesicle's time is not its time to it
+            ratio = bound = "n/a (jaxvesicle not converged)"
         out.append(["time to equilibrium, s", str(r["level"]), f"{r['V']:,}", jax_t, m_t, ratio])
         out.append(["time to E_total within 0.1% of its final value, s", str(r["level"]), f"{r['V']:,}",
                     f"{r['jax_t01']:.2f}", SKIPPED if m is None else f"{m['t01']:.1f}",
