@@ -363,15 +363,18 @@ class LandscapeConfig:
                 raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}. Fix: e.g. {name}="
                                  f"{next(f.default for f in dataclasses.fields(self) if f.name == name)}")
             object.__setattr__(self, name, int(v))
+        if not self.temperature > 0:
+            return   # no sampling: the sampling options are not used (and not checked against the blocks)
         if self.block_steps % self.record_every:
+            divisor = max(d for d in range(1, min(self.record_every, self.block_steps) + 1) if self.block_steps % d == 0)
             raise ValueError(f"--record-every {self.record_every} must divide --block-steps {self.block_steps} "
-                             f"(samples are recorded inside the jitted blocks). Fix: e.g. --record-every 10")
+                             f"(samples are recorded inside the jitted blocks). Fix: e.g. --record-every {divisor}")
         for name in ("sample_steps", "equilibrate_steps"):
             v = getattr(self, name)
             if v % self.block_steps:
                 raise ValueError(f"--{name.replace('_', '-')} {v} is not a whole number of blocks of "
                                  f"{self.block_steps} steps. Fix: a multiple of {self.block_steps}")
-        if self.temperature > 0 and self.sample_steps // self.record_every < 10:
+        if self.sample_steps // self.record_every < 10:
             raise ValueError(f"--sample-steps {self.sample_steps} with --record-every {self.record_every} gives "
                              f"{self.sample_steps // self.record_every} samples per window; MBAR needs more. Fix: "
                              f"at least {10 * self.record_every} sample steps")

@@ -1,5 +1,5 @@
 """The landscape job on several devices, and its CLI's stall report (split from test_landscape.py so
-that pytest-xdist's loadscope can run the two modules on different workers)."""
+that pytest-xdist can run the two modules on different workers)."""
 
 import csv
 

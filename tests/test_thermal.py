@@ -39,8 +39,11 @@ def test_negative_or_nonfinite_temperature_is_refused():
         D.make_params(kT=float("nan"))
     with pytest.raises(ValueError, match="temperature must be non-negative and finite, got -1"):
         LandscapeConfig(temperature=-1.0)
-    with pytest.raises(ValueError, match="record-every 7 must divide --block-steps 100"):
+    with pytest.raises(ValueError, match="record-every 7 must divide --block-steps 100.*--record-every 5"):
         LandscapeConfig(temperature=5e-4, record_every=7)
+    # without sampling the sampling options are not tied to the blocks (a zero-temperature run with
+    # --block-steps 11 must not be refused for them)
+    assert LandscapeConfig(block_steps=11, max_steps=110).record_every == 10
     with pytest.raises(ValueError, match="sample-steps 150 is not a whole number of blocks"):
         LandscapeConfig(temperature=5e-4, sample_steps=150)
     with pytest.raises(ValueError, match="kT must be >= 0"):
