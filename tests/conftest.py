@@ -19,7 +19,7 @@ os.environ["JAXVESICLE_CACHE_DIR"] = os.path.join(tempfile.gettempdir(), f"jaxve
 
 from jaxvesicle import cache as _cache  # noqa: E402
 
-_cache.enable(min_compile_time_s=0.5)
+_cache.enable(min_compile_time_s=0.2)
 
 
 def pytest_addoption(parser):

@@ -48,6 +48,10 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
     monkeypatch.setenv("PYTHONPATH", str(ROOT) + (os.pathsep + extra if extra else ""))
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     before = {p.name for p in ROOT.iterdir()} | {p.name for p in NB_DIR.iterdir()}
+    # the kernel uses the suite's user cache (JAXVESICLE_CACHE_DIR, tests/conftest.py) as a user's
+    # notebook would call jaxvesicle.cache.enable(): programs and window starts the other tests
+    # built are read, not rebuilt (the committed notebook is not changed)
+    nb.cells.insert(0, nbformat.v4.new_code_cell("from jaxvesicle import cache\ncache.enable()"))
     client = nbclient.NotebookClient(nb, timeout=TIMEOUT_S, kernel_name="python3",
                                      resources={"metadata": {"path": str(tmp_path)}})
     client.execute()
