@@ -48,29 +48,22 @@ ROOT = HERE.parent
 
 
 def _load_sibling(name):
+    """Import ``benchmarks/<name>.py`` (benchmarks/ is not a package)."""
     spec = importlib.util.spec_from_file_location(f"_bench_{name}", HERE / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
 
 
-bench_forces = _load_sibling("forces")
+speed_accuracy = _load_sibling("speed_accuracy")   # its paired timing and its numba module
+bench_forces = speed_accuracy.bench_forces
 KW = dict(kappa_b=0.01, kappa_a=1.0, A0=4 * np.pi, kappa_v=2.0, V0=4 / 3 * np.pi, radius=0.3, U=0.2222, rho=0.01)
 
 
 def paired(fa, fb, repeats):
-    """Median over alternating pairs of t(fa)/t(fb), and each one's median time (s)."""
-    fa(), fb()
-    ta, tb, r = [], [], []
-    for k in range(repeats):
-        pair = []
-        for fn in ((fa, fb) if k % 2 == 0 else (fb, fa)):
-            t0 = time.perf_counter()
-            fn()
-            pair.append(time.perf_counter() - t0)
-        a, b = pair if k % 2 == 0 else pair[::-1]
-        ta.append(a), tb.append(b), r.append(a / b)
-    return float(np.median(r)), float(np.median(ta)), float(np.median(tb))
+    """Median over alternating pairs of t(fa)/t(fb), and each one's median time (s):
+    `speed_accuracy.paired_ratio`."""
+    return tuple(float(v) for v in speed_accuracy.paired_ratio(fa, fb, repeats))
 
 
 def problem(level):
