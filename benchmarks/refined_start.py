@@ -1,45 +1,128 @@
-"""A level-5 umbrella window started from a converged level-4 window, midpoint-subdivided (issue 19 experiment).
+"""Umbrella windows one level finer, started from the converged windows of a coarser landscape.
 
-    python benchmarks/landscapes.py --devices cores --radii 0.3 --levels 4 --out runs/landscapes_eq
-    python benchmarks/refined_start.py 4 outside        # window index 4 (chi* = 0.5)
+    python benchmarks/landscapes.py --devices cores --levels 5 --max-steps 20000 --out runs/eq
+    python benchmarks/refined_start.py --source runs/eq/R0.3_outside_L5 --targets 0.3 0.5 0.7 --devices cores
+    python benchmarks/compare_continuum.py --runs runs/eq --out runs/eq/compare.csv
 
-Reads runs/landscapes_eq/R0.3_<side>_L4/window_NN.vtu and its CSV row, splits every triangle into
-four (new vertices at the edge midpoints), and runs the window in the equilibrium preset at level 5
-(remesh at the latest every 40 blocks, 8,000 steps), printing every fifth block.
+Reads the source landscape's ``landscape.csv`` and ``window_NN.vtu`` (its converged final meshes),
+splits every triangle into four (`jaxvesicle.mesh.refine`: the old vertices kept, each edge's new
+vertex on the surface through its ends' normals), keeps each window's particle where it was, and
+runs the windows in the equilibrium preset (`umbrella.PRESETS["equilibrium"]`: the same test as the
+landscape job) one level finer. Writes ``--out`` (default: the source folder's name with the next
+level, beside it) with a ``landscape.csv`` of the same columns as the landscape job's (so that
+`compare_continuum.py` compares the two levels at matched chi) and one ``window_NN.vtu`` per
+window, and prints a table with the wall time, steps and status of each window.
+
+Level 6 from a wrapped start did not get far on this machine (lab notes: 1,400 steps in 8 min,
+E_total/8 pi kb 1.128 and falling where the continuum gives 1.107): from the refined level-5 state
+the long-wavelength shape is already relaxed and only the mesh-scale modes and the contact line
+have to settle.
 """
-import csv, time, sys, dataclasses
-import numpy as np, jax.numpy as jnp, meshio
-import jaxvesicle  # noqa: F401  (float64)
-from jaxvesicle import umbrella as U, dynamics as D
-t_idx = int(sys.argv[1]) if len(sys.argv) > 1 else 4
-side = sys.argv[2] if len(sys.argv) > 2 else "outside"
-run = f"runs/landscapes_eq/R0.3_{side}_L4"
-rows = list(csv.DictReader(open(f"{run}/landscape.csv")))
-r = rows[t_idx]
-m = meshio.read(f"{run}/window_{t_idx:02d}.vtu")
-x, f = np.asarray(m.points, float), np.asarray(m.cells_dict["triangle"], np.int64)
-# midpoint subdivision: one new vertex per edge
-e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-uniq, inv = np.unique(e, axis=0, return_inverse=True)
-mid = 0.5 * (x[uniq[:, 0]] + x[uniq[:, 1]])
-V = len(x); F = len(f)
-a, b, c = V + inv[:F], V + inv[F:2 * F], V + inv[2 * F:]
-f2 = np.concatenate([np.stack([f[:, 0], a, c], 1), np.stack([a, f[:, 1], b], 1), np.stack([c, b, f[:, 2]], 1),
-                     np.stack([a, b, c], 1)]).astype(np.int32)
-x2 = np.concatenate([x, mid])
-center = np.array([[float(r["center_x"]), float(r["center_y"]), float(r["center_z"])]])
-target = float(r["chi_target"])
-b0 = U.single_particle_windows([target], radius=0.3, side=side, level=5, start="touching", adhesion_rule="quad4",
-                               normal_forces=True, force_mode="autodiff")
-assert b0.faces.shape[1] == f2.shape[0] and b0.state.x.shape[1] == x2.shape[0]
-st = D.State(x=jnp.asarray(x2[None]), centers=jnp.asarray(center[None]), step=b0.state.step, time=b0.state.time)
-b = dataclasses.replace(b0, state=st, faces=f2[None])
-t0 = time.time()
-def cb(i):
-    if i["block"] % 5 == 0:
-        print(i["block"], i["status"], np.round(i["chi"], 4), np.round(i["energies"][:, 6] / (8 * np.pi * 0.01), 5),
-              np.round(i["max_normal_force_density"], 5), flush=True)
-out = U.run_windows(b, route="fire", test="equilibrium", f_tol=1e-3, remesh_every=40, max_steps=8000, callback=cb)[0]
-print("L4:", r["chi"], r["E_total_norm"])
-print("L5 from L4:", out["status"], out["steps"], out["remeshes"], out["chi"], out["E_total_norm"], out["pre_remesh_energies"],
-      f"{time.time() - t0:.0f} s")
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import os
+import platform
+import re
+import time
+
+import numpy as np
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--source", required=True, help="a landscape folder R{radius}_{side}_L{level} (converged windows)")
+    ap.add_argument("--targets", type=float, nargs="+", help="chi* of the source windows to refine (default: all)")
+    ap.add_argument("--max-steps", type=int, default=20000)
+    ap.add_argument("--devices", choices=["one", "cores"], default="one")
+    ap.add_argument("--flat", action="store_true", help="plain edge midpoints instead of `mesh.refine`'s curved ones")
+    ap.add_argument("--out", help="output folder (default: beside the source, the next level)")
+    a = ap.parse_args(argv)
+
+    from jaxvesicle import umbrella as U
+    devices = U.cpu_core_devices() if a.devices == "cores" else None
+    import jax
+    import jax.numpy as jnp
+    import meshio
+
+    from jaxvesicle import mesh as M
+
+    src = a.source.rstrip("/")
+    m = re.search(r"R([\d.]+)_(outside|inside)_L(\d+)$", src)
+    if m is None:
+        raise SystemExit(f"--source must end in R{{radius}}_{{side}}_L{{level}}, got {src!r}")
+    radius, side, level = float(m.group(1)), m.group(2), int(m.group(3))
+    out = a.out or os.path.join(os.path.dirname(src), f"R{m.group(1)}_{side}_L{level + 1}")
+    with open(os.path.join(src, "landscape.csv"), newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    picks = [i for i, r in enumerate(rows) if a.targets is None
+             or any(abs(float(r["chi_target"]) - t) < 1e-9 for t in a.targets)]
+    if not picks:
+        raise SystemExit(f"no window of {src} has chi* in {a.targets}")
+    not_conv = [rows[i]["chi_target"] for i in picks if rows[i]["status"] != "converged"]
+    if not_conv:
+        print(f"# note: source windows chi* = {', '.join(not_conv)} are not converged")
+    targets = [float(rows[i]["chi_target"]) for i in picks]
+    pad = (-len(picks)) % (len(devices) if devices else 1)
+    pr = U.PRESETS["equilibrium"]
+    b0 = U.single_particle_windows(targets + targets[-1:] * pad, radius=radius, side=side, level=level + 1,
+                                   start="touching", adhesion_rule=pr.adhesion_rule, normal_forces=pr.normal_forces,
+                                   force_mode=pr.force_mode)
+    xs, fs, cs = [], [], []
+    for i in picks + picks[-1:] * pad:
+        mm = meshio.read(os.path.join(src, f"window_{i:02d}.vtu"))
+        ref = M.refine(np.asarray(mm.points, np.float64), np.asarray(mm.cells_dict["triangle"]), curved=not a.flat)
+        xs.append(ref.vertices)
+        fs.append(ref.faces)
+        r = rows[i]
+        cs.append([[float(r["center_x"]), float(r["center_y"]), float(r["center_z"])]])
+    if np.asarray(xs).shape[1:] != b0.state.x.shape[1:]:
+        raise SystemExit(f"the refined meshes have {np.asarray(xs).shape[1]} vertices, level {level + 1} "
+                         f"{b0.state.x.shape[1]}: is the source folder level {level}?")
+    st = dataclasses.replace(b0.state, x=jnp.asarray(np.stack(xs)), centers=jnp.asarray(np.asarray(cs)))
+    b = dataclasses.replace(b0, state=st, faces=np.stack(fs).astype(np.int32))
+    n_faces = b.faces.shape[1]
+    print(f"# {platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}, devices {a.devices}; "
+          f"R_p = {radius} {side}: level {level} -> {level + 1} ({n_faces} triangles), chi* = {targets}")
+    t0 = time.perf_counter()
+
+    def progress(info):
+        if info["block"] % 10 == 0:
+            print(f"  block {info['block']}: {time.perf_counter() - t0:.0f} s, status {info['status'][:len(picks)]}, "
+                  f"E/8pi kb {np.round(info['energies'][:len(picks), 6] / (8 * np.pi * 0.01), 5).tolist()}, "
+                  f"max|f.n|/A {np.round(info['max_normal_force_density'][:len(picks)], 4).tolist()}", flush=True)
+
+    timings = {}
+    padding = np.array([False] * len(picks) + [True] * pad)
+    res = U.run_windows(b, route=pr.route, test=pr.test, f_tol=pr.f_tol, remesh_every=pr.remesh_blocks(n_faces),
+                        max_steps=a.max_steps, devices=devices, padding=padding if pad else None,
+                        callback=progress, timings=timings)[:len(picks)]
+    wall = time.perf_counter() - t0
+    os.makedirs(out, exist_ok=True)
+    skip = {"x", "faces", "centers", "pre_remesh_energies"}
+    cols = [k for k in res[0] if k not in skip]
+    with open(os.path.join(out, "landscape.csv"), "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=cols + ["center_x", "center_y", "center_z", "source"])
+        w.writeheader()
+        for k, r in enumerate(res):
+            c = np.asarray(r["centers"]).reshape(-1, 3)[0]
+            w.writerow({**{c_: r[c_] for c_ in cols}, "center_x": c[0], "center_y": c[1], "center_z": c[2],
+                        "source": f"{src}/window_{picks[k]:02d}.vtu refined"})
+    for k, r in enumerate(res):
+        M.save(M.Mesh(np.asarray(r["x"]), np.asarray(r["faces"], np.int32)), os.path.join(out, f"window_{k:02d}.vtu"))
+    print(f"\n| chi* | level {level} chi | level {level} E/8pi kb | level {level + 1} chi | level {level + 1} E/8pi kb "
+          f"| status | steps | remeshes | max abs(f.n)/A |")
+    print("|---:|---:|---:|---:|---:|---|---:|---:|---:|")
+    for k, r in enumerate(res):
+        s = rows[picks[k]]
+        print(f"| {r['chi_target']:.2f} | {float(s['chi']):.4f} | {float(s['E_total_norm']):.4f} | {r['chi']:.4f} | "
+              f"{r['E_total_norm']:.4f} | {r['status']} | {r['steps']} | {r['remeshes']} | "
+              f"{r['max_normal_force_density']:.2e} |")
+    print(f"\nwall {wall:.0f} s ({', '.join(f'{k} {v:.0f} s' for k, v in timings.items() if v >= 1)}); wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,7 +1,9 @@
 """Reproduce the paper's multi-particle scenes (§3.2-3.3, Figs. 4-10) with the shipped scene files.
 
 Runs each shipped scene (`jaxvesicle scenes`) and compares what the paper
-reports with what jaxvesicle gives, as a printed markdown table; writes each
+reports with what jaxvesicle gives, as a printed markdown table, with the
+end state's equilibrium check (`scenes.equilibrium_check`: the particles held,
+the membrane relaxed in the equilibrium mode; its status and numbers); writes each
 run into ``--out/NAME`` (timeseries.csv, summary.json, snapshots) and a
 Fig.-8-style plot of chi and the distance against time into
 ``--out/NAME.png``.
@@ -90,6 +92,8 @@ def main(argv=None):
     ap.add_argument("--level", type=int, default=4, help="icosphere level (paper: 4)")
     ap.add_argument("--max-time", type=float, help="override every stage's budget (time units)")
     ap.add_argument("--out", default="runs/scenes", help="output folder")
+    ap.add_argument("--read-back", action="store_true",
+                    help="run nothing: print the table from the summary.json and timeseries.csv already in --out")
     args = ap.parse_args(argv)
     import jax
 
@@ -97,7 +101,8 @@ def main(argv=None):
           f"jax {jax.__version__}, {jax.devices()[0].platform}")
     print(f"# level {args.level}, max_time {args.max_time or 'from the files'}")
     os.makedirs(args.out, exist_ok=True)
-    lines = ["| scene | quantity | paper | jaxvesicle | stages | wall |", "|---|---|---|---|---|---|"]
+    lines = ["| scene | quantity | paper | jaxvesicle | stages | equilibrium check | wall |",
+             "|---|---|---|---|---|---|---|"]
     results = {}
     for name in args.scenes:
         sc = S.load_scene(name).with_level(args.level)
@@ -105,26 +110,37 @@ def main(argv=None):
             sc = sc.with_max_time(args.max_time)
         out = os.path.join(args.out, name)
         t0 = time.perf_counter()
-        summary = S.run_scene(sc, out, overwrite=True)  # a benchmark reruns its scenes
-        wall = time.perf_counter() - t0
+        if args.read_back:
+            with open(os.path.join(out, "summary.json")) as fh:
+                summary = json.load(fh)
+            wall = float(summary.get("wall_time_s") or 0.0)
+        else:
+            summary = S.run_scene(sc, out, overwrite=True)  # a benchmark reruns its scenes
+            wall = time.perf_counter() - t0
         ts = _read_ts(os.path.join(out, "timeseries.csv"))
         if ts:
             _plot(name, ts, os.path.join(args.out, f"{name}.png"))
         status = ", ".join(s["status"].split(":")[0] for s in summary["stages"])
         results[name] = {"summary": summary, "wall_s": wall}
+        eq = summary.get("equilibrium")
+        eq_txt = "not run (a stage failed)" if not eq else (
+            f"{eq['status']} in {eq['steps']} steps: chi {'/'.join(f'{c:.3f}' for c in eq['chi'] or [])}, "
+            f"E_b/8 pi kb {eq['E_bending_norm']:.3f}"
+            + (f", distance {eq['distance']:.3f}" if eq.get("distance") is not None else ""))
         for q, paper, fn in EXPECT.get(name, []):
             try:
                 val = fn(summary, ts)
                 got = "n/a" if val is None else f"{val:.3f}"
             except (TypeError, ValueError, KeyError):
                 got = "n/a"
-            lines.append(f"| {name} | {q} | {paper} | {got} | {status} | {wall:.0f} s |")
+            lines.append(f"| {name} | {q} | {paper} | {got} | {status} | {eq_txt} | {wall:.0f} s |")
         print(lines[-1], flush=True)
     print("\n".join(lines))
     with open(os.path.join(args.out, "results.json"), "w") as fh:
         json.dump({k: {"wall_s": v["wall_s"], **{kk: v["summary"][kk] for kk in
                                                    ("chi", "distance", "E_bending_norm", "E_total_norm",
-                                                    "reduced_volume", "converged", "stages", "time")}}
+                                                    "reduced_volume", "converged", "stages", "time")},
+                       "equilibrium": v["summary"].get("equilibrium")}
                    for k, v in results.items()}, fh, indent=2)
 
 

@@ -562,7 +562,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="analytic (eqs. 8-16) or autodiff (exact gradient); " + by_preset(lambda pr: pr.force_mode))
     lo.add_argument("--route", choices=list(PARTICLE_ROUTES),
                     help="fire or euler; " + by_preset(lambda pr: pr.route))
-    lo.add_argument("--max-steps", type=int, help=f"step budget per window [steps]; default {LD['max_steps']}")
+    lo.add_argument("--max-steps", type=int,
+                    help="step budget per window [steps]; default 10,000 up to level 4, in the equilibrium "
+                         "preset doubled per level above 4 (20,000 at level 5)")
     lo.add_argument("--block-steps", type=int, help=f"steps per jitted block [steps]; default {LD['block_steps']}")
     lo.add_argument("--remesh-every", type=int,
                     help="blocks between remeshes (rate test), or the most blocks a window goes unrelaxed "

@@ -205,8 +205,9 @@ class LandscapeConfig:
     route: str | None = None
     """Integrator route: ``"fire"`` (equilibrium, fictitious time) or ``"euler"`` (the paper's
     dynamics). None: the preset's."""
-    max_steps: int = 10000
-    """Step budget per window (steps)."""
+    max_steps: int | None = None
+    """Step budget per window (steps). None: the preset's, 10,000 at levels up to 4 and, in the
+    equilibrium preset, doubled per level above 4 (20,000 at level 5; `umbrella.Preset.step_budget`)."""
     block_steps: int = 100
     """Steps per jitted block; the host checks, remeshes and checkpoints between blocks (steps)."""
     remesh_every: int | None = None
@@ -278,7 +279,8 @@ class LandscapeConfig:
         pre = PRESETS[self.preset]
         for name, value in (("adhesion", pre.adhesion_rule), ("forces", "normal" if pre.normal_forces else "full"),
                             ("test", pre.test), ("f_tol", pre.f_tol), ("force_mode", pre.force_mode),
-                            ("route", pre.route), ("remesh_every", pre.remesh_blocks(20 * 4 ** self.level))):
+                            ("route", pre.route), ("remesh_every", pre.remesh_blocks(20 * 4 ** self.level)),
+                            ("max_steps", pre.step_budget(20 * 4 ** self.level))):
             if getattr(self, name) is None:
                 object.__setattr__(self, name, value)
         _choice(self, "adhesion", ADHESION_RULES)

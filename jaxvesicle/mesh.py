@@ -24,7 +24,7 @@ import numpy as np
 from ._atomic import atomic_path
 from .host_geometry import check_faces, check_vertices, enclosed_volume
 
-__all__ = ["Mesh", "icosphere", "validate_mesh", "load", "save", "edges_of", "euler_characteristic",
+__all__ = ["Mesh", "icosphere", "refine", "validate_mesh", "load", "save", "edges_of", "euler_characteristic",
            "MESH_FORMATS", "MAX_MESH_BYTES", "MeshFileError", "check_mesh_file"]
 
 
@@ -135,6 +135,54 @@ def icosphere(level: int, radius: float = 1.0, *, dtype=np.float64) -> Mesh:
         v, f = _subdivide(v, f)
         v = v / np.linalg.norm(v, axis=1, keepdims=True)
     return Mesh((radius * v).astype(dtype), f.astype(np.int32))
+
+
+def _vertex_normals(v, f):
+    """Unit vertex normals ``(V, 3)`` of an outward-oriented mesh by Max's weights (host numpy).
+
+    Each corner adds ``(e1 x e2) / (|e1|^2 |e2|^2)`` (``e1, e2`` its two edges): exact for
+    vertices on a sphere, where area weights err by O(l) at irregular vertices (N. Max,
+    J. Graphics Tools 4, 1999)."""
+    n = np.zeros_like(v)
+    for k in range(3):
+        e1 = v[f[:, (k + 1) % 3]] - v[f[:, k]]
+        e2 = v[f[:, (k + 2) % 3]] - v[f[:, k]]
+        w = np.cross(e1, e2) / (np.einsum("ij,ij->i", e1, e1) * np.einsum("ij,ij->i", e2, e2))[:, None]
+        np.add.at(n, f[:, k], w)
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def refine(vertices, faces, *, curved: bool = True) -> Mesh:
+    """One 1-to-4 split of every triangle: the mesh of the next level, on the same surface.
+
+    The old vertices stay where they are; each edge ``(a, b)`` gets one new vertex. With
+    ``curved=False`` it is the edge midpoint (on the flat triangles). With ``curved=True``
+    (default) the midpoint is moved along the edge's mean normal ``m = (n_a + n_b)/|n_a + n_b|``
+    by the sagitta of the edge's normal curvature, ``((n_a - n_b) . (a - b)) / 8``
+    (``n`` the vertex normals by Max's weights, exact on a sphere): on a circle of radius R through a and b that is
+    ``|a - b|^2 / (8 R)``, the new vertex lands on the circle to second order (on a unit sphere
+    the midpoint errs by ``l^2/8``, the curved point by about ``l^4``; tested). Use it to start
+    a finer run from a converged coarser state (level 5 from level 4, 6 from 5); the topology
+    is that of `icosphere`'s subdivision.
+
+    Args:
+      vertices: ``(V, 3)`` float array; faces: ``(F, 3)`` int array, outward-oriented, closed.
+
+    Returns:
+      a `Mesh` with ``V + E`` vertices (``E = 3F/2`` edges) and ``4F`` faces, dtype kept.
+    """
+    v = check_vertices(vertices)
+    f = check_faces(faces, v.shape[0])
+    v2, f2 = _subdivide(v.astype(np.float64), f.astype(np.int64))
+    if curved:
+        e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
+        n = _vertex_normals(v.astype(np.float64), f.astype(np.int64))
+        a, b = e[:, 0], e[:, 1]
+        m = n[a] + n[b]
+        m /= np.linalg.norm(m, axis=1, keepdims=True)
+        sag = np.einsum("ij,ij->i", n[a] - n[b], v[a] - v[b]) / 8.0
+        v2[v.shape[0]:] += sag[:, None] * m
+    return Mesh(v2.astype(v.dtype), f2.astype(np.int32))
 
 
 # --------------------------------------------------------------------------

@@ -57,6 +57,8 @@ class Preset:
       remesh_every: blocks between remeshes (``"rate"``), or the most blocks between remeshes
         while a window is not relaxed (``"equilibrium"``) on a mesh of at most
         `UNRELAXED_REFERENCE_FACES` triangles; finer meshes get more (`remesh_blocks`).
+      max_steps: the step budget per window on a mesh of at most `UNRELAXED_REFERENCE_FACES`
+        triangles; with the equilibrium test finer meshes get more (`step_budget`).
     """
 
     name: str
@@ -67,6 +69,23 @@ class Preset:
     test: str
     f_tol: float
     remesh_every: int
+    max_steps: int = 10_000
+
+    def step_budget(self, n_faces: int) -> int:
+        """The preset's step budget per window for a mesh of ``n_faces`` triangles.
+
+        With the rate test, ``max_steps`` as it is. With the equilibrium test it doubles per level
+        above the reference (``max_steps * sqrt(F / F_ref)``, rounded up to a power of two; ``F_ref`` =
+        `UNRELAXED_REFERENCE_FACES`): FIRE's largest step is capped at a fixed fraction of the edge
+        length from level 5 on (`integrators.Fire`'s ``cfl``), so the steps a window needs to relax
+        grow as ``1 / l``. Measured (R_p = 0.3, both sides): at most 5,000 steps a window at level 4
+        and 14,900 at level 5 (outside chi* = 0.9; the others 5,100-9,900), which the level-4 budget
+        of 10,000 cut off.
+        """
+        if self.test != "equilibrium":
+            return int(self.max_steps)
+        ratio = max(1.0, int(n_faces) / UNRELAXED_REFERENCE_FACES)
+        return int(self.max_steps * 2 ** math.ceil(math.log2(math.sqrt(ratio)) - 1e-9))
 
     def remesh_blocks(self, n_faces: int) -> int:
         """The preset's ``remesh_every`` for a mesh of ``n_faces`` triangles.

@@ -283,3 +283,32 @@ def test_wrapped_vesicle_has_the_icosphere_vertex_count_and_its_chi(side):
     # the discrete chi of the mesh (the continuum one is bisected): measured 0.6017 outside, 0.6002 inside;
     # margin 5x
     assert abs(chi - 0.6) < 0.008
+
+
+def test_refine_keeps_the_old_vertices_and_puts_the_new_ones_on_the_sphere():
+    # the icosphere's own subdivision: the same faces, the old vertices unchanged; the edge
+    # midpoints of a unit sphere sit l^2/8 inside it, the curved points within ~l^4 (they
+    # shrink 16x per level where the midpoints shrink 4x)
+    errs = []
+    for level in (2, 3, 4):
+        m = jv.icosphere(level)
+        r = mesh.refine(m.vertices, m.faces)
+        flat = mesh.refine(m.vertices, m.faces, curved=False)
+        assert np.array_equal(r.faces, jv.icosphere(level + 1).faces)
+        np.testing.assert_array_equal(r.vertices[:m.n_vertices], m.vertices)
+        mesh.validate_mesh(r.vertices, r.faces)
+        l2 = np.mean(np.sum((m.vertices[m.faces[:, 0]] - m.vertices[m.faces[:, 1]]) ** 2, axis=1))
+        err_flat = np.abs(np.linalg.norm(flat.vertices, axis=1) - 1).max()
+        err = np.abs(np.linalg.norm(r.vertices, axis=1) - 1).max()
+        assert 0.5 * l2 / 8 < err_flat < 2 * l2 / 8
+        errs.append(err)
+    assert errs[-1] < 1e-6
+    assert errs[0] / errs[1] > 12 and errs[1] / errs[2] > 12, errs
+
+
+def test_refine_of_an_ellipsoid_is_closer_than_midpoints():
+    m = jv.icosphere(3)
+    v = m.vertices * np.array([1.3, 1.0, 0.7])
+    def off(p):  # the ellipsoid's implicit function at the points, 0 on it
+        return np.abs(np.sum((p / np.array([1.3, 1.0, 0.7])) ** 2, axis=1) - 1).max()
+    assert off(mesh.refine(v, m.faces).vertices) < 0.2 * off(mesh.refine(v, m.faces, curved=False).vertices)

@@ -50,7 +50,10 @@ def test_readme_python_blocks_run(tmp_path, monkeypatch):
     # A landscape: one window with a status and finite numbers, and the job's files
     rows = ns["rows"]
     assert len(rows) == 1 and rows[0]["chi_target"] == 0.5 and math.isfinite(rows[0]["chi"])
-    assert rows[0]["status"] in ("converged", "step budget", "stalled") or rows[0]["status"].startswith("diverged")
+    # 200 steps are two 100-step blocks: the equilibrium test compares the energy before each remesh
+    # over two remesh cycles, so no window can pass it this early; the budget ends the run
+    assert rows[0]["status"] == "step budget", rows[0]["status"]
+    assert rows[0]["steps"] == 200 and 0.4 < rows[0]["chi"] < 0.6, rows[0]
     for name in ("landscape.csv", "landscape.png", "run.h5"):
         assert (tmp_path / "runs" / "tour-landscape" / name).exists(), name
 
