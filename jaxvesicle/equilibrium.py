@@ -231,15 +231,19 @@ def _forward(x0, centers, faces, params, terms, opts: SolveOptions):
     """``(s, info)``: FIRE on ``-g / gamma`` to ``newton_from`` (or ``tol``), then Newton."""
     V = x0.shape[0]
     dtype = x0.dtype
-    f_gs = lambda s: stationarity(s, x0, centers, faces, params, terms) / params.gamma  # noqa: E731
     fire = Fire(cfl=opts.fire_cfl)     # the integrators' FIRE constants and step cap, on the coordinates s
     dt_max = jnp.minimum(fire.dt_max_factor * params.dt, opts.fire_cfl * mean_edge_length(x0, faces)
                          * jnp.sqrt(params.gamma / params.kappa_b))
     fire_to = max(opts.tol, opts.newton_from) if opts.newton_steps else opts.tol
 
+    n0 = vertex_normals(x0, faces)
+    # the force at the current point is carried (computed once per step, at the step's end): the
+    # loops hold one copy of the gradient each, which keeps the compiled program small
+    dens_of = lambda s, g: jnp.max(jnp.abs(g) / vertex_areas(x0 + s[:, None] * n0, faces))  # noqa: E731
+
     def fire_step(c, _):
-        s, v, dt, alpha, n_pos = c
-        f = -f_gs(s)
+        s, v, dt, alpha, n_pos, g = c
+        f = -(g / params.gamma)
         up = jnp.sum(f * v) > 0
         n_pos = jnp.where(up, n_pos + 1, 0)
         grow = up & (n_pos > fire.n_min)
@@ -249,21 +253,23 @@ def _forward(x0, centers, faces, params, terms, opts: SolveOptions):
         v = jnp.where(up, v, 0.0) + dt_new * f
         mix = jnp.linalg.norm(v) / jnp.maximum(jnp.linalg.norm(f), 1e-300)
         v = (1.0 - alpha) * v + alpha * mix * f
-        return (s + dt_new * v, v, dt_new, alpha, n_pos), None
+        s = s + dt_new * v
+        return (s, v, dt_new, alpha, n_pos, stationarity(s, x0, centers, faces, params, terms)), None
 
     def fire_cond(c):
-        (_, _, _, _, _), step, dens = c
+        _, step, dens = c
         return (step < opts.max_steps) & (dens >= fire_to)
 
     def fire_body(c):
         inner, step, _ = c
         inner, _ = jax.lax.scan(fire_step, inner, None, length=opts.check_every)
-        _, dens = _density(inner[0], x0, centers, faces, params, terms)
-        return inner, step + opts.check_every, dens
+        return inner, step + opts.check_every, dens_of(inner[0], inner[5])
 
     s0 = jnp.zeros((V,), dtype)
-    _, dens0 = _density(s0, x0, centers, faces, params, terms)
-    inner0 = (s0, jnp.zeros((V,), dtype), params.dt.astype(dtype), jnp.asarray(fire.alpha0, dtype), jnp.asarray(0))
+    g0 = stationarity(s0, x0, centers, faces, params, terms)
+    dens0 = dens_of(s0, g0)
+    inner0 = (s0, jnp.zeros((V,), dtype), params.dt.astype(dtype), jnp.asarray(fire.alpha0, dtype), jnp.asarray(0),
+              g0)
     if opts.max_steps:
         inner, steps, dens = jax.lax.while_loop(fire_cond, fire_body, (inner0, jnp.asarray(0), dens0))
     else:                                 # no FIRE stage (a start that is already close)
@@ -289,7 +295,7 @@ def _forward(x0, centers, faces, params, terms, opts: SolveOptions):
                 res)
 
     if opts.newton_steps:
-        g, dens = _density(s, x0, centers, faces, params, terms)
+        g = inner[5]                      # the gradient where FIRE stopped
         s, _, n_newton, dens, res = jax.lax.while_loop(
             newton_cond, newton_body, (s, g, jnp.asarray(0), dens, jnp.asarray(0.0, dtype)))
     else:
