@@ -9,8 +9,9 @@
 Writes (in the format of `docs/gen_tables.py`: ``# command:`` lines, a header, the rows):
 
 * ``docs/data/levels_continuum.csv``: R_p = 0.3 outside and inside, every chi*: E_total/8 pi kb
-  (chi reached) at each level run, the status of the finest level, the continuum at the finest
-  level's chi, the finest level against the continuum, and each pair of levels at matched chi;
+  (chi reached) at each level run, the finest level that ran the window and its status, the
+  continuum at that level's chi, that level against the continuum, and each pair of levels at
+  matched chi (level 6: a few windows of `benchmarks/refined_start.py`);
 * ``docs/data/landscapes_status.csv``: for every (R_p, side, level), the windows converged and the
   largest difference from the continuum at the windows' chi.
 """
@@ -25,6 +26,8 @@ import os
 COMMANDS = [
     "python benchmarks/landscapes.py --devices cores --levels 4 --out runs/eq",
     "python benchmarks/landscapes.py --devices cores --levels 5 --max-steps 20000 --out runs/eq",
+    "python benchmarks/refined_start.py --source runs/eq/R0.3_outside_L5 --targets 0.3 0.5 0.7 --max-steps 8000",
+    "python benchmarks/refined_start.py --source runs/eq/R0.3_inside_L5 --targets 0.3 0.5 0.7 --max-steps 8000",
     "python benchmarks/compare_continuum.py --runs runs/eq --out runs/eq/compare.csv --plot docs/landscapes_levels.png",
     "python benchmarks/landscape_tables.py --compare runs/eq/compare.csv",
 ]
@@ -80,14 +83,14 @@ def main(argv=None):
         by = {lv: {r["chi_target"]: r for r in cases[(0.3, side, lv)]} for lv in levels if (0.3, side, lv) in cases}
         if not by:
             continue
-        finest = max(by)
         for target in sorted(by[min(by)], key=float):
             line = [side, f"{float(target):.1f}"]
             for lv in levels:
                 r = by.get(lv, {}).get(target)
                 line.append(f"{float(r['E_total_norm']):.4f} ({float(r['chi']):.3f})" if r else "–")
+            finest = max(lv for lv in by if target in by[lv])
             fr = by[finest].get(target)
-            line.append(fr["status"] if fr else "–")
+            line.append(f"{finest}: {fr['status']}")
             line.append(f"{float(fr['E_continuum_norm']):.4f}" if fr else "–")
             line.append(_pct(float(fr["rel_diff"])) if fr else "–")
             for lv in levels[:-1]:
@@ -95,8 +98,8 @@ def main(argv=None):
                 d = r.get(f"rel_diff_level_{lv + 1}") if r else None
                 line.append(_pct(float(d)) if d not in (None, "") else "–")
             table.append(line)
-    header = (["side", "chi*"] + [f"level {lv}" for lv in levels] + [f"status (level {levels[-1]})",
-              f"continuum at level {levels[-1]}'s chi", f"level {levels[-1]} - continuum"]
+    header = (["side", "chi*"] + [f"level {lv}" for lv in levels] + ["finest level: status",
+              "continuum at its chi", "finest - continuum"]
               + [f"{lv}/{lv + 1} at matched chi" for lv in levels[:-1]])
     _write(os.path.join(a.out, "levels_continuum.csv"), header, table, "lr" + "r" * (len(header) - 2), a.note)
 
