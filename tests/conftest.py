@@ -27,7 +27,29 @@ def pytest_addoption(parser):
                      help="run the long physics tests marked 'slow'")
 
 
+LONG_FIRST = (
+    "test_notebooks.py::test_notebook_runs",
+    "test_readme.py::test_readme_python_blocks_run",
+    "test_equilibrium_solve.py::test_free_vesicle_equilibrium_envelope_theorem_and_finite_differences",
+    "test_equilibrium_solve.py::test_a_failed_solve_gives_nan_derivatives_with_a_warning",
+    "test_landscape_devices.py::test_sharded_landscape_pads_an_odd_number_of_windows",
+    "test_landscape.py::test_cli_landscape_writes_every_output",
+    "test_equilibrium.py::test_the_default_job_converges_to_a_fixed_point_of_relax_then_remesh",
+    "test_landscape.py::test_two_particle_windows_can_hold_the_particles",
+    "test_extremes.py::test_extreme_targets_level3_and_float32_against_float64",
+)
+"""Tests of 25 s and more on one core (``--durations``, 2026-12-18), started first: pytest-xdist
+then never begins a minute-long test at the end of the run, when the other worker has nothing left."""
+
+
 def pytest_collection_modifyitems(config, items):
+    rank = {name: k for k, name in enumerate(LONG_FIRST)}
+
+    def key(item):
+        name = item.nodeid.split("/")[-1].split("[")[0]
+        return rank.get(name, len(LONG_FIRST))
+
+    items.sort(key=key)   # stable: the rest keep their order
     if config.getoption("--runslow"):
         return
     skip = pytest.mark.skip(reason="long physics run: opt in with --runslow")
