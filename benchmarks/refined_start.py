@@ -48,6 +48,8 @@ def main(argv=None):
     import jax.numpy as jnp
     import meshio
 
+    from jaxvesicle import io, paraview
+    from jaxvesicle import landscape as L
     from jaxvesicle import mesh as M
 
     src = a.source.rstrip("/")
@@ -102,17 +104,13 @@ def main(argv=None):
                         callback=progress, timings=timings)[:len(picks)]
     wall = time.perf_counter() - t0
     os.makedirs(out, exist_ok=True)
-    skip = {"x", "faces", "centers", "pre_remesh_energies"}
-    cols = [k for k in res[0] if k not in skip]
-    with open(os.path.join(out, "landscape.csv"), "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=cols + ["center_x", "center_y", "center_z", "source"])
-        w.writeheader()
-        for k, r in enumerate(res):
-            c = np.asarray(r["centers"]).reshape(-1, 3)[0]
-            w.writerow({**{c_: r[c_] for c_ in cols}, "center_x": c[0], "center_y": c[1], "center_z": c[2],
-                        "source": f"{src}/window_{picks[k]:02d}.vtu refined"})
+    # the landscape job's columns, writer and window files (landscape.csv, window_NN.vtu with its
+    # point data), so that compare_continuum.py and ParaView read this folder like a job's
     for k, r in enumerate(res):
-        M.save(M.Mesh(np.asarray(r["x"]), np.asarray(r["faces"], np.int32)), os.path.join(out, f"window_{k:02d}.vtu"))
+        r.update(zip(L.ONE_PARTICLE_COLUMNS, map(float, np.asarray(r["centers"]).reshape(-1, 3)[0])),
+                 source=f"{src}/window_{picks[k]:02d}.vtu refined")
+    io.write_csv(os.path.join(out, "landscape.csv"), res, L.LANDSCAPE_COLUMNS + L.ONE_PARTICLE_COLUMNS + ["source"])
+    paraview.save_windows(out, res, b.params, b.terms, slots=np.arange(len(res)))
     print(f"\n| chi* | level {level} chi | level {level} E/8pi kb | level {level + 1} chi | level {level + 1} E/8pi kb "
           f"| status | steps | remeshes | max abs(f.n)/A |")
     print("|---:|---:|---:|---:|---:|---|---:|---:|---:|")

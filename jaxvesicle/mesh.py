@@ -142,7 +142,9 @@ def _vertex_normals(v, f):
 
     Each corner adds ``(e1 x e2) / (|e1|^2 |e2|^2)`` (``e1, e2`` its two edges): exact for
     vertices on a sphere, where area weights err by O(l) at irregular vertices (N. Max,
-    J. Graphics Tools 4, 1999)."""
+    J. Graphics Tools 4, 1999). Not the model's normals (`geometry.vertex_normals`, angle
+    weights): with those `refine` puts a level-4 icosphere's new vertices 4.8e-5 off the sphere
+    (falling as l^2), with these 3.6e-7 (as l^4)."""
     n = np.zeros_like(v)
     for k in range(3):
         e1 = v[f[:, (k + 1) % 3]] - v[f[:, k]]
@@ -175,7 +177,7 @@ def refine(vertices, faces, *, curved: bool = True) -> Mesh:
     f = check_faces(faces, v.shape[0])
     v2, f2 = _subdivide(v.astype(np.float64), f.astype(np.int64))
     if curved:
-        e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
+        e = edges_of(f)   # the order of `_subdivide`'s new vertices
         n = _vertex_normals(v.astype(np.float64), f.astype(np.int64))
         a, b = e[:, 0], e[:, 1]
         m = n[a] + n[b]
