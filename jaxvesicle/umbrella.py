@@ -496,7 +496,9 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                           batching=batching, devices=devices, on_block=None if callback is None else on_block,
                           checkpoint=checkpoint, resume=resume, padding=padding)
     t_final = time.perf_counter()
-    final, faces, status = res.state, res.faces, res.status
+    # the final state on the host: the energies below then compile once, as for the start (not
+    # again for arrays sharded over the devices: 0.9 s of the default job's final numbers)
+    final, faces, status = jax.device_get(res.state), res.faces, res.status
     P = batch.targets.shape[1]
     out = []
     en, chi_all = _frozen_window_numbers(res.stats, final, faces, params, res.eff, terms, status)
