@@ -123,7 +123,7 @@ def main(argv=None):
         status = ", ".join(s["status"].split(":")[0] for s in summary["stages"])
         results[name] = {"summary": summary, "wall_s": wall}
         eq = summary.get("equilibrium")
-        eq_txt = "not run (a stage failed)" if not eq else (
+        eq_txt = "not run (a stage diverged)" if not eq else (
             f"{eq['status']} in {eq['steps']} steps: chi {'/'.join(f'{c:.3f}' for c in eq['chi'] or [])}, "
             f"E_b/8 pi kb {eq['E_bending_norm']:.3f}"
             + (f", distance {eq['distance']:.3f}" if eq.get("distance") is not None else ""))

@@ -537,6 +537,11 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--particle-frame", dest="particle_frame", choices=["body", "space"],
                     help="two particles: space (free, with excluded volume: the paper's) or body (held at "
                          "their start, 90 degrees apart); default: space")
+    lo.add_argument("--k-distance", dest="k_distance", type=float,
+                    help="two free particles: bias their centres' distance d too, k/2 (d - d*)^2 [energy/length^2] "
+                         "(a two-dimensional window at (chi*, d*), e.g. 10); default: none")
+    lo.add_argument("--distance", type=float,
+                    help="the target d* of --k-distance [length, >= 2 R_p]; default: the start's distance")
     lo.add_argument("--level", type=int, help=f"icosphere level; default {LD['level']}")
     lo.add_argument("--targets", help="chi* list '0.1,0.5' or range 'start:stop:step' [dimensionless]; "
                                       f"default {LD['targets']}")

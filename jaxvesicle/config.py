@@ -243,6 +243,14 @@ class LandscapeConfig:
     the free particles drift together, distance 0.58-0.64 at chi* >= 0.5, touching at 0.6); body,
     1 of 9 (chi* = 0.1), 4 step budget, 4 diverged on inverted triangles at chi* >= 0.6 (from the
     touching start the contact line stays near chi = 0.71 with max |f.n|/A ~ 9)."""
+    k_distance: float | None = None
+    """Two-particle windows only: the stiffness k_dist (energy/length^2) of a second umbrella
+    coordinate, the distance d between the two centres, ``k_dist/2 (d - d*)^2`` (in E_bias), so
+    that the free particles (space frame) hold their separation and each window is a constrained
+    equilibrium at (chi*, d*) (`umbrella.two_particle_windows`). None: no distance bias."""
+    distance: float | None = None
+    """The target d* of the distance bias (length, at least 2 R_p). None: the start's distance
+    (1.84 for R_p = 0.3 outside, 90 degrees apart). Needs ``k_distance``."""
     dt: float | None = None
     """Time step (time; None: `dynamics.make_params`' Table 1 default 0.01; FIRE's starting step,
     which it grows up to 10 dt)."""
@@ -354,6 +362,20 @@ class LandscapeConfig:
         if self.particles == 1 and self.particle_frame != "body":
             raise ValueError("--particle-frame space is for two particles; a single particle's windows are run in "
                              "the body frame (the particle fixed). Fix: drop --particle-frame")
+        if self.k_distance is not None:
+            _number(self, "k_distance", example=10.0)
+            if self.particles != 2 or self.particle_frame != "space":
+                raise ValueError("--k-distance biases the distance between two free particles: it needs "
+                                 "--particles 2 in the space frame. Fix: add --particles 2 (and drop "
+                                 "--particle-frame body), or drop --k-distance")
+        if self.distance is not None:
+            if self.k_distance is None:
+                raise ValueError("--distance is the target of the distance bias: it needs its stiffness. "
+                                 "Fix: add --k-distance 10")
+            _number(self, "distance", example=1.5)
+            if self.distance < 2.0 * self.radius:
+                raise ValueError(f"distance must be at least 2 R_p = {2 * self.radius:g} (the two particles in "
+                                 f"contact), got {self.distance!r}. Fix: e.g. distance={max(1.5, 3 * self.radius):g}")
         self._validate_thermal()
 
     def _validate_thermal(self) -> None:

@@ -74,6 +74,9 @@ class Terms:
       bending, area, volume: membrane terms (eqs. 1–3).
       n_particles: number of particles P (0: no adhesion at all).
       bias: umbrella bias on each particle's chi.
+      distance_bias: umbrella bias on the distance between two particles' centres
+        (`energies.distance_bias` with ``Params.k_dist`` and ``Params.dist_target``; needs
+        P = 2; part of ``E_bias``): with the chi bias, a two-dimensional umbrella window.
       excluded_volume: particle–particle repulsion (needs P >= 2).
       frame: ``"body"`` (particles fixed) or ``"space"`` (particles move).
       force_mode: ``"analytic"`` (paper) or ``"autodiff"`` (exact gradient).
@@ -91,6 +94,7 @@ class Terms:
     volume: bool = False
     n_particles: int = 0
     bias: bool = False
+    distance_bias: bool = False
     excluded_volume: bool = False
     frame: str = "body"
     force_mode: str = "analytic"
@@ -108,6 +112,9 @@ class Terms:
             raise ValueError(f"n_particles must be >= 0, got {self.n_particles}")
         if self.bias and self.n_particles == 0:
             raise ValueError("a bias on chi needs at least one particle")
+        if self.distance_bias and self.n_particles != 2:
+            raise ValueError(f"a bias on the distance between particles needs exactly two, got n_particles = "
+                             f"{self.n_particles}")
         if self.excluded_volume and self.n_particles < 2:
             raise ValueError("excluded volume needs at least two particles")
 
@@ -122,6 +129,8 @@ class Terms:
             out.append("adhesion")
         if self.bias:
             out.append("bias")
+        if self.distance_bias:
+            out.append("distance_bias")
         if self.excluded_volume:
             out.append("excluded_volume")
         return tuple(out)
@@ -152,12 +161,14 @@ class Params:
     k_chi: jax.Array
     k_ev: jax.Array
     kT: jax.Array          # thermal energy of the Brownian route (0: deterministic)
+    k_dist: jax.Array      # stiffness of the distance bias (Terms.distance_bias)
+    dist_target: jax.Array  # its target distance between the two particles' centres
 
 
 def make_params(*, kappa_b=0.01, H0=0.0, kappa_G=0.0, kappa_a=1.0, A0=4.0 * jnp.pi,
                 kappa_v=0.0, V0=4.0 / 3.0 * jnp.pi, gamma=1.0, dt=0.01, gamma_p=100.0,
                 mobility=None, radius=(), u=2.0, rho=0.01, chi_target=None, k_chi=DEFAULT_K_CHI,
-                k_ev=DEFAULT_K_EV, kT=0.0, dtype=jnp.float64) -> Params:
+                k_ev=DEFAULT_K_EV, kT=0.0, k_dist=0.0, dist_target=1.0, dtype=jnp.float64) -> Params:
     """`Params` with the paper's Table 1 defaults; validates before tracing.
 
     ``radius`` is a sequence of particle radii (P,); ``u`` (reduced adhesion,
@@ -166,7 +177,9 @@ def make_params(*, kappa_b=0.01, H0=0.0, kappa_G=0.0, kappa_a=1.0, A0=4.0 * jnp.
     (= 1/gamma_p; 0 holds a particle fixed in the space frame) overrides
     ``gamma_p`` when given. ``kT`` (energy, >= 0) is the temperature of the Brownian route
     (`integrators.Brownian`); the other routes ignore it, and kT = 0 is the deterministic
-    dynamics. A traced value: a sweep over kT does not recompile.
+    dynamics. A traced value: a sweep over kT does not recompile. ``k_dist`` (energy/length^2,
+    >= 0) and ``dist_target`` (length, > 0): the distance bias of two particles
+    (`Terms.distance_bias`; ignored without it).
 
     Raises:
       ValueError: non-positive moduli, radii, rho, dt, gamma or gamma_p, a negative or
@@ -185,9 +198,11 @@ def make_params(*, kappa_b=0.01, H0=0.0, kappa_G=0.0, kappa_a=1.0, A0=4.0 * jnp.
                       ("gamma", gamma), ("dt", dt)):
         if not np.isfinite(val) or val <= 0:
             raise ValueError(f"{name} must be positive and finite, got {val!r}")
-    for name, val in (("kappa_v", kappa_v), ("k_chi", k_chi), ("k_ev", k_ev), ("kT", kT)):
+    for name, val in (("kappa_v", kappa_v), ("k_chi", k_chi), ("k_ev", k_ev), ("kT", kT), ("k_dist", k_dist)):
         if not np.isfinite(val) or val < 0:
             raise ValueError(f"{name} must be non-negative and finite, got {val!r}")
+    if not np.isfinite(dist_target) or dist_target <= 0:
+        raise ValueError(f"dist_target must be positive and finite, got {dist_target!r}")
     if (radius <= 0).any() or not np.isfinite(radius).all():
         raise ValueError(f"particle radius must be positive, got {radius.tolist()}")
     u = per_particle("u", u)
@@ -215,7 +230,7 @@ def make_params(*, kappa_b=0.01, H0=0.0, kappa_G=0.0, kappa_a=1.0, A0=4.0 * jnp.
     return Params(kappa_b=c(kappa_b), H0=c(H0), kappa_G=c(kappa_G), kappa_a=c(kappa_a), A0=c(A0),
                   kappa_v=c(kappa_v), V0=c(V0), gamma=c(gamma), dt=c(dt), mobility=c(mobility),
                   radius=c(radius), U=c(U), rho=c(rho), chi_target=c(chi_target),
-                  k_chi=c(k_chi), k_ev=c(k_ev), kT=c(kT))
+                  k_chi=c(k_chi), k_ev=c(k_ev), kT=c(kT), k_dist=c(k_dist), dist_target=c(dist_target))
 
 
 @pytree
@@ -311,6 +326,8 @@ def energy_terms(x, centers, faces, p: Params, t: Terms, geom: Geometry | None =
         chi = jnp.zeros((0,), x.dtype)
         ead = zero
     ebias = jnp.sum(E.umbrella_bias(chi, p.chi_target, p.k_chi)) if t.bias else zero
+    if t.distance_bias:
+        ebias = ebias + E.distance_bias(centers, p.dist_target, p.k_dist)
     eev = E.excluded_volume(centers, p.radius, p.k_ev) if t.excluded_volume else zero
     total = eb + ea + ev + ead + eev
     return jnp.stack([eb, ea, ev, ead, ebias, eev, total]), chi
@@ -358,7 +375,7 @@ def compute_forces(x, centers, faces, p: Params, t: Terms, geom: Geometry | None
     """Membrane forces ``(V, 3)`` and particle forces ``(P, 3)``.
 
     Particle forces are the Morse-only reaction (times the bias factor) plus
-    excluded volume; they are returned in both frames (the integrator ignores
+    excluded volume and the distance bias; they are returned in both frames (the integrator ignores
     them in the body frame). With ``t.adhesion_rule`` a quadrature rule, the adhesion
     forces are minus the exact gradient of the quadrature energy in both force modes; with
     ``t.normal_forces`` the membrane forces are projected on the vertex normals at the end.
@@ -382,6 +399,8 @@ def compute_forces(x, centers, faces, p: Params, t: Terms, geom: Geometry | None
         f_particles = jnp.zeros((0, 3), x.dtype)
     if t.excluded_volume:
         f_particles = f_particles - jax.grad(E.excluded_volume)(centers, p.radius, p.k_ev)
+    if t.distance_bias:
+        f_particles = f_particles - jax.grad(E.distance_bias)(centers, p.dist_target, p.k_dist)
 
     if t.force_mode == "autodiff":
         fx = -jax.grad(gradient_energy)(x, centers, faces, p, t)

@@ -28,7 +28,7 @@ from .geometry import Geometry, GradientGeometry, check_mesh_arrays, compute_geo
 __all__ = [
     "morse", "morse_derivative", "MORSE_LINEAR_BELOW", "adhesion_strength",
     "energy_norm", "bending", "area", "volume", "adhesion", "wrapping_fraction",
-    "umbrella_bias", "excluded_volume", "reduced_volume", "chi_from_unit_adhesion",
+    "umbrella_bias", "distance_bias", "excluded_volume", "reduced_volume", "chi_from_unit_adhesion",
     "bending_from_geometry", "bending_for_gradient", "area_from_geometry", "volume_from_geometry",
     "adhesion_from_geometry", "wrapping_fraction_from_geometry",
     "ADHESION_RULES", "triangle_rule", "unit_adhesion_quadrature", "adhesion_quadrature",
@@ -278,6 +278,21 @@ def wrapping_fraction(vertices, faces, center, radius, rho):
 def umbrella_bias(chi, target, k_chi):
     """Harmonic umbrella bias ``k_chi / 2 (chi - target)^2`` on the wrapping fraction."""
     return 0.5 * k_chi * (chi - target) ** 2
+
+
+def distance_bias(centers, target, k_dist):
+    """Harmonic umbrella bias ``k_dist / 2 (|c_0 - c_1| - target)^2`` on the distance between the
+    centres of two particles (the second coordinate of a two-particle window).
+
+    Args:
+      centers: ``(2, 3)`` [length]; target: the distance d* [length]; k_dist: stiffness
+        [energy/length^2]. Returns a scalar energy.
+    """
+    check_mesh_arrays(centers=centers, where="energies.distance_bias")
+    if centers.shape[0] != 2:
+        raise ValueError(f"energies.distance_bias: needs two particles' centres (2, 3), got {centers.shape}")
+    d = jnp.sqrt(jnp.sum((centers[0] - centers[1]) ** 2))
+    return 0.5 * k_dist * (d - target) ** 2
 
 
 def excluded_volume(centers, radii, k_ev):

@@ -154,6 +154,11 @@ def _check_stored_shapes(h5, state: dict, batch, dtype) -> None:
                               f"{io.RESUME_FIX}")
 
 
+def _two_particle_options(config) -> dict:
+    """The keywords of `umbrella.two_particle_windows` that come from the config."""
+    return {"frame": config.particle_frame, "k_dist": config.k_distance, "distance": config.distance}
+
+
 def _run_landscape(out, config, resume, devices, progress, timings) -> list:
     import jax.numpy as jnp
 
@@ -192,7 +197,7 @@ def _run_landscape(out, config, resume, devices, progress, timings) -> list:
                  rho=config.rho, k_chi=config.k_chi, force_mode=config.force_mode, dtype=dtype,
                  adhesion_rule=config.adhesion, normal_forces=config.forces == "normal",
                  kappa_a=config.kappa_a,
-                 **({"start": config.start} if n_part == 1 else {"frame": config.particle_frame}),
+                 **({"start": config.start} if n_part == 1 else _two_particle_options(config)),
                  **({} if config.dt is None else {"dt": config.dt}))
     if resume:
         _check_stored_shapes(h5, state, batch, dtype)
@@ -283,7 +288,7 @@ def _thermal_batch(config, state):
     batch = make(run_targets, radius=config.radius, side=config.side, level=config.level, u=config.u,
                  rho=config.rho, k_chi=config.k_chi, force_mode=config.force_mode, dtype=dtype,
                  adhesion_rule=config.adhesion, normal_forces=config.forces == "normal", kappa_a=config.kappa_a,
-                 **({"start": config.start} if config.particles == 1 else {"frame": config.particle_frame}),
+                 **({"start": config.start} if config.particles == 1 else _two_particle_options(config)),
                  **({} if config.dt is None else {"dt": config.dt}))
     st = State(x=jnp.asarray(state["x"], dtype), centers=jnp.asarray(state["centers"], dtype),
                step=jnp.asarray(state["step"]), time=jnp.asarray(state["time"], dtype))

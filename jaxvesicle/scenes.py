@@ -79,8 +79,8 @@ from .runfolder import RunFolderError, check_folder_name, run_folder, safe_folde
 
 __all__ = ["SceneError", "Scene", "ParticleSpec", "StageSpec", "load_scene", "parse_scene",
            "shipped_scenes", "scene_path", "site_center", "stage_terms", "run_scene",
-           "TIMESERIES_BASE_COLUMNS", "SITES", "touching_pair", "equilibrium_check", "equilibrium_terms",
-           "EQUILIBRIUM_KEYS", "MAX_SCENE_BYTES", "MAX_STAGE_STEPS"]
+           "TIMESERIES_BASE_COLUMNS", "SITES", "touching_pair", "equilibrium_check", "equilibrium_check_applies",
+           "equilibrium_terms", "EQUILIBRIUM_KEYS", "MAX_SCENE_BYTES", "MAX_STAGE_STEPS"]
 
 SCENE_DIR = pathlib.Path(__file__).resolve().parent / "scene_files"
 
@@ -1041,8 +1041,10 @@ def run_scene(scene: Scene | str, out: str, *, resume: bool = False, level: int 
       level: override the icosphere level of the scene (with ``resume``: must be the stored one).
       progress: called with each history row (plus ``stage`` and ``stage_name``).
       equilibrium: relax the end state in the equilibrium mode (`equilibrium_check`, written
-        to ``equilibrium.vtu`` and ``summary["equilibrium"]``) when every stage ran without
-        failing; None: the scene's ``[output] equilibrium`` (default true). Not checkpointed:
+        to ``equilibrium.vtu`` and ``summary["equilibrium"]``) when no stage diverged and every
+        stage ran, or the run stopped with two particles in contact (its end state, the
+        particles held in contact, is checked); None: the scene's ``[output] equilibrium``
+        (default true). Not checkpointed:
         a resumed run that had finished its stages runs it again from the same end state.
 
     Summary keys: ``chi`` (one per particle, file order), ``distance`` (two
@@ -1138,8 +1140,7 @@ def _run_scene(scene, out, resume, level, progress, equilibrium) -> dict:
     _write_outputs(rec, x, faces, dtype)
     summary = _summary(rec, step0, time0, _time.perf_counter() - t_wall)
     want = scene.output["equilibrium"] if equilibrium is None else bool(equilibrium)
-    ran_all = len(rec.stage_status) == len(scene.stages) and not any(
-        WindowStatus.parse(ss).failed for ss in rec.stage_status)
+    ran_all = equilibrium_check_applies(rec.stage_status, len(scene.stages))
     summary["equilibrium"] = None
     if want and ran_all and rec.placed.all():
         summary["equilibrium"], xe, fe = equilibrium_check(
@@ -1148,6 +1149,19 @@ def _run_scene(scene, out, resume, level, progress, equilibrium) -> dict:
         _save_vtu(rec, "equilibrium", xe, fe, rec.centers, len(scene.stages), dtype, terms=equilibrium_terms(scene))
     io.write_json(os.path.join(out, "summary.json"), summary)
     return summary
+
+
+def equilibrium_check_applies(stage_statuses, n_stages: int) -> bool:
+    """Whether a scene's end state gets its `equilibrium_check`: no stage diverged, and every one of
+    the ``n_stages`` stages ran or the run stopped with two particles in contact (a stage's
+    ``stopped`` status, `touching_pair`: the paper's aggregate; its end state, the last one before
+    the membrane between them was squeezed to nothing, is checked with the particles held there).
+
+    ``stage_statuses``: the status strings of the stages that ran, in order.
+    """
+    kinds = [WindowStatus.parse(str(s)).kind for s in stage_statuses]
+    return Status.DIVERGED not in kinds and bool(kinds) and (
+        len(kinds) == n_stages or kinds[-1] is Status.STOPPED)
 
 
 def touching_pair(centers, specs):

@@ -268,7 +268,7 @@ def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2
 def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separation_deg=90.0, u=2.0,
                          rho=0.01, k_chi=D.DEFAULT_K_CHI, k_ev=D.DEFAULT_K_EV, mobility=0.01,
                          force_mode="analytic", dtype=jnp.float64, adhesion_rule="vertex", normal_forces=False,
-                         frame="space", **param_kw) -> WindowBatch:
+                         frame="space", k_dist=None, distance=None, **param_kw) -> WindowBatch:
     """Two particles touching a unit spherical vesicle, both biased to the same chi* (Figs. 4-5).
 
     Args:
@@ -281,6 +281,14 @@ def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separa
       frame: ``"space"`` (default: the particles move, paper §2.5) or ``"body"`` (both
         centres held at their start: the window is a constrained equilibrium at that
         separation, which free particles do not have: they drift together).
+      k_dist: with a value (energy/length^2, > 0), a second umbrella coordinate: the distance
+        between the two centres is biased by ``k_dist / 2 (d - distance)^2``
+        (`dynamics.Terms.distance_bias`; in ``E_bias``), so that particles free to move (space
+        frame) hold their separation and each window is a constrained equilibrium at
+        (chi*, d*). None (default): no distance bias.
+      distance: its target d* (length): a number, or one per window (a sequence as long as
+        ``targets``: a two-dimensional grid of windows); None: the start's distance.
+        Needs ``k_dist``; each value must be at least 2 R_p (the particles in contact).
       **param_kw: other keywords, passed to `dynamics.make_params`.
 
     The centres are placed by `host_geometry.site_center` so that each particle's
@@ -305,12 +313,34 @@ def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separa
                          f"each other: use a larger angle")
     check_particles(mesh.vertices, mesh.faces, centers, [radius, radius], rho,
                     where=f" (two-particle windows, {side})")  # before anything compiles
+    d_start = float(np.linalg.norm(centers[0] - centers[1]))
+    if k_dist is None:
+        if distance is not None:
+            raise ValueError("distance (the target of the distance bias) needs k_dist, its stiffness")
+        d_targets = None
+    else:
+        if not (np.isfinite(k_dist) and k_dist > 0):
+            raise ValueError(f"k_dist must be positive and finite, got {k_dist!r}")
+        d_targets = np.broadcast_to(np.asarray(d_start if distance is None else distance, np.float64),
+                                    targets.shape).copy() if np.ndim(distance) == 0 else \
+            np.asarray(distance, np.float64)
+        if d_targets.shape != targets.shape:
+            raise ValueError(f"distance: one target distance, or one per window ({targets.size}), got "
+                             f"{np.shape(distance)}")
+        if not (np.isfinite(d_targets).all() and (d_targets >= 2.0 * radius).all()):
+            raise ValueError(f"each target distance must be finite and at least 2 R_p = {2 * radius:g} (the two "
+                             f"particles in contact), got {d_targets.tolist()}")
     p1 = D.make_params(radius=[radius, radius], u=u, rho=rho, k_chi=k_chi, k_ev=k_ev, mobility=mobility,
-                       dtype=dtype, **param_kw)
+                       dtype=dtype, **({} if k_dist is None else {"k_dist": k_dist, "dist_target": d_start}),
+                       **param_kw)
     terms = D.Terms(bending=True, area=True, n_particles=2, bias=True, excluded_volume=k_ev > 0,
-                    frame=frame, force_mode=force_mode, adhesion_rule=adhesion_rule,
-                    normal_forces=normal_forces)
-    return _window_batch(mesh, centers, p1, terms, targets, dtype)
+                    distance_bias=k_dist is not None, frame=frame, force_mode=force_mode,
+                    adhesion_rule=adhesion_rule, normal_forces=normal_forces)
+    batch = _window_batch(mesh, centers, p1, terms, targets, dtype)
+    if d_targets is None:
+        return batch
+    return dataclasses.replace(batch, params=dataclasses.replace(batch.params,
+                                                                 dist_target=jnp.asarray(d_targets, dtype)))
 
 
 def cpu_core_count() -> int:

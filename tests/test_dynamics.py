@@ -416,3 +416,37 @@ def test_relax_resumes_from_a_checkpoint_to_the_same_result(route):
     resumed = driver.relax(s, f, p, t, resume=cut, **kw)
     np.testing.assert_array_equal(np.asarray(resumed.state.x), np.asarray(full.state.x))
     assert resumed.last["E_total"] == full.last["E_total"]
+
+
+def test_the_distance_bias_is_a_harmonic_spring_between_two_centres():
+    """energies.distance_bias = k/2 (|c0 - c1| - d*)^2 (a 3-4-5 triangle: |c0 - c1| = 5), and the
+    particle forces of dynamics.compute_forces gain minus its gradient, -k (d - d*) (c0 - c1)/d on
+    particle 0 and the opposite on particle 1; E_bias of energy_terms gains the energy."""
+    c = jnp.array([[0.0, 0.0, 1.4], [3.0, 4.0, 1.4]])
+    assert float(energies.distance_bias(c, 4.0, 2.0)) == pytest.approx(1.0, rel=1e-15)
+    m = jv.icosphere(2)
+    x = jnp.asarray(m.vertices)
+    f = jnp.asarray(m.faces, jnp.int32)
+    centers = jnp.array([[0.0, 0.0, 1.3], [1.3, 0.0, 0.0]])
+    d = float(np.sqrt(2.0) * 1.3)
+    kw = dict(bending=True, area=True, n_particles=2, bias=True, excluded_volume=True)
+    p = D.make_params(radius=[0.3, 0.3], chi_target=[0.4, 0.4], k_dist=7.0, dist_target=d - 0.1)
+    e_off, _ = D.energy_terms(x, centers, f, p, D.Terms(**kw))
+    e_on, _ = D.energy_terms(x, centers, f, p, D.Terms(**kw, distance_bias=True))
+    assert float(e_on[4] - e_off[4]) == pytest.approx(0.5 * 7.0 * 0.1 ** 2, rel=1e-12)
+    assert float(e_on[6]) == float(e_off[6])       # a bias: E_total leaves it out
+    _, fp_off = D.compute_forces(x, centers, f, p, D.Terms(**kw))
+    _, fp_on = D.compute_forces(x, centers, f, p, D.Terms(**kw, distance_bias=True))
+    u = np.asarray(centers[0] - centers[1]) / d
+    np.testing.assert_allclose(np.asarray(fp_on - fp_off), np.stack([-7.0 * 0.1 * u, 7.0 * 0.1 * u]), atol=1e-14)
+
+
+def test_the_distance_bias_needs_two_particles_and_sane_moduli():
+    with pytest.raises(ValueError, match="needs exactly two"):
+        D.Terms(n_particles=1, distance_bias=True)
+    with pytest.raises(ValueError, match="k_dist must be non-negative"):
+        D.make_params(radius=[0.3, 0.3], k_dist=-1.0)
+    with pytest.raises(ValueError, match="dist_target must be positive"):
+        D.make_params(radius=[0.3, 0.3], dist_target=0.0)
+    with pytest.raises(ValueError, match="two particles' centres"):
+        energies.distance_bias(jnp.zeros((3, 3)), 1.0, 1.0)

@@ -246,3 +246,20 @@ def test_ramp_and_kappa_a_options_reach_the_windows_and_the_run_file(tmp_path):
     m = jv.load(str(tmp_path / "window_00.vtu"))
     area = float(jv.geometry.total_area(m.vertices, m.faces))
     assert float(row["area_strain"]) == pytest.approx(area / (4 * np.pi) - 1, abs=1e-12)
+
+
+def test_the_distance_bias_options_are_for_two_free_particles():
+    """--k-distance / --distance (LandscapeConfig.k_distance, .distance): two particles in the
+    space frame only; the distance needs its stiffness and at least 2 R_p."""
+    cfg = LandscapeConfig(particles=2, k_distance=10, distance=1.5)
+    assert (cfg.k_distance, cfg.distance) == (10.0, 1.5)
+    with pytest.raises(ValueError, match="needs --particles 2 in the space frame"):
+        LandscapeConfig(k_distance=10.0)
+    with pytest.raises(ValueError, match="needs --particles 2 in the space frame"):
+        LandscapeConfig(particles=2, particle_frame="body", k_distance=10.0)
+    with pytest.raises(ValueError, match="needs its stiffness"):
+        LandscapeConfig(particles=2, distance=1.5)
+    with pytest.raises(ValueError, match="at least 2 R_p"):
+        LandscapeConfig(particles=2, k_distance=10.0, distance=0.5)
+    with pytest.raises(ValueError, match="k_distance must be positive"):
+        LandscapeConfig(particles=2, k_distance=-1.0)

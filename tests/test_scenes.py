@@ -301,3 +301,21 @@ def test_particles_touching_through_the_membrane_are_named():
     assert S.touching_pair(far, specs) is None
     (pair, dist, lim) = S.touching_pair(near, specs)
     assert pair == (0, 1) and dist == pytest.approx(0.62) and lim == pytest.approx(0.64)
+
+
+def test_the_equilibrium_check_applies_to_a_scene_stopped_at_contact_not_to_a_diverged_one():
+    """A scene whose last stage stopped with two particles in contact (the paper's aggregate) has
+    its end state checked; one with a diverged stage, or with stages left unrun for another
+    reason, does not."""
+    from jaxvesicle.engine import Status, WindowStatus
+
+    done, budget = str(WindowStatus(Status.CONVERGED)), str(WindowStatus(Status.STEP_BUDGET))
+    contact = str(WindowStatus(Status.STOPPED, "particles 1 and 2 in contact through the membrane"))
+    nan = str(WindowStatus(Status.DIVERGED, "NaN positions"))
+    assert S.equilibrium_check_applies([done, budget], 2)
+    assert S.equilibrium_check_applies([budget, contact], 2)
+    assert S.equilibrium_check_applies([contact], 2)          # stopped in stage 1 of 2
+    assert not S.equilibrium_check_applies([done, nan], 2)
+    assert not S.equilibrium_check_applies([nan], 2)
+    assert not S.equilibrium_check_applies([done], 2)          # stage 2 never ran
+    assert not S.equilibrium_check_applies([], 1)

@@ -226,3 +226,30 @@ def test_umbrella_batch_benchmark_runs_sharded_over_host_devices():
     rows = [ln for ln in out.stdout.splitlines() if ln.startswith("| euler") or ln.startswith("| fire")]
     assert len(rows) == 8, out.stdout
     assert sum("over 2 devices" in r for r in rows) == 4
+
+
+def test_two_particle_windows_with_a_distance_bias_hold_the_distance():
+    """k_dist: the distance between the two free particles is a second umbrella coordinate. With
+    the target 0.2 below the start's distance the particles move together to it, within 0.02
+    after 400 FIRE steps at level 2 (a tenth of the move asked); the distance defaults to the start's, one per window or
+    a single value, and bad values are refused before anything compiles."""
+    start = np.asarray(U.two_particle_windows([0.3], level=2).state.centers)[0]
+    d0 = float(np.linalg.norm(start[0] - start[1]))
+    b = U.two_particle_windows([0.3, 0.5], level=2, k_dist=10.0)
+    assert b.terms.distance_bias and np.asarray(b.params.dist_target) == pytest.approx([d0, d0], abs=1e-15)
+    b = U.two_particle_windows([0.3, 0.5], level=2, k_dist=10.0, distance=[1.0, 1.5])
+    assert np.asarray(b.params.dist_target).tolist() == [1.0, 1.5]
+    with pytest.raises(ValueError, match="needs k_dist"):
+        U.two_particle_windows([0.3], level=2, distance=1.0)
+    with pytest.raises(ValueError, match="at least 2 R_p"):
+        U.two_particle_windows([0.3], level=2, k_dist=10.0, distance=0.5)
+    with pytest.raises(ValueError, match="one per window"):
+        U.two_particle_windows([0.3, 0.5], level=2, k_dist=10.0, distance=[1.0, 1.2, 1.4])
+    with pytest.raises(ValueError, match="k_dist must be positive"):
+        U.two_particle_windows([0.3], level=2, k_dist=0.0)
+    pre = U.PRESETS["equilibrium"]
+    b = U.two_particle_windows([0.3], level=2, k_dist=100.0, distance=d0 - 0.2, adhesion_rule=pre.adhesion_rule,
+                               force_mode=pre.force_mode, normal_forces=pre.normal_forces)
+    r = U.run_windows(b, route="fire", test=pre.test, f_tol=pre.f_tol, max_steps=400, block_steps=100)[0]
+    assert abs(r["distance"] - (d0 - 0.2)) < 0.02
+    assert r["E_bias"] > 0.0
