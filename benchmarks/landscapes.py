@@ -8,7 +8,7 @@ Run from the repository root:
     python benchmarks/landscapes.py --plot-only runs/landscapes_wrapped/landscapes.csv
 
 Each (radius, side, level) is one `jaxvesicle landscape` job (`landscape.run_landscape`,
-the job's defaults: FIRE, chi* = 0.1 .. 0.9, 10,000 steps per window (20,000 at level 5), each window
+the job's defaults: FIRE, chi* = 0.1 .. 0.9, 10,000 steps per window (40,000 at level 5), each window
 starting wrapped to its chi*; with ``--start touching`` the inside windows use a target
 ramp of 0.05 per block and 20,000 steps, see ``--inside-ramp``) written to
 ``OUT/R{radius}_{side}_L{level}/`` (OUT: ``runs/landscapes_wrapped`` or
@@ -170,7 +170,7 @@ def main(argv=None):
     ap.add_argument("--route", choices=["fire", "euler"], help="override the preset's route")
     ap.add_argument("--adhesion", help="override the preset's adhesion rule (vertex, quad4, ...)")
     ap.add_argument("--max-steps", type=int, default=None,
-                    help="step budget per window (default: the job's, 10,000; 20,000 at level 5)")
+                    help="step budget per window (default: the job's, 10,000; 40,000 at level 5)")
     ap.add_argument("--start", choices=["wrapped", "touching"], default="wrapped",
                     help="window start (default wrapped: each window starts wrapped to its chi*)")
     ap.add_argument("--inside-max-steps", type=int, default=20000,

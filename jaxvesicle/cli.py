@@ -569,7 +569,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="fire or euler; " + by_preset(lambda pr: pr.route))
     lo.add_argument("--max-steps", type=int,
                     help="step budget per window [steps]; default 10,000 up to level 4, in the equilibrium "
-                         "preset doubled per level above 4 (20,000 at level 5)")
+                         "preset four times per level above 4 (40,000 at level 5: ten of the longest unrelaxed cycles)")
     lo.add_argument("--block-steps", type=int, help=f"steps per jitted block [steps]; default {LD['block_steps']}")
     lo.add_argument("--remesh-every", type=int,
                     help="blocks between remeshes (rate test), or the most blocks a window goes unrelaxed "

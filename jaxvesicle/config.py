@@ -207,7 +207,8 @@ class LandscapeConfig:
     dynamics). None: the preset's."""
     max_steps: int | None = None
     """Step budget per window (steps). None: the preset's, 10,000 at levels up to 4 and, in the
-    equilibrium preset, doubled per level above 4 (20,000 at level 5; `umbrella.Preset.step_budget`)."""
+    equilibrium preset, four times per level above 4, ten of the longest unrelaxed cycles (40,000 at
+    level 5; `umbrella.Preset.step_budget`)."""
     block_steps: int = 100
     """Steps per jitted block; the host checks, remeshes and checkpoints between blocks (steps)."""
     remesh_every: int | None = None
@@ -247,7 +248,9 @@ class LandscapeConfig:
     """Two-particle windows only: the stiffness k_dist (energy/length^2) of a second umbrella
     coordinate, the distance d between the two centres, ``k_dist/2 (d - d*)^2`` (in E_bias), so
     that the free particles (space frame) hold their separation and each window is a constrained
-    equilibrium at (chi*, d*) (`umbrella.two_particle_windows`). None: no distance bias."""
+    equilibrium at (chi*, d*) (`umbrella.two_particle_windows`). None: no distance bias. Measured
+    at level 4 (R_p = 0.3 outside, k = 10, 20,000 steps): the distance stays within 0.04 of its
+    target, but no window converges from the touching start (docs/landscapes_equilibrium.md)."""
     distance: float | None = None
     """The target d* of the distance bias (length, at least 2 R_p). None: the start's distance
     (1.84 for R_p = 0.3 outside, 90 degrees apart). Needs ``k_distance``."""

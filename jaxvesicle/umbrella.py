@@ -74,18 +74,18 @@ class Preset:
     def step_budget(self, n_faces: int) -> int:
         """The preset's step budget per window for a mesh of ``n_faces`` triangles.
 
-        With the rate test, ``max_steps`` as it is. With the equilibrium test it doubles per level
-        above the reference (``max_steps * sqrt(F / F_ref)``, rounded up to a power of two; ``F_ref`` =
-        `UNRELAXED_REFERENCE_FACES`): FIRE's largest step is capped at a fixed fraction of the edge
-        length from level 5 on (`integrators.Fire`'s ``cfl``), so the steps a window needs to relax
-        grow as ``1 / l``. Measured (R_p = 0.3, both sides): at most 5,000 steps a window at level 4
-        and 14,900 at level 5 (outside chi* = 0.9; the others 5,100-9,900), which the level-4 budget
-        of 10,000 cut off.
+        With the rate test, ``max_steps`` as it is. With the equilibrium test it grows as the
+        longest unrelaxed cycle does (`remesh_blocks`: ``max_steps * ceil(F / F_ref)``, ``F_ref`` =
+        `UNRELAXED_REFERENCE_FACES`): ten such cycles of 10 blocks at level 4 (10,000 steps), of
+        40 at level 5 (40,000), of 160 at level 6 (160,000). A window needs at least three relaxed
+        remeshes to pass the fixed-point test, and a slow one more unrelaxed cycles before them.
+        Measured (both sides): at most 5,000 steps a window at level 4 for R_p = 0.3 and 14,900
+        at level 5 (outside chi* = 0.9); R_p = 0.4 outside chi* = 0.8 at level 5 took 23,800 steps
+        and 7 remeshes, which the earlier budget of twice per level (20,000) cut off.
         """
         if self.test != "equilibrium":
             return int(self.max_steps)
-        ratio = max(1.0, int(n_faces) / UNRELAXED_REFERENCE_FACES)
-        return int(self.max_steps * 2 ** math.ceil(math.log2(math.sqrt(ratio)) - 1e-9))
+        return int(self.max_steps * max(1, math.ceil(int(n_faces) / UNRELAXED_REFERENCE_FACES)))
 
     def remesh_blocks(self, n_faces: int) -> int:
         """The preset's ``remesh_every`` for a mesh of ``n_faces`` triangles.

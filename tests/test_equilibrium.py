@@ -135,16 +135,20 @@ def test_the_unrelaxed_cycle_grows_with_the_mesh():
     assert LandscapeConfig(level=5, preset="paper").remesh_every == 5
 
 
-def test_the_step_budget_doubles_per_level_in_the_equilibrium_preset():
-    """10,000 steps a window up to level 4, then twice per level (FIRE's capped step ~ l: the steps
-    to relax ~ 1 / l); the paper preset keeps 10,000; an explicit budget is kept."""
+def test_the_step_budget_follows_the_unrelaxed_cycle_in_the_equilibrium_preset():
+    """10,000 steps a window up to level 4, then four times per level, as the longest unrelaxed
+    cycle (`Preset.remesh_blocks`: the budget is ten of them); the paper preset keeps 10,000; an
+    explicit budget is kept."""
     from jaxvesicle.config import LandscapeConfig
     from jaxvesicle.umbrella import PRESETS
 
     eq, paper = PRESETS["equilibrium"], PRESETS["paper"]
-    assert [eq.step_budget(20 * 4 ** lv) for lv in (2, 3, 4, 5, 6)] == [10_000, 10_000, 10_000, 20_000, 40_000]
-    assert eq.step_budget(5121) == 20_000                     # rounded up to the next doubling
+    assert [eq.step_budget(20 * 4 ** lv) for lv in (2, 3, 4, 5, 6)] == [10_000, 10_000, 10_000, 40_000, 160_000]
+    assert eq.step_budget(5121) == 20_000                     # rounded up to whole reference meshes
+    for lv in (4, 5, 6):                                      # ten of the longest unrelaxed cycles
+        n = 20 * 4 ** lv
+        assert eq.step_budget(n) == 10 * eq.remesh_blocks(n) * 100
     assert [paper.step_budget(20 * 4 ** lv) for lv in (3, 6)] == [10_000, 10_000]
-    assert [LandscapeConfig(level=lv).max_steps for lv in (3, 4, 5)] == [10_000, 10_000, 20_000]
+    assert [LandscapeConfig(level=lv).max_steps for lv in (3, 4, 5)] == [10_000, 10_000, 40_000]
     assert LandscapeConfig(level=5, max_steps=300).max_steps == 300
     assert LandscapeConfig(level=5, preset="paper").max_steps == 10_000
