@@ -576,6 +576,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "(equilibrium test) [blocks]; "
                          + by_preset(lambda pr: f"{pr.remesh_every}" + (", x4 per level above 4" if pr.test ==
                                                                         "equilibrium" else "")))
+    lo.add_argument("--averaging-relax", dest="averaging_relax", type=float,
+                    help="how far each remesh's vertex averaging moves a vertex towards its target, in (0, 1] "
+                         f"[dimensionless]; default {LD['averaging_relax']}")
     lo.add_argument("--k-chi", type=float, help=f"umbrella stiffness [energy]; default {LD['k_chi']}")
     lo.add_argument("--e-tol", type=float, help=f"energy-rate tolerance [1/time]; default {LD['e_tol']}")
     lo.add_argument("--ramp", type=float,

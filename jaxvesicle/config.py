@@ -215,6 +215,11 @@ class LandscapeConfig:
     """Blocks between remeshes (rate test; 0: never), or the most blocks a window goes unrelaxed
     between remeshes (equilibrium test). None: the preset's (5 / 10, the latter times 4 per level
     above 4: `umbrella.Preset.remesh_blocks`)."""
+    averaging_relax: float = 1.0
+    """How far each remesh's vertex averaging moves a vertex towards its target, in (0, 1]
+    (dimensionless; 1: all the way). Measured at level 4 (R_p = 0.2, equilibrium preset): with the
+    full averaging the windows outside chi* = 0.7, 0.8 and inside 0.8 never reach a fixed point of
+    relax-then-remesh; with 0.5 they converge within 20,000 steps (docs/validation.md)."""
     k_chi: float = DEFAULT_K_CHI
     """Umbrella stiffness k_chi of E_bias = k_chi/2 (chi - chi*)^2 (energy)."""
     u: float = 2.0
@@ -341,6 +346,10 @@ class LandscapeConfig:
                              "through the adhesion forces, scaled by 1 - k_chi (chi - chi*) / (4 pi U R_p^2), "
                              "which U = u kappa_b / R_p^2 = 0 makes infinite. Fix: u > 0 (Table 1: 2)")
         _number(self, "rho")
+        _number(self, "averaging_relax")
+        if self.averaging_relax > 1.0:
+            raise ValueError(f"averaging_relax must lie in (0, 1], got {self.averaging_relax!r}. Fix: e.g. "
+                             f"averaging_relax=0.5")
         _number(self, "kappa_a")
         if self.ramp is not None:
             _number(self, "ramp", example=0.1)

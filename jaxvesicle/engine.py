@@ -136,7 +136,9 @@ class LoopOptions:
       remesh_every: remesh after every this many blocks (0: never).
       remesh_min_angle: also remesh a window after a block that left a corner angle below this
         many degrees (0: only on schedule).
-      averaging, flips: the host remesh (`remesh.regularize`).
+      averaging, flips: the host remesh (`remesh.regularize`); averaging_relax: the fraction of
+        the way to its target each averaging moves a vertex (``relax`` of `remesh.regularize`,
+        in (0, 1]; 1: all the way).
       repair_inverted: a block that ends with inverted triangles but finite positions is
         remeshed at once; the window goes on if that repairs it, and diverges otherwise (False:
         any inverted triangle is a divergence).
@@ -163,6 +165,7 @@ class LoopOptions:
     remesh_every: int = 5
     remesh_min_angle: float = 0.0
     averaging: str | None = "tangential"
+    averaging_relax: float = 1.0
     flips: bool = True
     repair_inverted: bool = False
     f_tol: float = math.inf
@@ -195,6 +198,9 @@ class LoopOptions:
             raise ValueError(f"ramp must be positive (or None), got {self.ramp!r}")
         if not self.blowup > 0:
             raise ValueError(f"blowup must be positive, got {self.blowup!r}")
+        if not (isinstance(self.averaging_relax, (int, float, np.integer, np.floating))
+                and not isinstance(self.averaging_relax, bool) and 0.0 < self.averaging_relax <= 1.0):
+            raise ValueError(f"averaging_relax must lie in (0, 1], got {self.averaging_relax!r}")
         if int(self.min_steps) != self.min_steps or self.min_steps < 0:
             raise ValueError(f"min_steps must be an integer >= 0, got {self.min_steps!r}")
 
@@ -569,7 +575,8 @@ def _remesh(carry, faces, status, repair, request, n_inverted, integrator, param
         return carry, faces, failed
     new_x, new_f = xs.copy(), faces.copy()
     for w in np.flatnonzero(need):
-        new_x[w], new_f[w], info = R.regularize(xs[w], faces[w], flips=opts.flips, averaging=opts.averaging)
+        new_x[w], new_f[w], info = R.regularize(xs[w], faces[w], flips=opts.flips, averaging=opts.averaging,
+                                                relax=opts.averaging_relax)
         loop["n_flipped"][w] += info["n_flipped"]
         loop["since_remesh"][w], loop["n_cycles"][w] = 0, loop["n_cycles"][w] + 1
         # averaging at the kinked contact line can push vertices into a particle

@@ -417,7 +417,7 @@ def _frozen_window_numbers(stats, final, faces, params, eff, terms, status):
 
 def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=20_000,
                 remesh_every=5, remesh_min_angle=DEFAULT_REMESH_MIN_ANGLE, averaging="tangential",
-                flips=True, ramp=None, repair_inverted=False,
+                averaging_relax=1.0, flips=True, ramp=None, repair_inverted=False,
                 f_tol=math.inf, e_tol=1e-4, chi_tol=2e-3, patience=2, test="rate", fixed_point_tol=1e-4,
                 fixed_point_cycles=2,
                 devices=None, batching=None, callback=None, checkpoint=None, resume=None, padding=None,
@@ -453,7 +453,10 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     counts; over a long run the remesh can amplify that difference (docs/numerics.md:
     "Wrapping targets chi* = 0.05 and 0.95").
 
-    ``averaging``/``flips`` configure the host remesh (`remesh.regularize`).
+    ``averaging``/``flips`` configure the host remesh (`remesh.regularize`); ``averaging_relax``
+    (in (0, 1], default 1) is how far each averaging moves a vertex towards its target. Measured
+    at level 4, R_p = 0.2 outside chi* = 0.7 (a window the full averaging keeps from a fixed point of
+    relax-then-remesh, `benchmarks/remesh_variants.py`): with 0.5 it converges in 17,100 steps.
     ``repair_inverted`` (default False: any inverted triangle stops the
     window, frozen at the block's start): with True, a block that ends with
     inverted triangles but finite positions is kept and its window remeshed at
@@ -507,7 +510,8 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     if not ramp > 0:
         raise ValueError(f"ramp must be positive, got {ramp!r}")
     opts = engine.LoopOptions(block_steps=block_steps, max_steps=max_steps, remesh_every=remesh_every,
-                              remesh_min_angle=remesh_min_angle, averaging=averaging, flips=flips,
+                              remesh_min_angle=remesh_min_angle, averaging=averaging,
+                              averaging_relax=averaging_relax, flips=flips,
                               repair_inverted=repair_inverted, f_tol=f_tol, e_tol=e_tol, chi_tol=chi_tol,
                               patience=patience, ramp=ramp, rate_from_start=False, test=test,
                               fixed_point_tol=fixed_point_tol,

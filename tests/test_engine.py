@@ -100,6 +100,20 @@ def test_relax_and_a_lone_window_are_the_same_loop():
     assert abs(win["chi"] - rel.last["chi_0"]) < 1e-12
 
 
+def test_the_averaging_fraction_reaches_the_host_remesh_and_nothing_else():
+    """averaging_relax (LoopOptions, run_windows): the blocks before the first remesh are the same
+    to the bit, the states after it differ."""
+    b = _window_batch(1)
+    kw = dict(route="fire", ramp=0.1, batching="map", block_steps=20, max_steps=120, remesh_every=3, e_tol=0.0)
+    runs = {}
+    for relax in (1.0, 0.5):
+        seen = []
+        U.run_windows(b, averaging_relax=relax, checkpoint=lambda a, seen=seen: seen.append(np.array(a["x"])), **kw)
+        runs[relax] = seen
+    np.testing.assert_array_equal(runs[1.0][1], runs[0.5][1])      # block 2: no remesh yet
+    assert np.abs(runs[1.0][2] - runs[0.5][2]).max() > 1e-6          # block 3: remeshed differently
+
+
 def test_window_checkpoints_are_named_arrays():
     seen = []
     U.run_windows(_window_batch(2), route="fire", block_steps=10, max_steps=20, checkpoint=seen.append)
@@ -114,7 +128,8 @@ def test_window_checkpoints_are_named_arrays():
 def test_loop_options_are_checked_before_anything_compiles():
     for bad, match in [(dict(block_steps=0), "block_steps"), (dict(e_tol=-1.0), "e_tol"),
                        (dict(ramp=0.0), "ramp must be positive"), (dict(min_steps=-2), "min_steps"),
-                       (dict(blowup=0.0), "blowup")]:
+                       (dict(blowup=0.0), "blowup"), (dict(averaging_relax=0.0), "averaging_relax"),
+                       (dict(averaging_relax=1.5), "averaging_relax")]:
         with pytest.raises(ValueError, match=match):
             engine.LoopOptions(**bad)
 

@@ -263,3 +263,10 @@ def test_the_distance_bias_options_are_for_two_free_particles():
         LandscapeConfig(particles=2, k_distance=10.0, distance=0.5)
     with pytest.raises(ValueError, match="k_distance must be positive"):
         LandscapeConfig(particles=2, k_distance=-1.0)
+
+
+def test_the_averaging_fraction_is_checked():
+    assert LandscapeConfig().averaging_relax == 1.0 and LandscapeConfig(averaging_relax=0.5).averaging_relax == 0.5
+    for bad in (0, -1.0, 1.5, True):
+        with pytest.raises(ValueError, match="averaging_relax"):
+            LandscapeConfig(averaging_relax=bad)
