@@ -321,9 +321,8 @@ def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separa
     else:
         if not (np.isfinite(k_dist) and k_dist > 0):
             raise ValueError(f"k_dist must be positive and finite, got {k_dist!r}")
-        d_targets = np.broadcast_to(np.asarray(d_start if distance is None else distance, np.float64),
-                                    targets.shape).copy() if np.ndim(distance) == 0 else \
-            np.asarray(distance, np.float64)
+        d = np.asarray(d_start if distance is None else distance, np.float64)
+        d_targets = np.full(targets.shape, float(d)) if d.ndim == 0 else d
         if d_targets.shape != targets.shape:
             raise ValueError(f"distance: one target distance, or one per window ({targets.size}), got "
                              f"{np.shape(distance)}")
