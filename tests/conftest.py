@@ -32,15 +32,13 @@ LONG_FIRST = (
     "test_readme.py::test_readme_python_blocks_run",
     "test_equilibrium_solve.py::test_free_vesicle_equilibrium_envelope_theorem_and_finite_differences",
     "test_equilibrium_solve.py::test_a_failed_solve_gives_nan_derivatives_with_a_warning",
-    "test_sweep.py::test_sweep_runs_each_task_in_its_folder_and_a_rerun_skips_finished_and_resumes_unfinished",
     "test_landscape_devices.py::test_sharded_landscape_pads_an_odd_number_of_windows",
     "test_landscape.py::test_cli_landscape_writes_every_output",
     "test_equilibrium.py::test_the_default_job_converges_to_a_fixed_point_of_relax_then_remesh",
     "test_landscape.py::test_two_particle_windows_can_hold_the_particles",
     "test_extremes.py::test_extreme_targets_level3_and_float32_against_float64",
-    "test_umbrella.py::test_two_particle_windows_with_a_distance_bias_hold_the_distance",
 )
-"""Tests of 15 s and more in a clean-clone CI run (``--durations``, 2026-12-18), started first: pytest-xdist
+"""Tests of 25 s and more on one core (``--durations``, 2026-12-18), started first: pytest-xdist
 then never begins a minute-long test at the end of the run, when the other worker has nothing left."""
 
 
