@@ -85,7 +85,7 @@ class Preset:
         """
         if self.test != "equilibrium":
             return int(self.max_steps)
-        return int(self.max_steps * max(1, math.ceil(int(n_faces) / UNRELAXED_REFERENCE_FACES)))
+        return int(self.max_steps * _mesh_scale(n_faces))
 
     def remesh_blocks(self, n_faces: int) -> int:
         """The preset's ``remesh_every`` for a mesh of ``n_faces`` triangles.
@@ -101,12 +101,18 @@ class Preset:
         """
         if self.test != "equilibrium" or not self.remesh_every:
             return int(self.remesh_every)
-        return int(self.remesh_every * max(1, math.ceil(int(n_faces) / UNRELAXED_REFERENCE_FACES)))
+        return int(self.remesh_every * _mesh_scale(n_faces))
 
 
 UNRELAXED_REFERENCE_FACES = 5120
 """Triangles of the level-4 icosphere: meshes up to this size get the equilibrium preset's
-``remesh_every`` as it is (`Preset.remesh_blocks`)."""
+``remesh_every`` and ``max_steps`` as they are (`Preset.remesh_blocks`, `Preset.step_budget`)."""
+
+
+def _mesh_scale(n_faces: int) -> int:
+    """``ceil(F / F_ref)``, at least 1: the factor by which the equilibrium preset's longest
+    unrelaxed cycle and, with it, its step budget grow on a mesh of ``n_faces`` triangles."""
+    return max(1, math.ceil(int(n_faces) / UNRELAXED_REFERENCE_FACES))
 
 
 PRESETS = {
