@@ -154,7 +154,8 @@ def profile(a):
     for kT, seed in runs:
         t0 = time.perf_counter()
         res = T.sample_windows(start, kT=kT, seed=seed, equilibrate_steps=a.equilibrate_steps,
-                               sample_steps=a.sample_steps, record_every=10)
+                               sample_steps=a.sample_steps, record_every=10,
+                               remesh_every=a.remesh_every)
         wall = time.perf_counter() - t0
         chis = [res.column("chi_0", w) for w in range(W)]
         ok = [w for w in range(W) if len(chis[w]) > 10]
@@ -218,9 +219,10 @@ def profile(a):
         summ.append({"kT": a.kts[-1], "seed": f"{a.seeds[0]} vs {a.seeds[1]}",
                      "rms_F_minus_E_over_dF": round(float(np.sqrt(np.mean(z ** 2))), 2), "bins_compared": len(z),
                      "status": f"two seeds: RMS z of F1 - F2, max |z| = {np.max(np.abs(z)):.2f}"})
-    _write(os.path.join(RAW, "thermal_profile.csv"), prof)
+    tag = f"_{a.tag}" if a.tag else ""
+    _write(os.path.join(RAW, f"thermal_profile{tag}.csv"), prof)
     keys = list(dict.fromkeys(k for r in summ for k in r))
-    _write(os.path.join(RAW, "thermal_summary.csv"), [{k: r.get(k, "") for k in keys} for r in summ])
+    _write(os.path.join(RAW, f"thermal_summary{tag}.csv"), [{k: r.get(k, "") for k in keys} for r in summ])
 
 
 def main(argv=None):
@@ -240,6 +242,10 @@ def main(argv=None):
     p.add_argument("--sample-steps", type=int, default=10000)
     p.add_argument("--zero-t-steps", type=int, default=20000)
     p.add_argument("--zero-t-cache", default=None, help="pickle of the kT = 0 windows (reused when it exists)")
+    p.add_argument("--remesh-every", type=int, default=None, help="blocks of 100 steps between host remeshes "
+                   "(default: thermal.remesh_blocks of the mesh, 5 at level 3, 2 at level 4)")
+    p.add_argument("--tag", default="", help="written to thermal_profile_TAG.csv and thermal_summary_TAG.csv "
+                   "(default: thermal_profile.csv, thermal_summary.csv)")
     a = ap.parse_args(argv)
     import jax
 

@@ -34,13 +34,14 @@ from __future__ import annotations
 import dataclasses
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import energies as E
 from . import forces as Fo
 from .geometry import Geometry, check_mesh_arrays, compute_geometry, face_areas, gradient_geometry
 
 __all__ = ["Terms", "Params", "State", "BlockStats", "make_params", "init_state",
-           "energy_terms", "total_energy", "gradient_energy", "compute_forces", "euler_step", "block_stats", "count_inverted",
+           "energy_terms", "total_energy", "gradient_energy", "compute_forces", "euler_step", "block_stats", "count_inverted", "inverted_faces",
            "frozen_scan", "pytree", "ENERGY_NAMES", "DEFAULT_K_CHI", "DEFAULT_K_EV"]
 
 DEFAULT_K_CHI = 10.0
@@ -429,14 +430,29 @@ def euler_step(state: State, faces, p: Params, t: Terms) -> State:
     return State(x=x, centers=c, step=state.step + 1, time=state.time + p.dt)
 
 
-def _n_inverted(g: Geometry, faces):
+def _inverted_mask(g: Geometry, faces):
     ref = jnp.sum(g.vertex_normal[faces], axis=1)
-    return jnp.sum(jnp.sum(g.face_normal * ref, axis=-1) <= 0.0)
+    return jnp.sum(g.face_normal * ref, axis=-1) <= 0.0
+
+
+def _n_inverted(g: Geometry, faces):
+    return jnp.sum(_inverted_mask(g, faces))
 
 
 @jax.jit
 def _count_inverted_jit(x, faces):
     return _n_inverted(compute_geometry(x, faces), faces)
+
+
+@jax.jit
+def _inverted_jit(x, faces):
+    return _inverted_mask(compute_geometry(x, faces), faces)
+
+
+def inverted_faces(x, faces) -> np.ndarray:
+    """``(F,)`` bool: which faces are inverted (the criterion of `count_inverted`). ``x (V, 3)``,
+    ``faces (F, 3)``; host numpy out, for the host loop's repair of a fold."""
+    return np.asarray(_inverted_jit(jnp.asarray(x), jnp.asarray(faces, jnp.int32)))
 
 
 def count_inverted(x, faces) -> int:

@@ -140,8 +140,9 @@ class LoopOptions:
         the way to its target each averaging moves a vertex (``relax`` of `remesh.regularize`,
         in (0, 1]; 1: all the way).
       repair_inverted: a block that ends with inverted triangles but finite positions is
-        remeshed at once; the window goes on if that repairs it, and diverges otherwise (False:
-        any inverted triangle is a divergence).
+        remeshed at once; where folds are left, their vertices and one ring around them are
+        averaged in full and flipped again, up to `UNFOLD_PASSES` times. The window goes on if
+        that repairs it, and diverges otherwise (False: any inverted triangle is a divergence).
       f_tol, e_tol, chi_tol, patience: the convergence test (module docstring); ``min_steps``:
         no window stops converged before this many steps.
       blowup: an energy above ``E0 + blowup * max(|E0|, 8 pi kappa_b)`` is a divergence.
@@ -557,6 +558,11 @@ def _equilibrium_verdict(w, etot, nfd, eligible, step, block_time, loop, status,
     return request
 
 
+UNFOLD_PASSES = 3
+"""A repair remesh that leaves inverted triangles tries this many local unfolds (`_remesh`)
+before the window is called diverged."""
+
+
 def _remesh(carry, faces, status, repair, request, n_inverted, integrator, params, opts, n_blocks, loop,
             old_carry):
     """Remesh the windows that need it (schedule or the equilibrium test's request, slivers,
@@ -583,6 +589,18 @@ def _remesh(carry, faces, status, repair, request, n_inverted, integrator, param
         new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w])
         if repair[w]:
             left = D.count_inverted(new_x[w], new_f[w])
+            for _ in range(UNFOLD_PASSES if left else 0):
+                # a fold the remesh left: the fold's corners and one ring around them move to
+                # their neighbours' centroid in full (the normal part too, which is what flattens a
+                # fold; `remesh.vertex_averaging` "paper"), then the flips again
+                region = R.fold_region(new_f[w], D.inverted_faces(new_x[w], new_f[w]), rings=1)
+                new_x[w] = R.vertex_averaging(new_x[w], new_f[w], mode="paper", only=region)
+                if opts.flips:
+                    new_x[w], new_f[w], _ = R.regularize(new_x[w], new_f[w], averaging=None, quality=False)
+                new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w])
+                left = D.count_inverted(new_x[w], new_f[w])
+                if not left:
+                    break
             if left:
                 status[w] = WindowStatus(Status.DIVERGED, f"{n_inverted[w]} triangles inverted, {left} left "
                                                           "after a remesh", n_blocks)

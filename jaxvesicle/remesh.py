@@ -40,6 +40,7 @@ __all__ = [
     "non_delaunay_edges",
     "equiangulate",
     "vertex_averaging",
+    "fold_region",
     "mesh_quality",
     "regularize",
     "regularize_batch",
@@ -392,7 +393,7 @@ def _scatter_add(index, values, n):
                      for j in range(values.shape[1])], axis=1)
 
 
-def vertex_averaging(vertices, faces, *, mode: str = "tangential", relax: float = 1.0):
+def vertex_averaging(vertices, faces, *, mode: str = "tangential", relax: float = 1.0, only=None):
     """Move each vertex towards the area-weighted mean of its faces' centroids.
 
     The target of vertex i is ``sum_t A_t c_t / sum_t A_t`` over the faces t
@@ -411,6 +412,7 @@ def vertex_averaging(vertices, faces, *, mode: str = "tangential", relax: float 
       faces: ``(F, 3)`` integer array (counter-clockwise from outside).
       mode: ``"tangential"`` or ``"paper"``.
       relax: fraction of the displacement applied, in (0, 1].
+      only: ``(V,)`` bool, the vertices to move (the others stay); None: all.
 
     Returns:
       ``(V, 3)`` new positions, same dtype as ``vertices``.
@@ -436,7 +438,30 @@ def vertex_averaging(vertices, faces, *, mode: str = "tangential", relax: float 
         n = _scatter_add(idx, rep(cr), nv)
         n /= np.linalg.norm(n, axis=1, keepdims=True)
         delta -= np.einsum("ij,ij->i", delta, n)[:, None] * n
+    if only is not None:
+        only = np.asarray(only)
+        if only.shape != (nv,) or only.dtype != bool:
+            raise ValueError(f"only must be a ({nv},) bool array (the vertices to move), got "
+                             f"{only.dtype} {only.shape}")
+        delta[~only] = 0.0
     return (v + relax * delta).astype(v_in.dtype)
+
+
+def fold_region(faces, bad_faces, *, rings: int = 1) -> np.ndarray:
+    """``(V,)`` bool: the corners of the faces ``bad_faces`` (``(F,)`` bool) and ``rings`` rings
+    of their neighbours (the vertices a local unfold moves)."""
+    f = check_faces(faces)
+    bad = np.asarray(bad_faces, bool)
+    if bad.shape != (f.shape[0],):
+        raise ValueError(f"bad_faces must be ({f.shape[0]},) bool, got {bad.shape}")
+    if int(rings) != rings or rings < 0:
+        raise ValueError(f"rings must be a non-negative integer, got {rings!r}")
+    nv = int(f.max()) + 1
+    mark = np.zeros(nv, bool)
+    mark[f[bad].reshape(-1)] = True
+    for _ in range(int(rings)):
+        mark[f[mark[f].any(axis=1)].reshape(-1)] = True
+    return mark
 
 
 # --------------------------------------------------------------------------

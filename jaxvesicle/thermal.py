@@ -39,7 +39,7 @@ from . import energies as E
 from . import engine
 from . import integrators as I
 
-__all__ = ["OverlapWarning", "DEFAULT_KT", "DEFAULT_DT", "DEFAULT_REMESH_EVERY", "PHYSICAL_KT_RATIO", "OVERLAP_MIN", "SampleResult", "thermal_terms", "sample_windows",
+__all__ = ["OverlapWarning", "DEFAULT_KT", "DEFAULT_DT", "DEFAULT_REMESH_EVERY", "remesh_blocks", "PHYSICAL_KT_RATIO", "OVERLAP_MIN", "SampleResult", "thermal_terms", "sample_windows",
            "window_statistics", "check_overlap", "free_energy_profile", "FreeEnergy", "equipartition",
            "double_well_windows", "double_well_free_energy", "require_pymbar", "FREE_ENERGY_COLUMNS",
            "WINDOW_COLUMNS"]
@@ -53,7 +53,28 @@ DEFAULT_DT = 0.002
 contact line (`config.LandscapeConfig.sample_dt` gives the measurement)."""
 
 DEFAULT_REMESH_EVERY = 5
-"""Blocks between the host remeshes of a sampled window (flips and tangential averaging)."""
+"""Blocks between the host remeshes of a sampled window (flips and tangential averaging) at
+level 3 and coarser; finer meshes remesh more often (`remesh_blocks`)."""
+
+
+def remesh_blocks(n_faces: int) -> int:
+    """Blocks of 100 steps between the host remeshes of a sampled window with ``n_faces`` faces.
+
+    The vertices diffuse in the surface between remeshes (over a time t by about
+    sqrt(2 kT t / gamma)); the remesh is what stops that from folding the mesh, so the interval
+    shrinks with the edge length squared, that is with the number of faces:
+    ``ceil(DEFAULT_REMESH_EVERY * 1280 / n_faces)`` blocks, at most `DEFAULT_REMESH_EVERY` and at
+    least 1: 5 at level 3 (1,280 faces) and coarser, 2 at level 4, 1 from level 5.
+
+    Measured at level 4 (R_p = 0.3 outside, six windows chi* = 0.38 ... 0.48 of k_chi = 5,
+    kT = 5e-4, 8,000 steps at dt = 0.002; docs/thermal.md): a remesh every 5 blocks let all six
+    fold (an inverted triangle the repair could not mend, blocks 5-120); every 2 blocks all six
+    sampled to the end (6 repairs).
+    """
+    n = int(n_faces)
+    if n < 1:
+        raise ValueError(f"n_faces must be a positive integer, got {n_faces!r}")
+    return max(1, min(DEFAULT_REMESH_EVERY, math.ceil(DEFAULT_REMESH_EVERY * 1280 / n)))
 
 PHYSICAL_KT_RATIO = 20.0
 """kappa_b / kT of a lipid membrane (kappa_b ~ 20 kT)."""
@@ -141,7 +162,7 @@ class SampleResult:
 
 def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_DT, seed: int = 0, equilibrate_steps: int = 2000,
                    sample_steps: int = 20000, record_every: int = 10, block_steps: int = 100,
-                   remesh_every: int = 5, averaging="tangential", flips: bool = True,
+                   remesh_every: int | None = None, averaging="tangential", flips: bool = True,
                    repair_inverted: bool = True, devices=None,
                    batching=None, checkpoint: Callable | None = None, resume: dict | None = None,
                    padding=None, callback: Callable | None = None) -> SampleResult:
@@ -159,7 +180,8 @@ def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_
       record_every: steps between sample rows (must divide ``block_steps``).
       block_steps, remesh_every, averaging, flips: the host loop's blocks and remesh
         (`engine.LoopOptions`); the remesh moves vertices between blocks (docs/thermal.md says
-        what that does to the sampled measure).
+        what that does to the sampled measure). ``remesh_every`` None (default): `remesh_blocks`
+        of the batch's mesh (5 blocks at level 3, 2 at level 4, 1 from level 5).
       repair_inverted: a block that ends with inverted triangles (finite positions) is remeshed at
         once and the window goes on if that repairs it (`engine.LoopOptions`); the count is
         ``loop.repairs``. On by default: at kT = 1e-3 (kappa_b = 10 kT) all nine level-3 windows
@@ -186,6 +208,8 @@ def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_
     if equilibrate_steps % block_steps or sample_steps % block_steps:
         raise ValueError(f"equilibrate_steps ({equilibrate_steps}) and sample_steps ({sample_steps}) must be "
                          f"multiples of block_steps ({block_steps})")
+    if remesh_every is None:
+        remesh_every = remesh_blocks(np.asarray(batch.faces).shape[-2])
     integ = I.Brownian(seed=int(seed), record_every=int(record_every),
                        records_per_block=int(block_steps) // int(record_every))
     terms = thermal_terms(batch.terms)

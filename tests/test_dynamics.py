@@ -241,6 +241,7 @@ def test_relax_repairs_inverted_triangles_by_a_remesh(monkeypatch, route):
     with pytest.raises(driver.DivergenceError, match=r"2 triangles inverted\. .*or a coarser mesh"):
         driver.relax(s, f, p, t, block_steps=5, max_steps=10, remesh_every=0, route=route)  # default: off
     monkeypatch.setattr(remesh, "regularize", lambda x, f, **kw: (x, f, {"n_flipped": 0}))
+    monkeypatch.setattr(remesh, "vertex_averaging", lambda x, f, **kw: x)   # the local unfold too
     with pytest.raises(driver.DivergenceError, match=r"2 triangles inverted, 2 left after a remesh"):
         driver.relax(s, f, p, t, block_steps=5, max_steps=10, remesh_every=0, route=route,
                      repair_inverted=True)

@@ -444,3 +444,27 @@ def test_regularize_batch_matches_per_window():
         remesh.regularize_batch(v0, f0)
     with pytest.raises(ValueError, match=r"\(W, F, 3\)"):
         remesh.regularize_batch(V, np.stack([f0, f0, f0]))
+
+
+def test_fold_region_and_averaging_only_some_vertices():
+    R = remesh
+    m = icosphere(2)
+    f = m.faces
+    bad = np.zeros(len(f), bool)
+    bad[0] = True
+    r0 = R.fold_region(f, bad, rings=0)
+    assert set(np.flatnonzero(r0)) == set(f[0])
+    r1 = R.fold_region(f, bad, rings=1)
+    ring = set(f[np.isin(f, f[0]).any(axis=1)].reshape(-1))
+    assert set(np.flatnonzero(r1)) == ring and len(ring) > 3
+    rng = np.random.default_rng(3)
+    x = m.vertices + 0.02 * rng.standard_normal(m.vertices.shape)
+    y = R.vertex_averaging(x, f, mode="paper", only=r1)
+    np.testing.assert_array_equal(y[~r1], x[~r1])
+    np.testing.assert_allclose(y[r1], R.vertex_averaging(x, f, mode="paper")[r1], rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="only must be"):
+        R.vertex_averaging(x, f, only=r1[:-1])
+    with pytest.raises(ValueError, match="bad_faces"):
+        R.fold_region(f, bad[:-1])
+    with pytest.raises(ValueError, match="rings"):
+        R.fold_region(f, bad, rings=-1)

@@ -354,3 +354,12 @@ def test_free_energy_plot_marks_unconverged_zero_temperature_windows(tmp_path):
     ls = [{"chi": 0.42, "E_total_norm": 1.05, "converged": True}, {"chi": 0.48, "E_total_norm": 1.04, "converged": False}]
     plot_free_energy(fe, ls, tmp_path / "f.png", norm=0.25, title="t")
     assert (tmp_path / "f.png").stat().st_size > 1000
+
+
+def test_sampling_remeshes_more_often_on_finer_meshes():
+    # the tangential diffusion between remeshes must stay a fraction of the edge: the interval
+    # shrinks with the edge length squared (faces 20 * 4**level), 5 blocks at level 3 and coarser
+    assert [T.remesh_blocks(20 * 4 ** lv) for lv in (1, 2, 3, 4, 5, 6)] == [5, 5, 5, 2, 1, 1]
+    for bad in (0, -3):
+        with pytest.raises(ValueError, match="n_faces"):
+            T.remesh_blocks(bad)

@@ -167,15 +167,16 @@ def test_resume_from_checkpoint_gives_the_same_result(tmp_path):
         assert a["status"] == b["status"] and a["steps"] == b["steps"]
 
 
-def _window_with_a_folded_vertex(level=2):
+def _window_with_a_folded_vertex(level=2, drag=1.3):
     """Two windows at rest (dt ~ 0) whose start mesh has 2 inverted triangles: the
-    lowest vertex is dragged 1.3 edge lengths across a neighbour (a remesh repairs it)."""
+    lowest vertex is dragged ``drag`` edge lengths across a neighbour (at 1.3 the remesh's
+    flips and tangential averaging repair it; at 3 they do not, the local unfold does)."""
     b = U.single_particle_windows([0.2, 0.2], radius=0.3, level=level)
     x = np.array(b.state.x[0])
     f = b.faces[0]
     i = int(np.argmin(x[:, 2]))
     nb = [j for j in np.unique(f[np.any(f == i, axis=1)]) if j != i]
-    x[i] = x[i] + 1.3 * (x[nb[0]] - x[i])
+    x[i] = x[i] + drag * (x[nb[0]] - x[i])
     x[i] /= np.linalg.norm(x[i])
     assert D.count_inverted(x, f) == 2
     state = dataclasses.replace(b.state, x=jnp.asarray(np.stack([x, x])))
@@ -196,11 +197,29 @@ def test_inverted_triangles_that_a_remesh_repairs_do_not_stop_the_window():
     assert off[0]["repairs"] == 0
 
 
+def test_a_fold_the_remesh_leaves_is_unfolded_locally():
+    from jaxvesicle import remesh as R
+
+    b = _window_with_a_folded_vertex(drag=3.0)
+    x, f = np.asarray(b.state.x[0]), b.faces[0]
+    x1, f1, _ = R.regularize(x, f)
+    assert D.count_inverted(x1, f1) == 2                      # flips and tangential averaging: still folded
+    out = U.run_windows(b, route="euler", block_steps=5, max_steps=10, remesh_every=0, repair_inverted=True)
+    for r in out:
+        assert r["status"] == "step budget", r["status"]
+        assert r["repairs"] == 1
+        assert D.count_inverted(r["x"], r["faces"]) == 0
+        moved = np.linalg.norm(r["x"] - x1, axis=1) > 1e-4   # the blocks at dt = 1e-9 move by ~1e-8
+        region = R.fold_region(f1, D.inverted_faces(x1, f1), rings=1)
+        assert moved.any() and not (moved & ~region).any()    # only the fold and its ring moved
+
+
 def test_inverted_triangles_the_remesh_cannot_repair_stop_the_window(monkeypatch):
     from jaxvesicle import remesh as R
 
     b = _window_with_a_folded_vertex()
     monkeypatch.setattr(R, "regularize", lambda x, f, **kw: (x, f, {"n_flipped": 0}))  # a remesh that repairs nothing
+    monkeypatch.setattr(R, "vertex_averaging", lambda x, f, **kw: x)                   # nor does the unfold
     out = U.run_windows(b, route="euler", block_steps=5, max_steps=10, remesh_every=0, repair_inverted=True)
     for r in out:
         assert r["status"] == "diverged: 2 triangles inverted, 2 left after a remesh (block 1)"
