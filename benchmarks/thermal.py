@@ -3,6 +3,7 @@
 Run:  python benchmarks/thermal.py speed [--levels 3 4] [--windows 4] [--blocks 3]
       python benchmarks/thermal.py profile [--level 3] [--targets 0.36:0.52:0.02] [--k-chi 5]
                                            [--kts 1e-3 5e-4] [--seeds 0 1] [--sample-steps 10000]
+      python benchmarks/thermal.py extrapolate [--profile benchmarks/data/thermal_profile.csv] [--seed 0]
 
 ``speed``: for each level, W single-particle windows (R_p = 0.3 outside, wrapped start) sampled by
 `integrators.Brownian` in one batch of the default batching; the first block (compilation) is
@@ -20,6 +21,9 @@ dF is below 0.02 x 8 pi kappa_b (MBAR on the first n samples of every window, n 
 measured sampling rate). Writes benchmarks/data/thermal_profile.csv (one row per bin and run) and
 benchmarks/data/thermal_summary.csv (one row per run; docs/data/thermal_validation.csv is its table
 in docs/lab-notes.md).
+
+``extrapolate``: from a profile CSV, F - E at each bin against kT and its straight-line intercept
+at kT = 0 with a standard error (`extrapolate`'s docstring).
 """
 
 from __future__ import annotations
@@ -225,6 +229,65 @@ def profile(a):
     _write(os.path.join(RAW, f"thermal_summary{tag}.csv"), [{k: r.get(k, "") for k in keys} for r in summ])
 
 
+def extrapolate(a):
+    """F - E at each chi extrapolated to kT = 0 from the profile CSV's runs (one seed).
+
+    At small kT, F(chi; kT) = E(chi) + c(kT) + kT s(chi) + O(kT^2): s is the entropy of the other
+    coordinates at fixed chi, c a constant. Each run's F - E is interpolated onto the bins of the
+    run with the fewest bins inside the shared chi range, its weighted mean removed (c), and per
+    bin a weighted straight line in kT is fitted; its intercept a(chi) is what is left of F - E at
+    kT = 0. If F tends to E, a is zero within its standard error sigma_a: the RMS of a / sigma_a
+    is about 1."""
+    rows = [r for r in csv.DictReader(open(a.profile)) if r["seed"] == str(a.seed) and r["E0_norm"] not in ("", None)]
+    kts = sorted({float(r["kT"]) for r in rows} if not a.kts else {float(k) for k in a.kts})
+    rows = [r for r in rows if float(r["kT"]) in kts]
+    if len(kts) < 2:
+        raise SystemExit(f"{a.profile}: fewer than two temperatures for seed {a.seed}")
+    runs = {}
+    for kT in kts:
+        rr = sorted((r for r in rows if float(r["kT"]) == kT), key=lambda r: float(r["chi"]))
+        runs[kT] = {k: np.array([float(r[k]) for r in rr]) for k in ("chi", "F_norm", "dF_norm", "E0_norm")}
+    lo = max(r["chi"].min() for r in runs.values())
+    hi = min(r["chi"].max() for r in runs.values())
+    base = min(runs.values(), key=lambda r: int(((r["chi"] >= lo) & (r["chi"] <= hi)).sum()))
+    x = base["chi"][(base["chi"] >= lo) & (base["chi"] <= hi)]
+    e = np.interp(x, base["chi"], base["E0_norm"])
+    D, S = [], []
+    for kT in kts:
+        r = runs[kT]
+        d = np.interp(x, r["chi"], r["F_norm"]) - e
+        s = np.maximum(np.interp(x, r["chi"], r["dF_norm"]), 1e-12)
+        w = 1 / s ** 2
+        D.append(d - np.sum(w * d) / np.sum(w))
+        S.append(s)
+    D, S, K = np.array(D), np.array(S), np.array(kts)
+    out = []
+    print(f"{a.profile}, seed {a.seed}: kT = {', '.join(f'{k:g}' for k in kts)}; {len(x)} bins in chi {lo:.3f} ... {hi:.3f}")
+    print("| chi | " + " | ".join(f"F - E at kT = {k:g}" for k in kts) + " | intercept a | sigma_a | a / sigma_a |")
+    print("|---:|" + "---:|" * (len(kts) + 3))
+    for j, c in enumerate(x):
+        w = 1 / S[:, j] ** 2
+        A = np.stack([np.ones_like(K), K], axis=1)
+        cov = np.linalg.inv(A.T @ (A * w[:, None]))
+        coef = cov @ (A.T @ (w * D[:, j]))
+        sa = float(np.sqrt(cov[0, 0]))
+        out.append({"chi": round(float(c), 5), **{f"F_minus_E_kT_{k:g}": round(float(D[i, j]), 5) for i, k in enumerate(kts)},
+                    "intercept": round(float(coef[0]), 5), "sigma_intercept": round(sa, 5),
+                    "slope_per_kT": round(float(coef[1]), 2), "z": round(float(coef[0] / sa), 2)})
+        print(f"| {c:.4f} | " + " | ".join(f"{D[i, j]:+.4f}" for i in range(len(kts)))
+              + f" | {coef[0]:+.4f} | {sa:.4f} | {coef[0] / sa:+.2f} |")
+    z = np.array([r["z"] for r in out])
+    rms_kt = [float(np.sqrt(np.mean(D[i] ** 2))) for i in range(len(kts))]
+    print("RMS of F - E (8 pi kappa_b): " + ", ".join(f"{r:.4f} at kT = {k:g}" for r, k in zip(rms_kt, kts))
+          + f"; intercepts: RMS {np.sqrt(np.mean([r['intercept'] ** 2 for r in out])):.4f}, RMS z {np.sqrt(np.mean(z ** 2)):.2f}, "
+          f"max |z| {np.max(np.abs(z)):.2f}")
+    if a.csv:
+        kt_arg = f" --kts {' '.join(f'{k:g}' for k in kts)}" if a.kts else ""
+        _write(a.csv, out, comments=[f"command: python benchmarks/thermal.py extrapolate --profile {a.profile} --seed {a.seed}{kt_arg}",
+                                     "note: F - E per bin (8 pi kappa_b, each run's weighted mean removed) and its weighted "
+                                     "straight-line fit in kT: the intercept at kT = 0, its standard error, intercept / error"])
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -246,7 +309,14 @@ def main(argv=None):
                    "(default: thermal.remesh_blocks of the mesh, 5 at level 3, 2 at level 4)")
     p.add_argument("--tag", default="", help="written to thermal_profile_TAG.csv and thermal_summary_TAG.csv "
                    "(default: thermal_profile.csv, thermal_summary.csv)")
+    x = sub.add_parser("extrapolate")
+    x.add_argument("--profile", default=os.path.join(RAW, "thermal_profile.csv"))
+    x.add_argument("--seed", type=int, default=0)
+    x.add_argument("--kts", type=float, nargs="+", default=None, help="the temperatures to use (default: all)")
+    x.add_argument("--csv", default=None)
     a = ap.parse_args(argv)
+    if a.cmd == "extrapolate":
+        return extrapolate(a)
     import jax
 
     jax.config.update("jax_enable_x64", True)

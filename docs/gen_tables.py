@@ -1,7 +1,7 @@
 """Write the tables of the docs from their CSV files (docs/data/*.csv).
 
 Every table of docs/validation.md, docs/numerics.md, docs/performance.md,
-docs/differentiable.md and docs/lab-notes.md (and the README's speed table) sits
+docs/differentiable.md, docs/thermal.md and docs/lab-notes.md (and the README's speed table) sits
 between two markers,
 
     <!-- BEGIN table:NAME -->
@@ -41,7 +41,7 @@ import sys
 
 DOCS = pathlib.Path(__file__).resolve().parent
 DATA = DOCS / "data"
-PAGES = ("validation.md", "numerics.md", "performance.md", "lab-notes.md", "differentiable.md")
+PAGES = ("validation.md", "numerics.md", "performance.md", "lab-notes.md", "differentiable.md", "thermal.md")
 """The docs pages whose every table is generated (the README's marked regions are generated too;
 its other tables are the manual's own)."""
 
