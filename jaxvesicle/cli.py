@@ -610,6 +610,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"steps between samples (divides --block-steps) [steps]; default {LD['record_every']}")
     pl.add_argument("--sample-dt", dest="sample_dt", type=float,
                     help=f"time step of the thermal sampling [time]; default {LD['sample_dt']}")
+    pl.add_argument("--sample-remesh-every", dest="sample_remesh_every", type=int, metavar="K",
+                    help="blocks between the host remeshes of the thermal sampling [blocks >= 1]; default: "
+                         "the mesh's (thermal.remesh_blocks: 5 at level 3, 2 at level 4, 1 from level 5)")
     pl.add_argument("--out", default="runs/landscape", help="output folder")
     pl.add_argument("--resume", action="store_true", help="continue the run in --out from run.h5")
     pl.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)

@@ -281,6 +281,11 @@ class LandscapeConfig:
     window detached within 100 steps and inverted triangles at block 17; at 0.002 both windows
     tried (chi* = 0.3, 0.5) held chi within 0.01 of their targets for 2,000 steps, at kT = 0 and
     at 5e-4."""
+    sample_remesh_every: int | None = None
+    """Blocks between the host remeshes of the thermal sampling (integer >= 1; None:
+    `thermal.remesh_blocks` of the mesh, 5 at level 3 and coarser, 2 at level 4, 1 from level 5).
+    The remesh sets the mesh-scale fluctuations: docs/thermal.md measures the area's variance and
+    F(chi) at level 4 with 1, 2 and 4 blocks."""
 
     def __post_init__(self):
         self.validate()
@@ -393,6 +398,10 @@ class LandscapeConfig:
     def _validate_thermal(self) -> None:
         _number(self, "temperature", strict=False, example=5e-4)
         _number(self, "sample_dt", example=0.002)
+        v = self.sample_remesh_every
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
+            raise ValueError(f"sample_remesh_every must be an integer >= 1 (blocks) or None (the mesh's default, "
+                             f"thermal.remesh_blocks), got {v!r}. Fix: e.g. sample_remesh_every=2")
         for name, lo in (("seed", 0), ("equilibrate_steps", 0), ("sample_steps", 1), ("record_every", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:

@@ -52,6 +52,30 @@ def test_negative_or_nonfinite_temperature_is_refused():
         I.Brownian(record_every=10)
 
 
+def test_sample_remesh_interval_is_checked_and_reaches_the_sampler(tmp_path, monkeypatch):
+    for bad in (0, -2, 1.5, True):
+        with pytest.raises(ValueError, match="sample_remesh_every must be an integer >= 1"):
+            LandscapeConfig(temperature=5e-4, sample_remesh_every=bad)
+    assert LandscapeConfig().sample_remesh_every is None          # the mesh's default (remesh_blocks)
+    from jaxvesicle import landscape
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def sampler(batch, **kw):
+        seen.update(kw)
+        raise Stop
+
+    monkeypatch.setattr(T, "sample_windows", sampler)
+    cfg = LandscapeConfig(level=2, targets="0.5", max_steps=200, temperature=5e-4, equilibrate_steps=0,
+                          sample_steps=100, sample_remesh_every=3)
+    with pytest.raises(Stop):
+        landscape.run_landscape(str(tmp_path / "run"), cfg)
+    assert seen["remesh_every"] == 3
+
+
 def test_cli_negative_temperature_exits_2(tmp_path):
     out = subprocess.run([sys.executable, "-m", "jaxvesicle.cli", "landscape", "--temperature", "-0.1",
                           "--out", str(tmp_path / "r"), "--quiet"], capture_output=True, text=True)
