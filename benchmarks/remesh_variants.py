@@ -36,31 +36,22 @@ VARIANTS = {"flips and averaging": {}, "flips only": {"averaging": None}, "avera
 
 
 def curvature_weighted_averaging(A: float, Q: float):
-    """A replacement of `remesh.vertex_averaging` (tangential mode) whose face weights are
-    ``A_t rho_t`` (the module docstring)."""
+    """A replacement of `remesh.vertex_averaging` whose face weights are the density ``rho_t``
+    (the module docstring), passed as its ``face_weights``."""
     from jaxvesicle import remesh as R
 
-    def averaging(vertices, faces, *, mode="tangential", relax=1.0, only=None):
+    uniform = R.vertex_averaging
+
+    def averaging(vertices, faces, **kw):
         v, f = np.asarray(vertices, float), np.asarray(faces)
         topo = R.edge_topology(f, v.shape[0])
-        p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-        cr = np.cross(p1 - p0, p2 - p0)
+        cr = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
         area = 0.5 * np.linalg.norm(cr, axis=1)
         n = cr / (2 * area[:, None])
         cos = np.einsum("ij,ij->i", n[topo.faces[:, 0]], n[topo.faces[:, 1]])
         length = np.linalg.norm(v[topo.edges[:, 0]] - v[topo.edges[:, 1]], axis=1)
         kappa = (np.arccos(np.clip(cos, -1, 1)) * length / 4)[topo.face_edges].sum(1) / area
-        w = np.repeat(area * (1 + (kappa / (A * np.median(kappa))) ** 2) ** Q, 3)
-        idx, nv = f.reshape(-1), v.shape[0]
-        c = (p0 + p1 + p2) / 3
-        num = np.stack([np.bincount(idx, weights=w * np.repeat(c[:, j], 3), minlength=nv) for j in range(3)], 1)
-        d = num / np.bincount(idx, weights=w, minlength=nv)[:, None] - v
-        nn = np.stack([np.bincount(idx, weights=np.repeat(cr[:, j], 3), minlength=nv) for j in range(3)], 1)
-        nn /= np.linalg.norm(nn, axis=1, keepdims=True)
-        d -= np.einsum("ij,ij->i", d, nn)[:, None] * nn
-        if only is not None:
-            d[~np.asarray(only)] = 0.0
-        return v + relax * d
+        return uniform(vertices, faces, face_weights=(1 + (kappa / (A * np.median(kappa))) ** 2) ** Q, **kw)
 
     return averaging
 

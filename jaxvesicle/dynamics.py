@@ -440,11 +440,6 @@ def _n_inverted(g: Geometry, faces):
 
 
 @jax.jit
-def _count_inverted_jit(x, faces):
-    return _n_inverted(compute_geometry(x, faces), faces)
-
-
-@jax.jit
 def _inverted_jit(x, faces):
     return _inverted_mask(compute_geometry(x, faces), faces)
 
@@ -463,7 +458,7 @@ def count_inverted(x, faces) -> int:
     `BlockStats.n_inverted`, for the host loop between blocks (a remesh that
     is meant to repair a fold). ``x (V, 3)``, ``faces (F, 3)``; returns an int.
     """
-    return int(_count_inverted_jit(jnp.asarray(x), jnp.asarray(faces, jnp.int32)))
+    return int(inverted_faces(x, faces).sum())
 
 
 def block_stats(state: State, faces, p: Params, t: Terms, first_bad=None) -> BlockStats:

@@ -393,7 +393,8 @@ def _scatter_add(index, values, n):
                      for j in range(values.shape[1])], axis=1)
 
 
-def vertex_averaging(vertices, faces, *, mode: str = "tangential", relax: float = 1.0, only=None):
+def vertex_averaging(vertices, faces, *, mode: str = "tangential", relax: float = 1.0, only=None,
+                     face_weights=None):
     """Move each vertex towards the area-weighted mean of its faces' centroids.
 
     The target of vertex i is ``sum_t A_t c_t / sum_t A_t`` over the faces t
@@ -413,6 +414,8 @@ def vertex_averaging(vertices, faces, *, mode: str = "tangential", relax: float 
       mode: ``"tangential"`` or ``"paper"``.
       relax: fraction of the displacement applied, in (0, 1].
       only: ``(V,)`` bool, the vertices to move (the others stay); None: all.
+      face_weights: ``(F,)`` positive factors on the areas A_t in the target (a density: cells
+        shrink where it is large); None: 1.
 
     Returns:
       ``(V, 3)`` new positions, same dtype as ``vertices``.
@@ -429,6 +432,11 @@ def vertex_averaging(vertices, faces, *, mode: str = "tangential", relax: float 
     cr = np.cross(p1 - p0, p2 - p0)                 # 2 A_t n_t
     area = 0.5 * np.linalg.norm(cr, axis=1)
     centroid = (p0 + p1 + p2) / 3.0
+    if face_weights is not None:
+        fw = np.asarray(face_weights, np.float64)
+        if fw.shape != (f.shape[0],) or not (np.isfinite(fw).all() and (fw > 0).all()):
+            raise ValueError(f"face_weights must be ({f.shape[0]},) positive finite numbers, got shape {fw.shape}")
+        area = area * fw
     idx = f.reshape(-1)
     rep = lambda x: np.repeat(x, 3, axis=0)  # noqa: E731  (face value -> its 3 corners)
     num = _scatter_add(idx, rep(area[:, None] * centroid), nv)

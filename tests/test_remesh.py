@@ -468,3 +468,24 @@ def test_fold_region_and_averaging_only_some_vertices():
         R.fold_region(f, bad[:-1])
     with pytest.raises(ValueError, match="rings"):
         R.fold_region(f, bad, rings=-1)
+
+
+def test_vertex_averaging_face_weights_are_a_density_on_the_areas():
+    m = icosphere(2)
+    f = m.faces
+    rng = np.random.default_rng(5)
+    x = m.vertices + 0.02 * rng.standard_normal(m.vertices.shape)
+    ones = np.ones(len(f))
+    np.testing.assert_array_equal(remesh.vertex_averaging(x, f, face_weights=ones), remesh.vertex_averaging(x, f))
+    w = ones.copy()
+    w[0] = 10.0                                    # a dense face pulls its corners towards its centroid
+    y = remesh.vertex_averaging(x, f, mode="paper", face_weights=w)
+    i = int(f[0, 0])
+    t = np.flatnonzero((f == i).any(axis=1))
+    cen = x[f[t]].mean(axis=1)
+    p0, p1, p2 = x[f[t, 0]], x[f[t, 1]], x[f[t, 2]]
+    a = 0.5 * np.linalg.norm(np.cross(p1 - p0, p2 - p0), axis=1) * w[t]
+    np.testing.assert_allclose(y[i], (a[:, None] * cen).sum(0) / a.sum(), rtol=0, atol=1e-14)
+    for bad in (ones[:-1], -ones, np.full(len(f), np.nan)):
+        with pytest.raises(ValueError, match="face_weights"):
+            remesh.vertex_averaging(x, f, face_weights=bad)
