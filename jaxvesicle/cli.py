@@ -568,13 +568,14 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--route", choices=list(PARTICLE_ROUTES),
                     help="fire or euler; " + by_preset(lambda pr: pr.route))
     lo.add_argument("--max-steps", type=int,
-                    help="step budget per window [steps]; default 10,000 up to level 4, in the equilibrium "
-                         "preset four times per level above 4 (40,000 at level 5: ten of the longest unrelaxed cycles)")
+                    help="step budget per window [steps]; default: the equilibrium preset's ten of the longest "
+                         "unrelaxed cycles, 40,000 up to level 5 and four times per level above 5; the "
+                         "paper preset's 10,000")
     lo.add_argument("--block-steps", type=int, help=f"steps per jitted block [steps]; default {LD['block_steps']}")
     lo.add_argument("--remesh-every", type=int,
                     help="blocks between remeshes (rate test), or the most blocks a window goes unrelaxed "
                          "(equilibrium test) [blocks]; "
-                         + by_preset(lambda pr: f"{pr.remesh_every}" + (", x4 per level above 4" if pr.test ==
+                         + by_preset(lambda pr: f"{pr.remesh_every}" + (", x4 per level above 5" if pr.test ==
                                                                         "equilibrium" else "")))
     lo.add_argument("--averaging-relax", dest="averaging_relax", type=float,
                     help="how far each remesh's vertex averaging moves a vertex towards its target, in (0, 1] "

@@ -206,15 +206,15 @@ class LandscapeConfig:
     """Integrator route: ``"fire"`` (equilibrium, fictitious time) or ``"euler"`` (the paper's
     dynamics). None: the preset's."""
     max_steps: int | None = None
-    """Step budget per window (steps). None: the preset's, 10,000 at levels up to 4 and, in the
-    equilibrium preset, four times per level above 4, ten of the longest unrelaxed cycles (40,000 at
-    level 5; `umbrella.Preset.step_budget`)."""
+    """Step budget per window (steps). None: the preset's: in the equilibrium preset ten of the
+    longest unrelaxed cycles, 40,000 at levels up to 5 and four times per level above 5 (160,000 at
+    level 6; `umbrella.Preset.step_budget`); 10,000 in the paper preset."""
     block_steps: int = 100
     """Steps per jitted block; the host checks, remeshes and checkpoints between blocks (steps)."""
     remesh_every: int | None = None
     """Blocks between remeshes (rate test; 0: never), or the most blocks a window goes unrelaxed
-    between remeshes (equilibrium test). None: the preset's (5 / 10, the latter times 4 per level
-    above 4: `umbrella.Preset.remesh_blocks`)."""
+    between remeshes (equilibrium test). None: the preset's (paper 5; equilibrium 40, times 4 per
+    level above 5: `umbrella.Preset.remesh_blocks`)."""
     averaging_relax: float = 1.0
     """How far each remesh's vertex averaging moves a vertex towards its target, in (0, 1]
     (dimensionless; 1: all the way). Measured at level 4 (R_p = 0.2, equilibrium preset): with the

@@ -76,12 +76,12 @@ class Preset:
 
         With the rate test, ``max_steps`` as it is. With the equilibrium test it grows as the
         longest unrelaxed cycle does (`remesh_blocks`: ``max_steps * ceil(F / F_ref)``, ``F_ref`` =
-        `UNRELAXED_REFERENCE_FACES`): ten such cycles of 10 blocks at level 4 (10,000 steps), of
-        40 at level 5 (40,000), of 160 at level 6 (160,000). A window needs at least three relaxed
-        remeshes to pass the fixed-point test, and a slow one more unrelaxed cycles before them.
-        Measured (both sides): at most 5,000 steps a window at level 4 for R_p = 0.3 and 14,900
-        at level 5 (outside chi* = 0.9); R_p = 0.4 outside chi* = 0.8 at level 5 took 23,800 steps
-        and 7 remeshes, which the earlier budget of twice per level (20,000) cut off.
+        `UNRELAXED_REFERENCE_FACES`): ten such cycles of 40 blocks up to level 5 (40,000 steps),
+        of 160 at level 6 (160,000). A window needs at least three relaxed remeshes to pass the
+        fixed-point test, and a slow one more unrelaxed cycles before them. Measured (both sides):
+        at most 5,000 steps a window at level 4 for R_p = 0.3 and 14,900 at level 5 (outside
+        chi* = 0.9); R_p = 0.4 outside chi* = 0.8 at level 5 took 23,800 steps and 7 remeshes, and
+        R_p = 0.2 outside chi* = 0.7 at level 4 32,000 (the earlier 10,000 and 20,000 cut them off).
         """
         if self.test != "equilibrium":
             return int(self.max_steps)
@@ -92,20 +92,26 @@ class Preset:
 
         With the rate test, ``remesh_every`` as it is. With the equilibrium test, the longest
         unrelaxed cycle grows with the number of triangles, ``remesh_every * max(1, F / F_ref)``
-        (rounded up; ``F_ref`` = `UNRELAXED_REFERENCE_FACES`, the level-4 icosphere): FIRE's
+        (rounded up; ``F_ref`` = `UNRELAXED_REFERENCE_FACES`, the level-5 icosphere): FIRE's
         steps to relax the mesh-scale bending modes grow as ``1 / l^2`` (``l`` the edge length,
         ``l^2 ~ 1 / F``). Measured at level 5 (R_p = 0.3, 20,000-step budget): with 10 blocks
         (1,000 steps) every cycle was cut before max |f.n|/A_i fell below 1e-3 (it takes
         3,000-4,000 steps there without remeshing) and the windows used their whole budget
-        (outside chi* = 0.3, inside 0.5); with 40 they converged in 6,000 and 8,700 steps.
+        (outside chi* = 0.3, inside 0.5); with 40 they converged in 6,000 and 8,700 steps. Coarser
+        meshes keep 40: at level 4 the slow modes are the particle's, not the mesh's. With 10
+        blocks there, R_p = 0.2 outside chi* = 0.7 and 0.8 and inside 0.8 were remeshed before
+        they relaxed and ended on the budget; with 40, all 54 level-4 windows (R_p = 0.2, 0.3,
+        0.4, both sides) converge, and the windows that converged before move by at most 0.05%
+        (R_p = 0.3, 0.2 inside, 0.4 inside) or 0.15-0.20% (two windows of R_p = 0.2 and 0.4
+        outside; docs/validation.md).
         """
         if self.test != "equilibrium" or not self.remesh_every:
             return int(self.remesh_every)
         return int(self.remesh_every * _mesh_scale(n_faces))
 
 
-UNRELAXED_REFERENCE_FACES = 5120
-"""Triangles of the level-4 icosphere: meshes up to this size get the equilibrium preset's
+UNRELAXED_REFERENCE_FACES = 20480
+"""Triangles of the level-5 icosphere: meshes up to this size get the equilibrium preset's
 ``remesh_every`` and ``max_steps`` as they are (`Preset.remesh_blocks`, `Preset.step_budget`)."""
 
 
@@ -117,7 +123,8 @@ def _mesh_scale(n_faces: int) -> int:
 
 PRESETS = {
     "equilibrium": Preset("equilibrium", adhesion_rule="quad4", normal_forces=True, force_mode="autodiff",
-                          route="fire", test="equilibrium", f_tol=1e-3, remesh_every=10),
+                          route="fire", test="equilibrium", f_tol=1e-3, remesh_every=40,
+                          max_steps=40_000),
     "paper": Preset("paper", adhesion_rule="vertex", normal_forces=False, force_mode="analytic", route="euler",
                     test="rate", f_tol=math.inf, remesh_every=5),
 }

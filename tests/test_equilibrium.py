@@ -120,35 +120,35 @@ def test_the_default_job_converges_to_a_fixed_point_of_relax_then_remesh(tmp_pat
 
 
 def test_the_unrelaxed_cycle_grows_with_the_mesh():
-    """Equilibrium preset: 10 blocks up to the level-4 icosphere (5,120 triangles), then in
+    """Equilibrium preset: 40 blocks up to the level-5 icosphere (20,480 triangles), then in
     proportion to the triangles (FIRE's relaxation of the mesh-scale modes ~ 1 / l^2); the paper
     preset's rate-test schedule does not depend on the mesh; an explicit value is kept."""
     from jaxvesicle.config import LandscapeConfig
     from jaxvesicle.umbrella import PRESETS
 
     eq, paper = PRESETS["equilibrium"], PRESETS["paper"]
-    assert [eq.remesh_blocks(20 * 4 ** lv) for lv in (2, 3, 4, 5, 6)] == [10, 10, 10, 40, 160]
-    assert eq.remesh_blocks(5121) == 20                       # rounded up
+    assert [eq.remesh_blocks(20 * 4 ** lv) for lv in (2, 3, 4, 5, 6)] == [40, 40, 40, 40, 160]
+    assert eq.remesh_blocks(20481) == 80                      # rounded up
     assert [paper.remesh_blocks(20 * 4 ** lv) for lv in (3, 5)] == [5, 5]
-    assert [LandscapeConfig(level=lv).remesh_every for lv in (4, 5)] == [10, 40]
+    assert [LandscapeConfig(level=lv).remesh_every for lv in (4, 5, 6)] == [40, 40, 160]
     assert LandscapeConfig(level=5, remesh_every=7).remesh_every == 7
     assert LandscapeConfig(level=5, preset="paper").remesh_every == 5
 
 
 def test_the_step_budget_follows_the_unrelaxed_cycle_in_the_equilibrium_preset():
-    """10,000 steps a window up to level 4, then four times per level, as the longest unrelaxed
+    """40,000 steps a window up to level 5, then four times per level, as the longest unrelaxed
     cycle (`Preset.remesh_blocks`: the budget is ten of them); the paper preset keeps 10,000; an
     explicit budget is kept."""
     from jaxvesicle.config import LandscapeConfig
     from jaxvesicle.umbrella import PRESETS
 
     eq, paper = PRESETS["equilibrium"], PRESETS["paper"]
-    assert [eq.step_budget(20 * 4 ** lv) for lv in (2, 3, 4, 5, 6)] == [10_000, 10_000, 10_000, 40_000, 160_000]
-    assert eq.step_budget(5121) == 20_000                     # rounded up to whole reference meshes
+    assert [eq.step_budget(20 * 4 ** lv) for lv in (2, 3, 4, 5, 6)] == [40_000, 40_000, 40_000, 40_000, 160_000]
+    assert eq.step_budget(20481) == 80_000                    # rounded up to whole reference meshes
     for lv in (4, 5, 6):                                      # ten of the longest unrelaxed cycles
         n = 20 * 4 ** lv
         assert eq.step_budget(n) == 10 * eq.remesh_blocks(n) * 100
     assert [paper.step_budget(20 * 4 ** lv) for lv in (3, 6)] == [10_000, 10_000]
-    assert [LandscapeConfig(level=lv).max_steps for lv in (3, 4, 5)] == [10_000, 10_000, 40_000]
+    assert [LandscapeConfig(level=lv).max_steps for lv in (3, 4, 5, 6)] == [40_000, 40_000, 40_000, 160_000]
     assert LandscapeConfig(level=5, max_steps=300).max_steps == 300
     assert LandscapeConfig(level=5, preset="paper").max_steps == 10_000
