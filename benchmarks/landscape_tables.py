@@ -28,6 +28,7 @@ COMMANDS = [
     "python benchmarks/landscapes.py --devices cores --levels 5 --max-steps 20000 --out runs/eq",
     "python benchmarks/refined_start.py --source runs/eq/R0.3_outside_L5 --targets 0.3 0.5 0.7 --max-steps 8000",
     "python benchmarks/refined_start.py --source runs/eq/R0.3_inside_L5 --targets 0.3 0.5 0.7 --max-steps 8000",
+    "jaxvesicle landscape --radius 0.4 --side outside --level 5 --devices cores --out runs/eq/R0.4_outside_L5 --overwrite",
     "python benchmarks/compare_continuum.py --runs runs/eq --out runs/eq/compare.csv --plot docs/landscapes_levels.png",
     "python benchmarks/landscape_tables.py --compare runs/eq/compare.csv",
 ]
@@ -44,7 +45,7 @@ def _write(path, header, rows, align, notes=()):
         for n in notes:
             fh.write(f"# note: {n}\n")
         fh.write(f"# align: {align}\n")
-        w = csv.writer(fh)
+        w = csv.writer(fh, lineterminator="\n")
         w.writerow(header)
         w.writerows(rows)
     print("wrote", path)

@@ -79,9 +79,10 @@ class Preset:
         `UNRELAXED_REFERENCE_FACES`): ten such cycles of 40 blocks up to level 5 (40,000 steps),
         of 160 at level 6 (160,000). A window needs at least three relaxed remeshes to pass the
         fixed-point test, and a slow one more unrelaxed cycles before them. Measured (both sides):
-        at most 5,000 steps a window at level 4 for R_p = 0.3 and 14,900 at level 5 (outside
+        at most 6,700 steps a window at level 4 for R_p = 0.3 and 14,900 at level 5 (outside
         chi* = 0.9); R_p = 0.4 outside chi* = 0.8 at level 5 took 23,800 steps and 7 remeshes, and
-        R_p = 0.2 outside chi* = 0.7 at level 4 32,000 (the earlier 10,000 and 20,000 cut them off).
+        R_p = 0.2 outside chi* = 0.7 at level 4 23,400-32,000 (the earlier 10,000 and 20,000 cut them
+        off).
         """
         if self.test != "equilibrium":
             return int(self.max_steps)
