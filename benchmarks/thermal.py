@@ -4,6 +4,7 @@ Run:  python benchmarks/thermal.py speed [--levels 3 4] [--windows 4] [--blocks 
       python benchmarks/thermal.py profile [--level 3] [--targets 0.36:0.52:0.02] [--k-chi 5]
                                            [--kts 1e-3 5e-4] [--seeds 0 1] [--sample-steps 10000]
       python benchmarks/thermal.py extrapolate [--profile benchmarks/data/thermal_profile.csv] [--seed 0]
+      python benchmarks/thermal.py compare A.csv B.csv [--kt 5e-4] [--seed 0]
 
 ``speed``: for each level, W single-particle windows (R_p = 0.3 outside, wrapped start) sampled by
 `integrators.Brownian` in one batch of the default batching; the first block (compilation) is
@@ -22,8 +23,17 @@ measured sampling rate). Writes benchmarks/data/thermal_profile.csv (one row per
 benchmarks/data/thermal_summary.csv (one row per run; docs/data/thermal_validation.csv is its table
 in docs/lab-notes.md).
 
+``profile --flips metropolis``: the sampling's remesh is the Metropolis flip sweep
+(`engine.metropolis_flip_sweep`, no averaging unless ``--averaging`` asks), and the summary row adds
+the flips proposed, kept and accepted, the acceptance rate, the host time per sweep and the final
+mesh quality (smallest angle, largest edge ratio, largest degree over the windows).
+
 ``extrapolate``: from a profile CSV, F - E at each bin against kT and its straight-line intercept
 at kT = 0 with a standard error (`extrapolate`'s docstring).
+
+``compare``: two profile CSVs' F(chi) at one kT and seed: B interpolated onto A's bins over the
+shared chi range, the weighted mean difference removed, z = difference / sqrt(dF_A^2 + dF_B^2);
+prints the RMS and largest |z| and the number of bins.
 """
 
 from __future__ import annotations
@@ -112,6 +122,47 @@ def _compare(fe, chi0, e0, norm):
     return float(np.sqrt(np.mean(d ** 2)) / norm), float(np.sqrt(np.mean((d / fe.dF[inside]) ** 2))), int(inside.sum())
 
 
+def _mesh_columns(res, a):
+    """The remesh's numbers of a sampling run: its mode, the Metropolis flips and the final mesh."""
+    from jaxvesicle import remesh as R
+
+    fc = np.asarray(res.loop.flip_counts).sum(axis=0)
+    n_edges = 3 * res.loop.faces.shape[1] // 2
+    sweeps = fc[0] / (a.flip_sweeps * n_edges)
+    q = [R.mesh_quality(np.asarray(res.loop.state.x[w]), res.loop.faces[w]) for w in range(res.loop.faces.shape[0])]
+    return {"flips": a.flips, "averaging": a.averaging or "default", "flips_proposed": int(fc[0]),
+            "flips_kept": int(fc[1]), "flips_accepted": int(fc[2]),
+            "acceptance": round(float(fc[2] / fc[1]), 3) if fc[1] else "",
+            "host_ms_per_sweep": round(1e3 * res.loop.flip_s / sweeps, 1) if sweeps else "",
+            "remesh_s": round(res.loop.timings.get("remesh_s", float("nan")), 1),
+            "final_min_angle_deg": round(min(x["min_angle_deg"] for x in q), 2),
+            "final_max_edge_ratio": round(max(x["max_edge_ratio"] for x in q), 1),
+            "final_max_degree": max(x["max_degree"] for x in q)}
+
+
+def compare(a):
+    """RMS z of F_B - F_A (module docstring: ``compare``)."""
+    def load(path):
+        rows = [r for r in csv.DictReader(open(path)) if float(r["kT"]) == a.kt and r["seed"] == str(a.seed)]
+        if not rows:
+            raise SystemExit(f"{path}: no rows at kT = {a.kt:g}, seed {a.seed}")
+        rows.sort(key=lambda r: float(r["chi"]))
+        return (np.array([float(r[k]) for r in rows]) for k in ("chi", "F_norm", "dF_norm"))
+
+    ca, fa, da = load(a.a)
+    cb, fb, db = load(a.b)
+    lo, hi = max(ca.min(), cb.min()), min(ca.max(), cb.max())
+    sel = (ca >= lo) & (ca <= hi)
+    d = fa[sel] - np.interp(ca[sel], cb, fb)
+    sd = np.sqrt(da[sel] ** 2 + np.interp(ca[sel], cb, db) ** 2)
+    ok = sd > 0
+    w = 1 / sd[ok] ** 2
+    d = d[ok] - np.sum(w * d[ok]) / np.sum(w)
+    z = d / sd[ok]
+    print(f"{a.b} against {a.a} at kT = {a.kt:g}, seed {a.seed}: RMS z {np.sqrt(np.mean(z ** 2)):.2f}, "
+          f"max |z| {np.max(np.abs(z)):.2f} on {z.size} bins")
+
+
 def profile(a):
     import jax.numpy as jnp
 
@@ -157,9 +208,12 @@ def profile(a):
     ka = float(np.asarray(b.params.kappa_a)[0])
     for kT, seed in runs:
         t0 = time.perf_counter()
+        flips = "metropolis" if a.flips == "metropolis" else True
+        averaging = "default" if a.averaging is None else (None if a.averaging == "none" else a.averaging)
         res = T.sample_windows(start, kT=kT, seed=seed, equilibrate_steps=a.equilibrate_steps,
                                sample_steps=a.sample_steps, record_every=10,
-                               remesh_every=a.remesh_every)
+                               remesh_every=a.remesh_every, flips=flips, averaging=averaging,
+                               flip_sweeps=a.flip_sweeps)
         wall = time.perf_counter() - t0
         chis = [res.column("chi_0", w) for w in range(W)]
         ok = [w for w in range(W) if len(chis[w]) > 10]
@@ -200,6 +254,7 @@ def profile(a):
                 "area_equipartition": round(float(np.mean([e["ratio"] for e in eq])), 3),
                 "area_equipartition_err": round(float(np.sqrt(np.sum([e["error"] ** 2 for e in eq])) / len(eq)), 3),
                 "wall_s_to_dF_0.02": round(t_goal, 1)}
+        srow.update(_mesh_columns(res, a))
         summ.append(srow)
         print(srow, flush=True)
         for c, f, d in zip(fe.chi, fe.F, fe.dF):
@@ -309,6 +364,17 @@ def main(argv=None):
                    "(default: thermal.remesh_blocks of the mesh, 5 at level 3, 2 at level 4)")
     p.add_argument("--tag", default="", help="written to thermal_profile_TAG.csv and thermal_summary_TAG.csv "
                    "(default: thermal_profile.csv, thermal_summary.csv)")
+    p.add_argument("--flips", choices=["delaunay", "metropolis"], default="delaunay",
+                   help="the sampling's flips: the Delaunay flips with the tangential averaging (default) or the "
+                        "Metropolis flip sweep (engine.metropolis_flip_sweep; no averaging unless --averaging)")
+    p.add_argument("--averaging", choices=["tangential", "paper", "none"], default=None,
+                   help="the sampling's vertex averaging (default: tangential with Delaunay flips, none with metropolis)")
+    p.add_argument("--flip-sweeps", type=float, default=1.0, help="Metropolis proposals per remesh per edge")
+    c = sub.add_parser("compare")
+    c.add_argument("a")
+    c.add_argument("b")
+    c.add_argument("--kt", type=float, default=5e-4)
+    c.add_argument("--seed", type=int, default=0)
     x = sub.add_parser("extrapolate")
     x.add_argument("--profile", default=os.path.join(RAW, "thermal_profile.csv"))
     x.add_argument("--seed", type=int, default=0)
@@ -317,6 +383,8 @@ def main(argv=None):
     a = ap.parse_args(argv)
     if a.cmd == "extrapolate":
         return extrapolate(a)
+    if a.cmd == "compare":
+        return compare(a)
     import jax
 
     jax.config.update("jax_enable_x64", True)

@@ -42,7 +42,8 @@ from .geometry import Geometry, check_mesh_arrays, compute_geometry, face_areas,
 
 __all__ = ["Terms", "Params", "State", "BlockStats", "make_params", "init_state",
            "energy_terms", "total_energy", "gradient_energy", "compute_forces", "euler_step", "block_stats", "count_inverted", "inverted_faces",
-           "frozen_scan", "pytree", "ENERGY_NAMES", "DEFAULT_K_CHI", "DEFAULT_K_EV"]
+           "frozen_scan", "pytree", "ENERGY_NAMES", "DEFAULT_K_CHI", "DEFAULT_K_EV", "surface_distances",
+           "unit_adhesions", "collective_energies"]
 
 DEFAULT_K_CHI = 10.0
 """Default umbrella stiffness k_chi (energy). 8 pi kappa_b = 0.25 with Table 1,
@@ -298,9 +299,18 @@ def _distances(x, centers, radius):
     return rhat, dist - radius[:, None]
 
 
-def _unit_adhesions(geom, x, centers, faces, p: Params, t: Terms):
-    """``E_ad,p / U_p`` of every particle ``(P,)`` by the rule of ``t.adhesion_rule``."""
-    _, d = _distances(x, centers, p.radius)
+def surface_distances(x, centers, radius):
+    """``(P, V)`` distance of every vertex to every particle's surface, ``|x_i - c_p| - R_p``
+    (length; negative inside). ``x (V, 3)``, ``centers (P, 3)``, ``radius (P,)``."""
+    return _distances(x, centers, radius)[1]
+
+
+def unit_adhesions(geom, x, centers, faces, p: Params, t: Terms):
+    """``E_ad,p / U_p`` of every particle ``(P,)`` (area) by the rule of ``t.adhesion_rule``: the
+    per-vertex sum ``sum_i morse(d_i, 1, rho) A_i`` (``"vertex"``) or the per-triangle sum of
+    `energies.unit_adhesion_faces` (``"quadN"``). ``geom``: the `Geometry` or
+    `geometry.GradientGeometry` of ``x, faces``."""
+    d = surface_distances(x, centers, p.radius)
     if t.adhesion_rule == "vertex":
         return jnp.sum(E.morse(d, 1.0, p.rho[:, None]) * geom.vertex_area[None, :], axis=1)
     return jax.vmap(lambda dp, rho: E.unit_adhesion_quadrature(geom.face_area, dp, faces, rho, t.adhesion_rule))(
@@ -308,7 +318,31 @@ def _unit_adhesions(geom, x, centers, faces, p: Params, t: Terms):
 
 
 def _chis(geom, x, centers, faces, p: Params, t: Terms):
-    return E.chi_from_unit_adhesion(_unit_adhesions(geom, x, centers, faces, p, t), p.radius)
+    return E.chi_from_unit_adhesion(unit_adhesions(geom, x, centers, faces, p, t), p.radius)
+
+
+def collective_energies(area, volume, unit_adhesion, p: Params, t: Terms):
+    """The energy terms that see the membrane only through three collective sums: the total area
+    A, the enclosed volume V and the particles' unit adhesions ``E_ad,p / U_p`` ``(P,)``
+    (`unit_adhesions`).
+
+    Returns ``(E_area, E_volume, E_adhesion, E_bias, chi)``: the penalties of eqs. (2)-(3), the
+    adhesion ``-sum_p chi_p 4 pi U_p R_p^2``, the umbrella bias on chi (without the distance
+    bias, a function of the particles alone) and chi ``(P,)``; a term ``t`` leaves out is 0.
+    `energy_terms` is built on it, and so is `flips.flip_energy_changes`, which moves the sums
+    by each flip's change: the one place these terms are written as functions of the sums.
+    """
+    zero = jnp.zeros((), jnp.result_type(area))
+    ea = E.area_penalty(area, p.kappa_a, p.A0) if t.area else zero
+    ev = E.volume_penalty(volume, p.kappa_v, p.V0) if t.volume else zero
+    if t.adhesion:
+        chi = E.chi_from_unit_adhesion(unit_adhesion, p.radius)
+        ead = -jnp.sum(chi * 4.0 * jnp.pi * p.U * p.radius ** 2)
+    else:
+        chi = jnp.zeros((0,), jnp.result_type(area))
+        ead = zero
+    ebias = jnp.sum(E.umbrella_bias(chi, p.chi_target, p.k_chi)) if t.bias else zero
+    return ea, ev, ead, ebias, chi
 
 
 def energy_terms(x, centers, faces, p: Params, t: Terms, geom: Geometry | None = None):
@@ -318,15 +352,8 @@ def energy_terms(x, centers, faces, p: Params, t: Terms, geom: Geometry | None =
     g = compute_geometry(x, faces) if geom is None else geom
     zero = jnp.zeros((), x.dtype)
     eb = E.bending_from_geometry(g, p.kappa_b, p.H0, p.kappa_G) if t.bending else zero
-    ea = E.area_from_geometry(g, p.kappa_a, p.A0) if t.area else zero
-    ev = E.volume_from_geometry(g, p.kappa_v, p.V0) if t.volume else zero
-    if t.adhesion:
-        chi = _chis(g, x, centers, faces, p, t)
-        ead = -jnp.sum(chi * 4.0 * jnp.pi * p.U * p.radius ** 2)
-    else:
-        chi = jnp.zeros((0,), x.dtype)
-        ead = zero
-    ebias = jnp.sum(E.umbrella_bias(chi, p.chi_target, p.k_chi)) if t.bias else zero
+    unit = unit_adhesions(g, x, centers, faces, p, t) if t.adhesion else jnp.zeros((0,), x.dtype)
+    ea, ev, ead, ebias, chi = collective_energies(g.area, g.volume, unit, p, t)
     if t.distance_bias:
         ebias = ebias + E.distance_bias(centers, p.dist_target, p.k_dist)
     eev = E.excluded_volume(centers, p.radius, p.k_ev) if t.excluded_volume else zero

@@ -31,7 +31,8 @@ __all__ = [
     "umbrella_bias", "distance_bias", "excluded_volume", "reduced_volume", "chi_from_unit_adhesion",
     "bending_from_geometry", "bending_for_gradient", "area_from_geometry", "volume_from_geometry",
     "adhesion_from_geometry", "wrapping_fraction_from_geometry",
-    "ADHESION_RULES", "triangle_rule", "unit_adhesion_quadrature", "adhesion_quadrature",
+    "ADHESION_RULES", "triangle_rule", "unit_adhesion_quadrature", "unit_adhesion_faces", "adhesion_quadrature",
+    "area_penalty", "volume_penalty",
 ]
 
 #: Below ``d = MORSE_LINEAR_BELOW * rho`` (deep penetration into the particle)
@@ -122,16 +123,26 @@ def bending_for_gradient(gg: GradientGeometry, vertices, faces, kappa_b, H0=0.0,
                              lambda: jnp.zeros((), eb.dtype), extra)
 
 
+def area_penalty(total_area, kappa_a, A0):
+    """``E_a = kappa_a (A - A0)^2 / A0`` (eq. 2) of the total area A (length^2)."""
+    return kappa_a * (total_area - A0) ** 2 / A0
+
+
+def volume_penalty(volume, kappa_v, V0):
+    """``E_v = kappa_v (V - V0)^2 / V0`` (eq. 3) of the enclosed volume V (length^3)."""
+    return kappa_v * (volume - V0) ** 2 / V0
+
+
 def area_from_geometry(geom: Geometry, kappa_a, A0):
     """``E_a = kappa_a (A - A0)^2 / A0`` (eq. 2)."""
     check_mesh_arrays(geom=geom, where="energies.area_from_geometry")
-    return kappa_a * (geom.area - A0) ** 2 / A0
+    return area_penalty(geom.area, kappa_a, A0)
 
 
 def volume_from_geometry(geom: Geometry, kappa_v, V0):
     """``E_v = kappa_v (V - V0)^2 / V0`` (eq. 3)."""
     check_mesh_arrays(geom=geom, where="energies.volume_from_geometry")
-    return kappa_v * (geom.volume - V0) ** 2 / V0
+    return volume_penalty(geom.volume, kappa_v, V0)
 
 
 def _distance(vertices, center, radius):
@@ -212,11 +223,19 @@ def unit_adhesion_quadrature(face_area, d, faces, rho, rule: str = "quad4"):
         particle surface, ``|x_i - c| - R_p`` (length); faces: ``(F, 3)`` int; rho: range;
       rule: ``"quadN"`` of `ADHESION_RULES`.
 
-    Returns ``sum_t A_t sum_q w_q morse(sum_j lambda_qj d_tj, 1, rho)`` (area).
+    Returns ``sum_t A_t sum_q w_q morse(sum_j lambda_qj d_tj, 1, rho)`` (area): the sum of
+    `unit_adhesion_faces`.
     """
+    return jnp.sum(unit_adhesion_faces(face_area, d, faces, rho, rule))
+
+
+def unit_adhesion_faces(face_area, d, faces, rho, rule: str = "quad4"):
+    """``(F,)`` each triangle's part of `unit_adhesion_quadrature`:
+    ``A_t sum_q w_q morse(sum_j lambda_qj d_tj, 1, rho)`` (area). Arguments as there; ``faces``
+    may be any list of triangles of the mesh (``face_area`` of the same length)."""
     bary, w = triangle_rule(_rule_points(rule))
     dq = d[faces] @ jnp.asarray(bary.T, d.dtype)                # (F, Q)
-    return jnp.sum(face_area * (morse(dq, 1.0, rho) @ jnp.asarray(w, d.dtype)))
+    return face_area * (morse(dq, 1.0, rho) @ jnp.asarray(w, d.dtype))
 
 
 def adhesion_quadrature(vertices, faces, center, radius, U, rho, rule: str = "quad4"):

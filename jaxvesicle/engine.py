@@ -57,12 +57,14 @@ import numpy as np
 
 from . import dynamics as D
 from . import energies as E
+from . import flips as FL
 from . import remesh as R
 from .checks import check_run_options
 
 __all__ = ["Status", "WindowStatus", "LoopOptions", "BlockReport", "LoopResult", "run_loop", "batched_block",
            "window_placer", "window", "default_batching", "BATCHINGS", "push_out_of_particles",
-           "ramped_targets", "energy_terms_jit", "STATS_NAMES", "balanced_slots", "LOOP_TIMINGS"]
+           "ramped_targets", "energy_terms_jit", "STATS_NAMES", "balanced_slots", "LOOP_TIMINGS", "FLIP_MODES",
+           "metropolis_flip_sweep", "flip_rng", "FLIP_SUBSWEEP"]
 
 
 class Status(enum.Enum):
@@ -125,6 +127,10 @@ PADDING = WindowStatus(Status.STOPPED, "padding: a copy of another window that f
 TESTS = ("rate", "equilibrium")
 """The convergence tests of `LoopOptions.test` (module docstring)."""
 
+FLIP_MODES = (True, False, "metropolis")
+"""`LoopOptions.flips`: True, the Delaunay flips of `remesh.regularize`; False, none;
+``"metropolis"``, the Metropolis flip sweep of `metropolis_flip_sweep`."""
+
 
 @dataclasses.dataclass(frozen=True)
 class LoopOptions:
@@ -138,7 +144,14 @@ class LoopOptions:
         many degrees (0: only on schedule).
       averaging, flips: the host remesh (`remesh.regularize`); averaging_relax: the fraction of
         the way to its target each averaging moves a vertex (``relax`` of `remesh.regularize`,
-        in (0, 1]; 1: all the way).
+        in (0, 1]; 1: all the way). ``flips="metropolis"``: the remesh is a Metropolis flip
+        sweep at each window's ``params.kT`` (`metropolis_flip_sweep`, exp(-E/kT) invariant) in
+        place of the Delaunay flips, followed by the averaging only if ``averaging`` is not None
+        (and then the push-out of vertices that entered a particle; without averaging the
+        positions do not move). A repair of inverted triangles still unfolds with the averaging
+        and the Delaunay flips.
+      flip_sweeps: with ``flips="metropolis"``, proposals per remesh in units of the number of
+        edges (> 0); flip_seed: the base of the sweeps' random numbers (`flip_rng`).
       repair_inverted: a block that ends with inverted triangles but finite positions is
         remeshed at once; where folds are left, their vertices and one ring around them are
         averaged in full and flipped again, up to `UNFOLD_PASSES` times. The window goes on if
@@ -167,7 +180,9 @@ class LoopOptions:
     remesh_min_angle: float = 0.0
     averaging: str | None = "tangential"
     averaging_relax: float = 1.0
-    flips: bool = True
+    flips: bool | str = True
+    flip_sweeps: float = 1.0
+    flip_seed: int = 0
     repair_inverted: bool = False
     f_tol: float = math.inf
     e_tol: float = 1e-4
@@ -204,6 +219,13 @@ class LoopOptions:
             raise ValueError(f"averaging_relax must lie in (0, 1], got {self.averaging_relax!r}")
         if int(self.min_steps) != self.min_steps or self.min_steps < 0:
             raise ValueError(f"min_steps must be an integer >= 0, got {self.min_steps!r}")
+        if not (isinstance(self.flips, (bool, np.bool_)) or (isinstance(self.flips, str) and self.flips == "metropolis")):
+            raise ValueError(f"flips must be True (Delaunay), False or 'metropolis', got {self.flips!r}")
+        if isinstance(self.flip_sweeps, bool) or not (isinstance(self.flip_sweeps, (int, float, np.integer, np.floating))
+                                                        and math.isfinite(self.flip_sweeps) and self.flip_sweeps > 0):
+            raise ValueError(f"flip_sweeps must be a positive number (proposals per edge), got {self.flip_sweeps!r}")
+        if isinstance(self.flip_seed, bool) or int(self.flip_seed) != self.flip_seed or self.flip_seed < 0:
+            raise ValueError(f"flip_seed must be an integer >= 0, got {self.flip_seed!r}")
 
 
 # --------------------------------------------------------------------------
@@ -423,6 +445,9 @@ class LoopResult:
         energies, the first block, the other jitted blocks up to their statistics on the host,
         the convergence tests, the ``on_block`` calls, the host remeshing, the ``checkpoint``
         calls).
+      flip_counts: ``(W, 3)`` the Metropolis flips (``flips="metropolis"``) proposed, kept and
+        accepted in each window, all remeshes together (zeros otherwise); flip_s: the wall time of
+        those sweeps (seconds, part of the remeshing's).
     """
 
     carry: object
@@ -442,6 +467,8 @@ class LoopResult:
     compile_s: float
     wall_s: float
     timings: dict = dataclasses.field(default_factory=dict)
+    flip_counts: np.ndarray | None = None
+    flip_s: float = 0.0
 
 
 LOOP_TIMINGS = ("start_s", "compile_s", "blocks_s", "judge_s", "callback_s", "remesh_s", "checkpoint_s")
@@ -563,8 +590,110 @@ UNFOLD_PASSES = 3
 before the window is called diverged."""
 
 
+# --------------------------------------------------------------------------
+# the Metropolis flip sweep (host half; the jitted half is flips.flip_energy_changes)
+
+FLIP_SUBSWEEP = 0.1
+"""Proposals per sub-sweep of `metropolis_flip_sweep`, as a fraction of the number of edges."""
+
+_FLIP_SALT = 0xF11B
+
+_flip_test = jax.jit(FL.flip_energy_changes, static_argnames=("t",))
+
+
+def flip_rng(seed: int, window: int, block: int) -> np.random.Generator:
+    """The random numbers of the flip sweep of window ``window`` after block ``block``: a
+    generator keyed on ``(seed, window, block)`` alone, so that a resumed run flips as an
+    uninterrupted one (nothing is stored)."""
+    return np.random.default_rng([int(seed), int(window), int(block), _FLIP_SALT])
+
+
+def check_metropolis_params(params, terms: D.Terms) -> None:
+    """Refuse what `metropolis_flip_sweep` cannot weigh exactly: a spontaneous curvature H0 != 0
+    with the bending term (its energy change needs the sign of ``K_i . n_i``, which
+    `flips.flip_energy_changes` does not carry)."""
+    h0 = np.asarray(params.H0, np.float64)
+    if terms.bending and np.any(h0 != 0):
+        raise ValueError(f"Metropolis flips need H0 = 0 (got H0 = {np.unique(h0).tolist()}): the energy change of a "
+                         "flip with a spontaneous curvature is not implemented. Fix: use flips=True (Delaunay)")
+
+
+def metropolis_flip_sweep(x, centers, faces, params: D.Params, terms: D.Terms, *, rng: np.random.Generator,
+                          sweeps: float = 1.0):
+    """Metropolis edge flips of one window's mesh with its positions held, at ``params.kT``.
+
+    ``ceil(sweeps * E)`` edges are proposed (E edges), uniformly with replacement, in sub-sweeps
+    of ``ceil(FLIP_SUBSWEEP * E)`` proposals. In each sub-sweep the host walks the proposals in
+    order and keeps an edge when its quad ``{a, b, c, d}`` shares no vertex with the quad of an
+    edge selected before it and its flip is admissible (`remesh.disjoint_flip_candidates`);
+    `flips.flip_energy_changes` weighs the kept flips one after another with
+    ``E = dynamics.gradient_energy`` (the energy the Brownian dynamics samples; the Metropolis
+    test ``u < exp(-dE/kT)``); the accepted ones are made (`remesh.flip_edges`).
+
+    Why exp(-E/kT) is invariant. (1) The selection is the same before and after any subset of
+    the kept flips: a flip of a-b changes only the quads of the edges of its faces (a, b, c) and
+    (b, a, d), which all meet {a, b, c, d} before and after it; the flipped edge c-d has the same
+    quad; an edge proposed before a kept one and not selected was blocked by an earlier selected
+    quad, which the flip does not touch, through a vertex outside {a, b, c, d} that its new quad
+    still holds. Vertex-disjoint quads also leave each other's admissibility (degrees, existing
+    edges) and energy terms alone. (2) So, given the proposals, the states reachable by the
+    sub-sweep form a class on which the candidate list is fixed, and the sub-sweep is a
+    composition of single-flip Metropolis kernels, each a symmetric proposal (the reverse of a
+    kept flip is kept in the flipped mesh, with the same soundness test: `flips.FlipTest`) in
+    detailed balance with exp(-E/kT) on that class. A composition in a fixed order is not itself
+    reversible (as a sequential Monte Carlo sweep), but it leaves the measure invariant, and so
+    does the average over the proposals. (3) The proposals are edge ids into the lexsorted edges
+    of the current mesh; the kernel depends only on their law, uniform i.i.d. edges, which is the
+    same under any labelling (the bijection of the edges before and after a flip maps one uniform
+    law to the other).
+
+    Args:
+      x: ``(V, 3)``; centers: ``(P, 3)``; faces: ``(F, 3)`` int; params: the window's
+        `dynamics.Params` (``kT`` the temperature; H0 = 0, `check_metropolis_params`); terms: its
+        `dynamics.Terms` (the sampled model: `thermal.thermal_terms`).
+      rng: a numpy generator (`flip_rng`); sweeps: proposals per edge (> 0).
+
+    Returns:
+      ``(faces (F, 3) int32, counts (3,) int)``: the new triangulation and the numbers of flips
+      proposed, kept (the candidates weighed) and accepted.
+    """
+    check_metropolis_params(params, terms)
+    xs = jnp.asarray(x)
+    cs = jnp.asarray(centers, xs.dtype)
+    f = np.asarray(faces, np.int64)
+    nv = int(np.asarray(x).shape[0])
+    n_pad = max(nv // 4, 1)           # at most V/4 vertex-disjoint quads
+    counts = np.zeros(3, np.int64)
+    n_edges = 3 * f.shape[0] // 2
+    total = int(math.ceil(float(sweeps) * n_edges))
+    per = max(int(math.ceil(FLIP_SUBSWEEP * n_edges)), 1)
+    while counts[0] < total:
+        m = min(per, total - int(counts[0]))
+        topo = R.edge_topology(f, nv)
+        props = rng.integers(0, topo.n_edges, size=m)
+        kept, _ = R.disjoint_flip_candidates(topo, props)
+        u = rng.random(kept.size)
+        counts[0] += m
+        counts[1] += kept.size
+        if kept.size == 0:
+            continue
+        quads = np.zeros((n_pad, 6), np.int32)
+        quads[:kept.size] = np.concatenate([topo.edges[kept], topo.opposite[kept], topo.faces[kept]], axis=1)
+        uu = np.zeros(n_pad)
+        uu[:kept.size] = u
+        valid = np.arange(n_pad) < kept.size
+        res = _flip_test(xs, cs, jnp.asarray(f, jnp.int32), jnp.asarray(quads), jnp.asarray(uu, xs.dtype),
+                         jnp.asarray(valid), params, t=terms)
+        acc = np.asarray(res.accepted)[:kept.size]
+        if acc.any():
+            f, _ = R.flip_edges(f, kept[acc], topology=topo, strict=True)
+            f = f.astype(np.int64)
+            counts[2] += int(acc.sum())
+    return f.astype(np.int32), counts
+
+
 def _remesh(carry, faces, status, repair, request, n_inverted, integrator, params, opts, n_blocks, loop,
-            old_carry):
+            old_carry, terms):
     """Remesh the windows that need it (schedule or the equilibrium test's request, slivers,
     repair); returns ``(carry, faces, failed)``."""
     W = len(status)
@@ -580,13 +709,28 @@ def _remesh(carry, faces, status, repair, request, n_inverted, integrator, param
     if not need.any():
         return carry, faces, failed
     new_x, new_f = xs.copy(), faces.copy()
+    metropolis = isinstance(opts.flips, str) and opts.flips == "metropolis"
+    if metropolis:   # the energy the next block samples (its umbrella targets)
+        p_next = (dataclasses.replace(params, chi_target=jnp.asarray(loop["eff"], params.chi_target.dtype))
+                  if terms.bias else params)
     for w in np.flatnonzero(need):
-        new_x[w], new_f[w], info = R.regularize(xs[w], faces[w], flips=opts.flips, averaging=opts.averaging,
-                                                relax=opts.averaging_relax)
-        loop["n_flipped"][w] += info["n_flipped"]
+        if metropolis:
+            t0 = _time.perf_counter()
+            new_f[w], cnt = metropolis_flip_sweep(xs[w], centers[w], faces[w], window(p_next, w), terms,
+                                                  rng=flip_rng(opts.flip_seed, w, n_blocks), sweeps=opts.flip_sweeps)
+            loop["flip_s"] += _time.perf_counter() - t0
+            loop["flip_counts"][w] += cnt
+            loop["n_flipped"][w] += int(cnt[2])
+            if opts.averaging not in (None, "none"):
+                new_x[w] = R.vertex_averaging(new_x[w], new_f[w], mode=opts.averaging, relax=opts.averaging_relax)
+                new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w])
+        else:
+            new_x[w], new_f[w], info = R.regularize(xs[w], faces[w], flips=opts.flips, averaging=opts.averaging,
+                                                    relax=opts.averaging_relax)
+            loop["n_flipped"][w] += info["n_flipped"]
+            # averaging at the kinked contact line can push vertices into a particle
+            new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w])
         loop["since_remesh"][w], loop["n_cycles"][w] = 0, loop["n_cycles"][w] + 1
-        # averaging at the kinked contact line can push vertices into a particle
-        new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w])
         if repair[w]:
             left = D.count_inverted(new_x[w], new_f[w])
             for _ in range(UNFOLD_PASSES if left else 0):
@@ -645,6 +789,9 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
       a `LoopResult`.
     """
     integrator.check_terms(terms)   # before anything compiles
+    metropolis = isinstance(opts.flips, str) and opts.flips == "metropolis"
+    if metropolis:
+        check_metropolis_params(params, terms)
     faces = np.asarray(faces)
     W = faces.shape[0]
     targets = np.asarray(targets, np.float64).reshape(W, -1) if terms.bias else np.zeros((W, terms.n_particles))
@@ -662,6 +809,8 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
     dts = np.asarray(params.dt, np.float64).reshape(W)  # each window's nominal step (stall test)
     if resume is not None:
         carry, stats, faces, status, n_blocks, loop = _restore(integrator, carry, resume, W)
+        loop["flip_counts"] = (np.asarray(resume["flip_counts"], np.int64).reshape(W, 3).copy()
+                               if "flip_counts" in resume else np.zeros((W, 3), np.int64))
     else:
         e0, chi0 = _start(state, faces, params, terms, W)
         kb = np.asarray(params.kappa_b, np.float64).reshape(W)
@@ -673,9 +822,11 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
                 "e_pre": np.full((W, opts.fixed_point_cycles + 1), np.nan), "n_cycles": np.zeros(W, int),
                 "eff": (ramped_targets(targets, chi0, opts.ramp) if terms.bias and opts.ramp is not None
                         else targets.copy())}
+        loop["flip_counts"] = np.zeros((W, 3), np.int64)
         pad = np.zeros(W, bool) if padding is None else np.asarray(padding, bool).reshape(W)
         stats, n_blocks = None, 0
         status = [PADDING if pad[w] else RUNNING for w in range(W)]
+    loop["flip_s"] = 0.0
     carry = place(carry)
     compile_s = 0.0
     tm["start_s"] = _time.perf_counter() - t_start
@@ -728,7 +879,7 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
         t4 = _time.perf_counter()
         tm["callback_s"] += t4 - t3
         carry, faces, failed = _remesh(carry, faces, status, repair, request, st.n_inverted, integrator, params,
-                                       opts, n_blocks, loop, old_carry)
+                                       opts, n_blocks, loop, old_carry, terms)
         if failed.any():  # the remesh could not repair them: back to the block's start
             carry = _select(failed, carry, old_carry)
             stats = jax.tree_util.tree_map(np.asarray, _select(failed, stats, old_stats)) \
@@ -736,10 +887,14 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
         t5 = _time.perf_counter()
         tm["remesh_s"] += t5 - t4
         if checkpoint is not None:
-            checkpoint(_checkpoint_arrays(integrator, carry, stats, faces, status, n_blocks, loop))
+            arrays = _checkpoint_arrays(integrator, carry, stats, faces, status, n_blocks, loop)
+            if metropolis:
+                arrays["flip_counts"] = loop["flip_counts"].copy()
+            checkpoint(arrays)
         tm["checkpoint_s"] += _time.perf_counter() - t5
     return LoopResult(carry=carry, state=integrator.state_of(carry), stats=stats, faces=faces, status=status, eff=loop["eff"], chi=loop["chi"],
                       rates=loop["rates"], repairs=loop["repairs"], n_flipped=loop["n_flipped"],
                       fail_step=loop["fail_step"], n_cycles=loop["n_cycles"], e_pre=loop["e_pre"],
                       n_blocks=n_blocks, compile_s=compile_s,
-                      wall_s=_time.perf_counter() - t_start, timings=tm)
+                      wall_s=_time.perf_counter() - t_start, timings=tm,
+                      flip_counts=loop["flip_counts"].copy(), flip_s=loop["flip_s"])

@@ -48,7 +48,8 @@ __all__ = [
     "enclosed_volume", "cot_laplacian_apply", "area_gradient", "volume_gradient",
     "safe_norm", "weighted_area_gradient", "dot_last", "atan2_nonnegative",
     "FaceData", "face_data", "scatter_face_columns", "cot_edge_terms", "GradientGeometry", "gradient_geometry", "mean_edge_length",
-    "weighted_area_gradient_from_face_data", "check_mesh_arrays",
+    "weighted_area_gradient_from_face_data", "check_mesh_arrays", "gradient_corner_columns",
+    "face_volume_terms", "curvature_vector_from_sums",
 ]
 
 
@@ -202,6 +203,13 @@ def face_data(vertices, faces) -> FaceData:
     return FaceData(P=P, E=E, n=n, dbl=dbl, dots=dots, cot=cot, ang=ang, l2=l2)
 
 
+def face_volume_terms(fc: FaceData):
+    """``(F,)`` six times the signed volume of the tetrahedron (origin, face): ``x_a . n_t`` with
+    the unnormalised normal n_t of `FaceData` (volume; their sum over a closed mesh, divided by
+    6, is `enclosed_volume`, whatever the origin)."""
+    return _dot3(fc.P[0], fc.n)
+
+
 def _volume_soa(fc: FaceData):
     """Enclosed volume ``sum_t x_a . n_t / 6`` with the unnormalised normal n_t.
 
@@ -210,7 +218,7 @@ def _volume_soa(fc: FaceData):
     computed normals: 5 flops a face inside the reduction instead of 14
     (the fused reduction was 170 us of 2.7 ms at icosphere level 5).
     """
-    return jnp.sum(_dot3(fc.P[0], fc.n)) / 6.0
+    return jnp.sum(face_volume_terms(fc)) / 6.0
 
 
 def _mixed_corner_soa(fc: FaceData):
@@ -351,9 +359,22 @@ def _laplacian_columns(fc: FaceData):
     return [cot_edge_terms(fc.cot, tuple(fc.P[k][c] for k in range(3))) for c in range(3)]
 
 
-def _curvature_vector(lap_sum, A_i):
-    """``K_i = sum_j (cot a + cot b)(x_i - x_j) / (2 A_i)`` from the scattered Laplacian ``(V, 3)``."""
+def curvature_vector_from_sums(lap_sum, A_i):
+    """``K_i = sum_j (cot a + cot b)(x_i - x_j) / (2 A_i)`` from the scattered Laplacian ``(n, 3)``
+    and the mixed areas ``(n,)`` (the columns of `gradient_corner_columns`, summed per vertex)."""
     return lap_sum / (2.0 * A_i[:, None])
+
+
+def gradient_corner_columns(fc: FaceData) -> list:
+    """The per-corner columns whose sums over each vertex's corners give its mixed area and its
+    cotangent-Laplacian sum: ``[A, L_x, L_y, L_z]``, each a 3-tuple (one per corner) of ``(F,)``.
+
+    Scattered onto the vertices (`scatter_face_columns`) column 0 is the Meyer mixed area A_i and
+    columns 1-3 are ``sum_j (cot a_ij + cot b_ij)(x_i - x_j)``, from which
+    ``K_i = L_i / (2 A_i)`` (`curvature_vector_from_sums`): what `gradient_geometry` (and so
+    the bending energy of the autodiff forces) is built on. A corner's values depend on its face
+    alone, so the sums of a vertex change only where its faces change (`flips`: an edge flip)."""
+    return [_mixed_corner_soa(fc), *_laplacian_columns(fc)]
 
 
 def compute_geometry(vertices, faces) -> Geometry:
@@ -380,7 +401,7 @@ def compute_geometry(vertices, faces) -> Geometry:
     angle_sum = vs[:, 1]
     n_i = vs[:, 2:5]
     n_i = n_i / safe_norm(n_i, keepdims=True)
-    K = _curvature_vector(vs[:, 5:8], A_i)
+    K = curvature_vector_from_sums(vs[:, 5:8], A_i)
     kn = dot_last(K, n_i)
     H = 0.5 * jnp.sign(kn) * safe_norm(K)
     defect = 2.0 * jnp.pi - angle_sum
@@ -414,10 +435,10 @@ def gradient_geometry(vertices, faces) -> GradientGeometry:
     `compute_geometry` (`energies.bending_for_gradient`, the ``"autodiff"`` forces)."""
     check_mesh_arrays(vertices, faces, where="geometry.gradient_geometry")
     fc = face_data(vertices, faces)
-    vs = scatter_face_columns([_mixed_corner_soa(fc), *_laplacian_columns(fc)], faces, vertices.shape[0])
+    vs = scatter_face_columns(gradient_corner_columns(fc), faces, vertices.shape[0])
     A_i = vs[:, 0]
     area_t = 0.5 * fc.dbl
-    return GradientGeometry(face_area=area_t, vertex_area=A_i, K=_curvature_vector(vs[:, 1:4], A_i),
+    return GradientGeometry(face_area=area_t, vertex_area=A_i, K=curvature_vector_from_sums(vs[:, 1:4], A_i),
                             area=jnp.sum(area_t), volume=_volume_soa(fc))
 
 

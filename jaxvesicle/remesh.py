@@ -35,6 +35,7 @@ __all__ = [
     "EdgeTopology",
     "edge_topology",
     "flip_edges",
+    "disjoint_flip_candidates",
     "corner_angles",
     "opposite_angle_sums",
     "non_delaunay_edges",
@@ -236,6 +237,50 @@ def _admissible(topo: EdgeTopology, ids: np.ndarray) -> np.ndarray:
     # are taken, leaving ceil(n / 2) >= 3 edges for n >= 5; at a degree-4
     # vertex two such flips would create the same edge, refused above.
     return ok
+
+
+def disjoint_flip_candidates(topology: EdgeTopology, proposals):
+    """The candidates of one Metropolis flip sub-sweep: proposals whose quads share no vertex.
+
+    Walks the proposed edge ids in order and *selects* an edge when its quad, the vertex set
+    ``{a, b, c, d}`` of its two faces, shares no vertex with the quad of an edge selected before
+    it; then keeps the selected edges whose flip is combinatorially admissible (`flip_edges`'
+    rules: a and b of degree >= 4, the new edge c-d not an edge yet). A selected edge that is not
+    admissible still blocks the later ones: the selection depends on the quads' vertex sets alone,
+    which is what makes it the same before and after any of the kept flips
+    (`engine.metropolis_flip_sweep` gives the argument).
+
+    Args:
+      topology: the `EdgeTopology` of the mesh.
+      proposals: ``(m,)`` int edge ids into ``topology``, in proposal order (repeats allowed).
+
+    Returns:
+      ``(kept, n_selected)``: ``(k,)`` int64, the ids of the kept edges in proposal order
+      (their quads vertex-disjoint, so their flips can be made together in any subset), and the
+      number of selected edges (kept or not).
+    """
+    props = np.asarray(proposals, dtype=np.int64).reshape(-1)
+    if props.size and (props.min() < 0 or props.max() >= topology.n_edges):
+        raise ValueError(f"edge ids must lie in [0, {topology.n_edges}), got min {int(props.min())}, "
+                         f"max {int(props.max())}")
+    quads = np.concatenate([topology.edges[props], topology.opposite[props]], axis=1).tolist()
+    used = bytearray(topology.n_vertices)
+    sel = []
+    for j, (a, b, c, d) in enumerate(quads):
+        if used[a] or used[b] or used[c] or used[d]:
+            continue
+        used[a] = used[b] = used[c] = used[d] = 1
+        sel.append(j)
+    ids = props[np.asarray(sel, dtype=np.int64)]
+    a, b = topology.edges[ids, 0], topology.edges[ids, 1]
+    c, d = topology.opposite[ids, 0], topology.opposite[ids, 1]
+    nv = topology.n_vertices
+    new_key = np.minimum(c, d) * nv + np.maximum(c, d)
+    old_key = topology.edges[:, 0] * nv + topology.edges[:, 1]     # sorted (edges are lexsorted)
+    pos = np.clip(np.searchsorted(old_key, new_key), 0, old_key.size - 1)
+    deg = topology.degrees()
+    ok = (c != d) & (old_key[pos] != new_key) & (deg[a] >= 4) & (deg[b] >= 4)
+    return ids[ok], len(sel)
 
 
 # --------------------------------------------------------------------------

@@ -162,8 +162,8 @@ class SampleResult:
 
 def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_DT, seed: int = 0, equilibrate_steps: int = 2000,
                    sample_steps: int = 20000, record_every: int = 10, block_steps: int = 100,
-                   remesh_every: int | None = None, averaging="tangential", flips: bool = True,
-                   repair_inverted: bool = True, devices=None,
+                   remesh_every: int | None = None, averaging="default", flips: bool | str = True,
+                   flip_sweeps: float = 1.0, repair_inverted: bool = True, devices=None,
                    batching=None, checkpoint: Callable | None = None, resume: dict | None = None,
                    padding=None, callback: Callable | None = None) -> SampleResult:
     """Run W umbrella windows at temperature ``kT`` and record their samples.
@@ -181,7 +181,15 @@ def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_
       block_steps, remesh_every, averaging, flips: the host loop's blocks and remesh
         (`engine.LoopOptions`); the remesh moves vertices between blocks (docs/thermal.md says
         what that does to the sampled measure). ``remesh_every`` None (default): `remesh_blocks`
-        of the batch's mesh (5 blocks at level 3, 2 at level 4, 1 from level 5).
+        of the batch's mesh (5 blocks at level 3, 2 at level 4, 1 from level 5). ``flips``:
+        True, the Delaunay flips (with the tangential averaging: the default); ``"metropolis"``,
+        a Metropolis flip sweep at kT with the positions held (`engine.metropolis_flip_sweep`:
+        it leaves exp(-E/kT) invariant), with no averaging unless ``averaging`` asks for one;
+        False: no flips. ``averaging``: ``"tangential"``, ``"paper"`` or None; ``"default"``:
+        ``"tangential"``, or None with ``flips="metropolis"``.
+      flip_sweeps: with ``flips="metropolis"``, proposals per remesh in units of the mesh's
+        number of edges; the sweeps' random numbers are keyed by (seed, window, block)
+        (`engine.flip_rng`), so a resumed run flips as an uninterrupted one.
       repair_inverted: a block that ends with inverted triangles (finite positions) is remeshed at
         once and the window goes on if that repairs it (`engine.LoopOptions`); the count is
         ``loop.repairs``. On by default: at kT = 1e-3 (kappa_b = 10 kT) all nine level-3 windows
@@ -195,7 +203,8 @@ def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_
       callback: called after every block with ``{"block", "step" (W,), "status", "chi" (W,)}``.
 
     Raises:
-      ValueError: a negative or non-finite kT, or step counts that do not fit the blocks.
+      ValueError: a negative or non-finite kT, step counts that do not fit the blocks, or
+        ``flips="metropolis"`` with H0 != 0.
     """
     kT = _check_kT(kT)
     for name, v in (("equilibrate_steps", equilibrate_steps), ("sample_steps", sample_steps),
@@ -210,6 +219,9 @@ def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_
                          f"multiples of block_steps ({block_steps})")
     if remesh_every is None:
         remesh_every = remesh_blocks(np.asarray(batch.faces).shape[-2])
+    metropolis = isinstance(flips, str) and flips == "metropolis"
+    if isinstance(averaging, str) and averaging == "default":
+        averaging = None if metropolis else "tangential"
     integ = I.Brownian(seed=int(seed), record_every=int(record_every),
                        records_per_block=int(block_steps) // int(record_every))
     terms = thermal_terms(batch.terms)
@@ -228,7 +240,7 @@ def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_
     opts = engine.LoopOptions(block_steps=int(block_steps),
                               max_steps=int(first.max()) + int(sample_steps),
                               remesh_every=int(remesh_every), averaging=averaging, flips=flips,
-                              repair_inverted=bool(repair_inverted), e_tol=0.0, rate_from_start=False, test="rate")   # e_tol 0: run to the end
+                              flip_sweeps=flip_sweeps, flip_seed=int(seed), repair_inverted=bool(repair_inverted), e_tol=0.0, rate_from_start=False, test="rate")   # e_tol 0: run to the end
     names = I.record_names(terms.n_particles)
     kept: list = [[] for _ in range(W)]
     if resume is not None and "thermal_samples" in resume:
