@@ -79,6 +79,7 @@ nav:
       - dynamics: api/dynamics.md
       - integrators: api/integrators.md
       - engine: api/engine.md
+      - flips: api/flips.md
       - driver: api/driver.md
       - equilibrium: api/equilibrium.md
       - umbrella: api/umbrella.md

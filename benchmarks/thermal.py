@@ -5,6 +5,7 @@ Run:  python benchmarks/thermal.py speed [--levels 3 4] [--windows 4] [--blocks 
                                            [--kts 1e-3 5e-4] [--seeds 0 1] [--sample-steps 10000]
       python benchmarks/thermal.py extrapolate [--profile benchmarks/data/thermal_profile.csv] [--seed 0]
       python benchmarks/thermal.py compare A.csv B.csv [--kt 5e-4] [--seed 0]
+      python benchmarks/thermal.py sphere [--flips metropolis] [--averaging none] [--sample-steps 20000]
 
 ``speed``: for each level, W single-particle windows (R_p = 0.3 outside, wrapped start) sampled by
 `integrators.Brownian` in one batch of the default batching; the first block (compilation) is
@@ -30,6 +31,11 @@ mesh quality (smallest angle, largest edge ratio, largest degree over the window
 
 ``extrapolate``: from a profile CSV, F - E at each bin against kT and its straight-line intercept
 at kT = 0 with a standard error (`extrapolate`'s docstring).
+
+``sphere``: the level-2 sphere of tests/test_thermal.py (kappa_a = 10, no particle, two windows,
+kT = 5e-4, dt = 0.01, a remesh every 5 blocks, 500 + ``--sample-steps`` steps) with the chosen
+flips and averaging: per window the area equipartition, the repairs, the Metropolis flips and the
+final mesh quality (benchmarks/data/thermal_sphere.csv, rows appended).
 
 ``compare``: two profile CSVs' F(chi) at one kT and seed: B interpolated onto A's bins over the
 shared chi range, the weighted mean difference removed, z = difference / sqrt(dF_A^2 + dF_B^2);
@@ -130,14 +136,54 @@ def _mesh_columns(res, a):
     n_edges = 3 * res.loop.faces.shape[1] // 2
     sweeps = fc[0] / (a.flip_sweeps * n_edges)
     q = [R.mesh_quality(np.asarray(res.loop.state.x[w]), res.loop.faces[w]) for w in range(res.loop.faces.shape[0])]
-    return {"flips": a.flips, "averaging": a.averaging or "default", "flips_proposed": int(fc[0]),
+    return {"flips": a.flips, "averaging": a.averaging or "default",
+            "sampled_to_end": sum(str(s) == "step budget" for s in res.status), "flips_proposed": int(fc[0]),
             "flips_kept": int(fc[1]), "flips_accepted": int(fc[2]),
             "acceptance": round(float(fc[2] / fc[1]), 3) if fc[1] else "",
-            "host_ms_per_sweep": round(1e3 * res.loop.flip_s / sweeps, 1) if sweeps else "",
+            "host_ms_per_sweep": round(float(1e3 * res.loop.flip_s / sweeps), 1) if sweeps else "",
             "remesh_s": round(res.loop.timings.get("remesh_s", float("nan")), 1),
             "final_min_angle_deg": round(min(x["min_angle_deg"] for x in q), 2),
             "final_max_edge_ratio": round(max(x["max_edge_ratio"] for x in q), 1),
             "final_max_degree": max(x["max_degree"] for x in q)}
+
+
+def sphere(a):
+    import jax
+    import jax.numpy as jnp
+
+    from jaxvesicle import dynamics as D, mesh as M, remesh as R, thermal as T, umbrella as U
+    from jaxvesicle.geometry import total_area
+
+    m, W = M.icosphere(2), 2
+    A0 = float(total_area(m.vertices, m.faces))
+    p = D.make_params(kappa_a=10.0, A0=A0)
+    params = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (W,) + x.shape), p)
+    st = D.State(x=jnp.asarray(np.stack([np.asarray(m.vertices)] * W)), centers=jnp.zeros((W, 0, 3)),
+                 step=jnp.zeros(W, jnp.int64), time=jnp.zeros(W))
+    batch = U.WindowBatch(state=st, faces=np.stack([np.asarray(m.faces, np.int32)] * W), params=params,
+                          terms=D.Terms(force_mode="autodiff"), targets=np.zeros((W, 0)))
+    flips = "metropolis" if a.flips == "metropolis" else True
+    averaging = "default" if a.averaging is None else (None if a.averaging == "none" else a.averaging)
+    t0 = time.perf_counter()
+    r = T.sample_windows(batch, kT=5e-4, dt=0.01, record_every=20, block_steps=100, remesh_every=5,
+                         equilibrate_steps=500, sample_steps=a.sample_steps, seed=a.seed, flips=flips,
+                         averaging=averaging)
+    wall = time.perf_counter() - t0
+    rows = []
+    for w in range(W):
+        eq = T.equipartition(r.column("area", w), stiffness=10.0, reference=A0, kT=5e-4)
+        q = R.mesh_quality(np.asarray(r.loop.state.x[w]), r.loop.faces[w])
+        fc = r.loop.flip_counts[w]
+        rows.append({"flips": a.flips, "averaging": a.averaging or "default", "sample_steps": a.sample_steps,
+                     "seed": a.seed, "window": w, "status": str(r.status[w]), "repairs": int(r.loop.repairs[w]),
+                     "area_equipartition": round(eq["ratio"], 3), "area_equipartition_err": round(eq["error"], 3),
+                     "flips_proposed": int(fc[0]), "flips_kept": int(fc[1]), "flips_accepted": int(fc[2]),
+                     "final_min_angle_deg": round(q["min_angle_deg"], 2), "final_max_edge_ratio": round(q["max_edge_ratio"], 1),
+                     "final_max_degree": q["max_degree"], "wall_s": round(wall, 1)})
+        print(rows[-1], flush=True)
+    path = os.path.join(RAW, "thermal_sphere.csv")
+    old = list(csv.DictReader(open(path))) if os.path.exists(path) else []
+    _write(path, old + rows)
 
 
 def compare(a):
@@ -370,6 +416,11 @@ def main(argv=None):
     p.add_argument("--averaging", choices=["tangential", "paper", "none"], default=None,
                    help="the sampling's vertex averaging (default: tangential with Delaunay flips, none with metropolis)")
     p.add_argument("--flip-sweeps", type=float, default=1.0, help="Metropolis proposals per remesh per edge")
+    sp = sub.add_parser("sphere")
+    sp.add_argument("--flips", choices=["delaunay", "metropolis"], default="delaunay")
+    sp.add_argument("--averaging", choices=["tangential", "paper", "none"], default=None)
+    sp.add_argument("--sample-steps", type=int, default=20000)
+    sp.add_argument("--seed", type=int, default=0)
     c = sub.add_parser("compare")
     c.add_argument("a")
     c.add_argument("b")
@@ -388,7 +439,7 @@ def main(argv=None):
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    (speed if a.cmd == "speed" else profile)(a)
+    {"speed": speed, "profile": profile, "sphere": sphere}[a.cmd](a)
 
 
 if __name__ == "__main__":
