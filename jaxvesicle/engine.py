@@ -64,7 +64,7 @@ from .checks import check_run_options
 __all__ = ["Status", "WindowStatus", "LoopOptions", "BlockReport", "LoopResult", "run_loop", "batched_block",
            "window_placer", "window", "default_batching", "BATCHINGS", "push_out_of_particles",
            "ramped_targets", "energy_terms_jit", "STATS_NAMES", "balanced_slots", "LOOP_TIMINGS", "FLIP_MODES",
-           "metropolis_flip_sweep", "flip_rng", "FLIP_SUBSWEEP"]
+           "metropolis_flip_sweep", "flip_rng", "FLIP_SUBSWEEP", "check_metropolis_params"]
 
 
 class Status(enum.Enum):
