@@ -484,7 +484,7 @@ def build_parser() -> argparse.ArgumentParser:
     _cache_options(pi)
     pi.set_defaults(func=_cmd_info)
 
-    from .config import DTYPES, RELAX_DEFAULT_DT, RELAX_PRESETS, RelaxConfig
+    from .config import DTYPES, RELAX_DEFAULT_DT, RELAX_PRESETS, SAMPLE_FLIPS, RelaxConfig
     from .forces import FORCE_MODES
     from .energies import ADHESION_RULES
     from .integrators import PARTICLE_ROUTES, ROUTES
@@ -614,6 +614,10 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--sample-remesh-every", dest="sample_remesh_every", type=int, metavar="K",
                     help="blocks between the host remeshes of the thermal sampling [blocks >= 1]; default: "
                          "the mesh's (thermal.remesh_blocks: 5 at level 3, 2 at level 4, 1 from level 5)")
+    pl.add_argument("--sample-flips", dest="sample_flips", choices=list(SAMPLE_FLIPS),
+                    help="the thermal sampling's remesh: delaunay (Delaunay flips and tangential averaging) or "
+                         "metropolis (Metropolis-accepted flips at kT, no averaging: exp(-E/kT) invariant; at "
+                         f"level 4 the mesh does not survive it, docs/thermal.md); default {LD['sample_flips']}")
     pl.add_argument("--out", default="runs/landscape", help="output folder")
     pl.add_argument("--resume", action="store_true", help="continue the run in --out from run.h5")
     pl.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)

@@ -24,7 +24,7 @@ from .dynamics import DEFAULT_K_CHI
 from .forces import FORCE_MODES
 from .integrators import PARTICLE_ROUTES, ROUTES
 
-__all__ = ["LandscapeConfig", "RelaxConfig", "parse_targets", "DTYPES", "RELAX_STARTS", "RELAX_DEFAULT_DT",
+__all__ = ["LandscapeConfig", "RelaxConfig", "parse_targets", "SAMPLE_FLIPS", "DTYPES", "RELAX_STARTS", "RELAX_DEFAULT_DT",
            "RELAX_PRESETS", "MAX_WINDOWS", "RELAX_BLOCK_STEPS"]
 
 DTYPES = ("float64", "float32")
@@ -51,6 +51,9 @@ RELAX_DEFAULT_DT = {"euler": 0.01, "fire": 0.01, "precond": 0.05}
 smoothed flow 0.05 (measured stable on the v = 0.65 vesicle at levels 3 and 4,
 where Euler's limit is 0.024 and 0.0048; docs/performance.md: Speed against accuracy)."""
 
+
+SAMPLE_FLIPS = ("delaunay", "metropolis")
+"""`LandscapeConfig.sample_flips`: the thermal sampling's remesh between blocks."""
 
 MAX_WINDOWS = 1000
 """The most umbrella windows a landscape runs (`parse_targets`): each window is a whole membrane
@@ -286,6 +289,14 @@ class LandscapeConfig:
     `thermal.remesh_blocks` of the mesh, 5 at level 3 and coarser, 2 at level 4, 1 from level 5).
     The remesh sets the mesh-scale fluctuations: docs/thermal.md measures the area's variance and
     F(chi) at level 4 with 1, 2 and 4 blocks."""
+    sample_flips: str = "delaunay"
+    """The thermal sampling's remesh (`SAMPLE_FLIPS`): ``"delaunay"`` (default), the Delaunay
+    flips and the tangential vertex averaging, which are not in detailed balance; ``"metropolis"``,
+    Metropolis-accepted edge flips at kT with the positions held and no averaging
+    (`engine.metropolis_flip_sweep`: exp(-E/kT) invariant). Measured (docs/thermal.md): the
+    level-2 sphere samples alike with both; at level 4 the mesh does not survive without the
+    averaging (4 of 7 windows sampled to the end, 99 repairs, the area's variance 10.7 times
+    kT/2), hence the default."""
 
     def __post_init__(self):
         self.validate()
@@ -398,6 +409,8 @@ class LandscapeConfig:
     def _validate_thermal(self) -> None:
         _number(self, "temperature", strict=False, example=5e-4)
         _number(self, "sample_dt", example=0.002)
+        if self.sample_flips not in SAMPLE_FLIPS:
+            raise ValueError(f"sample_flips must be 'delaunay' or 'metropolis', got {self.sample_flips!r}")
         v = self.sample_remesh_every
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
             raise ValueError(f"sample_remesh_every must be an integer >= 1 (blocks) or None (the mesh's default, "

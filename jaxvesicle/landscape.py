@@ -334,7 +334,7 @@ def _thermal_stage(out, h5, config, meta, batch, table, history, slot_of, paddin
 
     res = thermal.sample_windows(
         batch, kT=config.temperature, dt=config.sample_dt, seed=config.seed, equilibrate_steps=config.equilibrate_steps,
-        remesh_every=config.sample_remesh_every,
+        remesh_every=config.sample_remesh_every, flips="metropolis" if config.sample_flips == "metropolis" else True,
         sample_steps=config.sample_steps, record_every=config.record_every, block_steps=config.block_steps,
         devices=devices, padding=padding, checkpoint=checkpoint, resume=resume,
         callback=None if progress is None else (lambda info: progress(dict(_in_target_order(info, slot_of),

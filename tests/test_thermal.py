@@ -76,6 +76,36 @@ def test_sample_remesh_interval_is_checked_and_reaches_the_sampler(tmp_path, mon
     assert seen["remesh_every"] == 3
 
 
+def test_sample_flips_option_is_checked_and_reaches_the_sampler(tmp_path, monkeypatch):
+    with pytest.raises(ValueError, match="sample_flips must be 'delaunay' or 'metropolis', got 'monte carlo'"):
+        LandscapeConfig(temperature=5e-4, sample_flips="monte carlo")
+    assert LandscapeConfig().sample_flips == "delaunay"
+    from jaxvesicle import landscape
+    from jaxvesicle.cli import build_parser
+
+    args = build_parser().parse_args(["landscape", "--temperature", "5e-4", "--sample-flips", "metropolis"])
+    assert args.sample_flips == "metropolis"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["landscape", "--sample-flips", "kawasaki"])
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def sampler(batch, **kw):
+        seen.append(kw["flips"])
+        raise Stop
+
+    monkeypatch.setattr(T, "sample_windows", sampler)
+    for choice, flips in (("metropolis", "metropolis"), ("delaunay", True)):
+        cfg = LandscapeConfig(level=2, targets="0.5", max_steps=200, temperature=5e-4, equilibrate_steps=0,
+                              sample_steps=100, sample_flips=choice)
+        with pytest.raises(Stop):
+            landscape.run_landscape(str(tmp_path / choice), cfg)
+    assert seen == ["metropolis", True]
+
+
 def test_cli_negative_temperature_exits_2(tmp_path):
     out = subprocess.run([sys.executable, "-m", "jaxvesicle.cli", "landscape", "--temperature", "-0.1",
                           "--out", str(tmp_path / "r"), "--quiet"], capture_output=True, text=True)
