@@ -74,6 +74,7 @@ def test_sample_remesh_interval_is_checked_and_reaches_the_sampler(tmp_path, mon
     with pytest.raises(Stop):
         landscape.run_landscape(str(tmp_path / "run"), cfg)
     assert seen["remesh_every"] == 3
+    assert seen["flips"] is True                                  # sample_flips "delaunay", the default
 
 
 def test_sample_flips_option_is_checked_and_reaches_the_sampler(tmp_path, monkeypatch):
@@ -98,12 +99,11 @@ def test_sample_flips_option_is_checked_and_reaches_the_sampler(tmp_path, monkey
         raise Stop
 
     monkeypatch.setattr(T, "sample_windows", sampler)
-    for choice, flips in (("metropolis", "metropolis"), ("delaunay", True)):
-        cfg = LandscapeConfig(level=2, targets="0.5", max_steps=200, temperature=5e-4, equilibrate_steps=0,
-                              sample_steps=100, sample_flips=choice)
-        with pytest.raises(Stop):
-            landscape.run_landscape(str(tmp_path / choice), cfg)
-    assert seen == ["metropolis", True]
+    cfg = LandscapeConfig(level=2, targets="0.5", max_steps=200, temperature=5e-4, equilibrate_steps=0,
+                          sample_steps=100, sample_flips="metropolis")
+    with pytest.raises(Stop):
+        landscape.run_landscape(str(tmp_path / "run"), cfg)
+    assert seen == ["metropolis"]       # "delaunay" (True): test_sample_remesh_interval_is_checked_...
 
 
 def test_cli_negative_temperature_exits_2(tmp_path):
