@@ -26,3 +26,23 @@ def perturbed_sphere(level, amplitude=0.02, seed=0):
 
 def rel_l2(a, b):
     return float(jnp.linalg.norm(a - b) / jnp.linalg.norm(b))
+
+
+def sphere_windows(W=2, kappa_a=10.0):
+    """W free level-2 icospheres as a `umbrella.WindowBatch` (no particle, the area penalty of
+    ``kappa_a`` about the mesh's own area A0, exact gradient): the thermal sampler's equipartition
+    and resume tests. Returns ``(batch, A0)``."""
+    import jax
+
+    from jaxvesicle import dynamics as D
+    from jaxvesicle import umbrella as U
+    from jaxvesicle.geometry import total_area
+
+    m = jv.icosphere(2)
+    A0 = float(total_area(m.vertices, m.faces))
+    p = D.make_params(kappa_a=kappa_a, A0=A0)
+    params = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (W,) + a.shape), p)
+    st = D.State(x=jnp.asarray(np.stack([np.asarray(m.vertices)] * W)), centers=jnp.zeros((W, 0, 3)),
+                 step=jnp.zeros(W, jnp.int64), time=jnp.zeros(W))
+    return U.WindowBatch(state=st, faces=np.stack([np.asarray(m.faces, np.int32)] * W), params=params,
+                         terms=D.Terms(force_mode="autodiff"), targets=np.zeros((W, 0))), A0

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from helpers import sphere_windows
 from jaxvesicle import dynamics as D
 from jaxvesicle import engine
 from jaxvesicle import flips as FL
@@ -20,7 +21,7 @@ from jaxvesicle import mesh as M
 from jaxvesicle import remesh as R
 from jaxvesicle import thermal as T
 from jaxvesicle import umbrella as U
-from jaxvesicle.geometry import enclosed_volume, total_area
+from jaxvesicle.geometry import enclosed_volume
 
 EPS = np.finfo(np.float64).eps
 _energy = jax.jit(D.gradient_energy, static_argnames=("t",))
@@ -208,15 +209,6 @@ def test_sweeps_visit_triangulations_with_boltzmann_frequencies():
 # the sampler's option
 
 
-def _sphere_batch(W=2, kappa_a=10.0):
-    m = M.icosphere(2)
-    A0 = float(total_area(m.vertices, m.faces))
-    p = D.make_params(kappa_a=kappa_a, A0=A0)
-    params = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (W,) + a.shape), p)
-    st = D.State(x=jnp.asarray(np.stack([np.asarray(m.vertices)] * W)), centers=jnp.zeros((W, 0, 3)),
-                 step=jnp.zeros(W, jnp.int64), time=jnp.zeros(W))
-    return U.WindowBatch(state=st, faces=np.stack([np.asarray(m.faces, np.int32)] * W), params=params,
-                         terms=D.Terms(force_mode="autodiff"), targets=np.zeros((W, 0))), A0
 
 
 SPHERE = dict(kT=5e-4, dt=0.01, record_every=20, block_steps=100, remesh_every=5, flips="metropolis")
@@ -227,7 +219,7 @@ def test_bad_flip_options_are_refused():
         engine.LoopOptions(flips="maybe")
     with pytest.raises(ValueError, match="flip_sweeps must be a positive number"):
         engine.LoopOptions(flips="metropolis", flip_sweeps=0)
-    batch, _ = _sphere_batch()
+    batch, _ = sphere_windows()
     hot = dataclasses.replace(batch, params=dataclasses.replace(batch.params, H0=batch.params.H0 + 0.5))
     with pytest.raises(ValueError, match=r"Metropolis flips need H0 = 0 \(got H0 = \[0.5\]\)"):
         T.sample_windows(hot, equilibrate_steps=0, sample_steps=100, **SPHERE)
@@ -237,7 +229,7 @@ def test_area_penalty_equipartition_with_metropolis_flips():
     """The level-2 sphere of tests/test_thermal.py (kappa_a = 10, two windows, 8,000 sampled steps,
     a remesh every 5 blocks), with Metropolis flips and no averaging in place of the Delaunay flips
     and tangential averaging: (kappa_a / A0) Var(A) = kT / 2."""
-    batch, A0 = _sphere_batch()
+    batch, A0 = sphere_windows()
     r = T.sample_windows(batch, equilibrate_steps=500, sample_steps=8_000, seed=0, **SPHERE)
     assert all(str(s) == "step budget" for s in r.status)
     eq = [T.equipartition(r.column("area", w), stiffness=10.0, reference=A0, kT=5e-4) for w in range(2)]
@@ -251,7 +243,7 @@ def test_area_penalty_equipartition_with_metropolis_flips():
 
 
 def test_sampling_with_metropolis_flips_resumes_bit_identically():
-    batch, _ = _sphere_batch()
+    batch, _ = sphere_windows()
     saved = []
     whole = T.sample_windows(batch, equilibrate_steps=200, sample_steps=1000, seed=4,
                              checkpoint=lambda a: saved.append(a), **SPHERE)

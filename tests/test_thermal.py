@@ -21,9 +21,8 @@ from jaxvesicle import engine
 from jaxvesicle import integrators as I
 from jaxvesicle import mesh as M
 from jaxvesicle import thermal as T
-from jaxvesicle import umbrella as U
+from helpers import sphere_windows
 from jaxvesicle.config import LandscapeConfig
-from jaxvesicle.geometry import total_area
 
 pytest.importorskip("pymbar")
 
@@ -259,15 +258,6 @@ def test_mbar_errors_without_subsampling_are_smaller():
 # the membrane: equipartition and a bit-identical resume (one compiled block, level 2)
 
 
-def _sphere_batch(W=2, kappa_a=10.0):
-    m = M.icosphere(2)
-    A0 = float(total_area(m.vertices, m.faces))
-    p = D.make_params(kappa_a=kappa_a, A0=A0)
-    params = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (W,) + a.shape), p)
-    st = D.State(x=jnp.asarray(np.stack([np.asarray(m.vertices)] * W)), centers=jnp.zeros((W, 0, 3)),
-                 step=jnp.zeros(W, jnp.int64), time=jnp.zeros(W))
-    return U.WindowBatch(state=st, faces=np.stack([np.asarray(m.faces, np.int32)] * W), params=params,
-                         terms=D.Terms(force_mode="autodiff"), targets=np.zeros((W, 0))), A0
 
 
 SPHERE = dict(kT=5e-4, dt=0.01, record_every=20, block_steps=100, remesh_every=5)
@@ -277,7 +267,7 @@ def test_area_penalty_equipartition():
     """(kappa_a / A0) Var(A) = kT / 2 (the area is one collective coordinate; kappa_a = 10 makes it
     fast and stiff). Two windows of a level-2 sphere, 8,000 sampled steps each, remeshed every 5
     blocks."""
-    batch, A0 = _sphere_batch()
+    batch, A0 = sphere_windows()
     r = T.sample_windows(batch, equilibrate_steps=500, sample_steps=8_000, seed=0, **SPHERE)
     assert all(str(s) == "step budget" for s in r.status)
     area = [r.column("area", w) for w in range(2)]
@@ -291,7 +281,7 @@ def test_area_penalty_equipartition():
 
 
 def test_sampling_resumes_bit_identically():
-    batch, _ = _sphere_batch()
+    batch, _ = sphere_windows()
     saved = []
     whole = T.sample_windows(batch, equilibrate_steps=200, sample_steps=500, seed=4,
                              checkpoint=lambda a: saved.append(a), **SPHERE)
