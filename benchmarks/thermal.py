@@ -29,6 +29,11 @@ in docs/lab-notes.md).
 the flips proposed, kept and accepted, the acceptance rate, the host time per sweep and the final
 mesh quality (smallest angle, largest edge ratio, largest degree over the windows).
 
+``profile --tether`` (and ``sphere --tether``): the sampled energy gains the edge tether
+(`thermal.Tether`: ``--tether-k`` in units of kT, bounds ``--tether-min``/``--tether-max`` in units
+of each window's mean edge length at the start); the summary adds the tether's settings and, over
+the final meshes, the shortest and longest edge in units of l_ref and the tether energy in kT.
+
 ``extrapolate``: from a profile CSV, F - E at each bin against kT and its straight-line intercept
 at kT = 0 with a standard error (`extrapolate`'s docstring).
 
@@ -147,6 +152,41 @@ def _mesh_columns(res, a):
             "final_max_degree": max(x["max_degree"] for x in q)}
 
 
+def _tether(a):
+    """The `thermal.Tether` of the command line, or None."""
+    from jaxvesicle import thermal as T
+
+    if not a.tether:
+        return None
+    return {"k_kT": a.tether_k, "tether": T.Tether(l_min=a.tether_min, l_max=a.tether_max)}
+
+
+def _tether_columns(res, tether, kT, start):
+    """The tether's settings and its state at the end: the extreme edges in units of l_ref (each
+    window's mean edge in the batch ``start``, as `thermal.sample_windows` has it), the tether
+    energy in kT (mean over the windows)."""
+    import jax.numpy as jnp
+
+    from jaxvesicle import energies as E, remesh as R
+    from jaxvesicle.geometry import mean_edge_length
+
+    if tether is None:
+        return {}
+    t = tether["tether"]
+    W = res.loop.faces.shape[0]
+    lo, hi, et = [], [], []
+    for w in range(W):
+        x, f = np.asarray(res.loop.state.x[w]), res.loop.faces[w]
+        q = R.mesh_quality(x, f)
+        lr = float(mean_edge_length(jnp.asarray(start.state.x[w]), jnp.asarray(start.faces[w])))
+        lo.append(q["min_edge"] / lr)
+        hi.append(q["max_edge"] / lr)
+        et.append(float(E.tether(jnp.asarray(x), jnp.asarray(f), tether["k_kT"] * kT, t.l_min * lr, t.l_max * lr, lr)) / kT)
+    return {"tether": f"k_t {tether['k_kT']:g} kT, [{t.l_min:g}, {t.l_max:g}] l_ref",
+            "final_min_edge_over_lref": round(min(lo), 3), "final_max_edge_over_lref": round(max(hi), 3),
+            "final_tether_energy_kT": round(float(np.mean(et)), 3)}
+
+
 def sphere(a):
     import jax
     import jax.numpy as jnp
@@ -165,9 +205,11 @@ def sphere(a):
     flips = "metropolis" if a.flips == "metropolis" else True
     averaging = "default" if a.averaging is None else (None if a.averaging == "none" else a.averaging)
     t0 = time.perf_counter()
+    tether = _tether(a)
     r = T.sample_windows(batch, kT=5e-4, dt=0.01, record_every=20, block_steps=100, remesh_every=5,
                          equilibrate_steps=500, sample_steps=a.sample_steps, seed=a.seed, flips=flips,
-                         averaging=averaging)
+                         averaging=averaging,
+                         tether=None if tether is None else dataclasses.replace(tether["tether"], k_t=tether["k_kT"] * 5e-4))
     wall = time.perf_counter() - t0
     rows = []
     for w in range(W):
@@ -180,10 +222,13 @@ def sphere(a):
                      "flips_proposed": int(fc[0]), "flips_kept": int(fc[1]), "flips_accepted": int(fc[2]),
                      "final_min_angle_deg": round(q["min_angle_deg"], 2), "final_max_edge_ratio": round(q["max_edge_ratio"], 1),
                      "final_max_degree": q["max_degree"], "wall_s": round(wall, 1)})
+        if tether is not None:
+            rows[-1]["tether"] = _tether_columns(r, tether, 5e-4, batch)["tether"]
         print(rows[-1], flush=True)
     path = os.path.join(RAW, "thermal_sphere.csv")
     old = list(csv.DictReader(open(path))) if os.path.exists(path) else []
-    _write(path, old + rows)
+    keys = list(dict.fromkeys(k for r in old + rows for k in r))
+    _write(path, [{k: r.get(k, "") for k in keys} for r in old + rows])
 
 
 def compare(a):
@@ -256,10 +301,13 @@ def profile(a):
         t0 = time.perf_counter()
         flips = "metropolis" if a.flips == "metropolis" else True
         averaging = "default" if a.averaging is None else (None if a.averaging == "none" else a.averaging)
+        tether = _tether(a)
         res = T.sample_windows(start, kT=kT, seed=seed, equilibrate_steps=a.equilibrate_steps,
                                sample_steps=a.sample_steps, record_every=10,
                                remesh_every=a.remesh_every, flips=flips, averaging=averaging,
-                               flip_sweeps=a.flip_sweeps)
+                               flip_sweeps=a.flip_sweeps,
+                               tether=None if tether is None else dataclasses.replace(tether["tether"],
+                                                                                      k_t=tether["k_kT"] * kT))
         wall = time.perf_counter() - t0
         chis = [res.column("chi_0", w) for w in range(W)]
         ok = [w for w in range(W) if len(chis[w]) > 10]
@@ -301,6 +349,7 @@ def profile(a):
                 "area_equipartition_err": round(float(np.sqrt(np.sum([e["error"] ** 2 for e in eq])) / len(eq)), 3),
                 "wall_s_to_dF_0.02": round(t_goal, 1)}
         srow.update(_mesh_columns(res, a))
+        srow.update(_tether_columns(res, tether, kT, start))
         summ.append(srow)
         print(srow, flush=True)
         for c, f, d in zip(fe.chi, fe.F, fe.dF):
@@ -421,6 +470,11 @@ def main(argv=None):
     sp.add_argument("--averaging", choices=["tangential", "paper", "none"], default=None)
     sp.add_argument("--sample-steps", type=int, default=20000)
     sp.add_argument("--seed", type=int, default=0)
+    for q in (p, sp):
+        q.add_argument("--tether", action="store_true", help="add the edge tether (thermal.Tether) to the sampled energy")
+        q.add_argument("--tether-k", type=float, default=100.0, help="its stiffness k_t in units of kT (default 100)")
+        q.add_argument("--tether-min", type=float, default=0.7, help="its lower bound in units of l_ref (default 0.7)")
+        q.add_argument("--tether-max", type=float, default=1.3, help="its upper bound in units of l_ref (default 1.3)")
     c = sub.add_parser("compare")
     c.add_argument("a")
     c.add_argument("b")

@@ -80,6 +80,11 @@ class Terms:
         (`energies.distance_bias` with ``Params.k_dist`` and ``Params.dist_target``; needs
         P = 2; part of ``E_bias``): with the chi bias, a two-dimensional umbrella window.
       excluded_volume: particle–particle repulsion (needs P >= 2).
+      tether: the flat-bottomed tether on every edge length (`energies.tether` with
+        ``Params.k_tether``, ``tether_min``, ``tether_max``, ``tether_ref``; part of ``E_bias``,
+        not of ``E_total``: a regulariser of the mesh, not membrane physics, zero while every
+        edge lies inside the bounds). What keeps a finite-temperature mesh whole without the
+        tangential averaging (`thermal.Tether`).
       frame: ``"body"`` (particles fixed) or ``"space"`` (particles move).
       force_mode: ``"analytic"`` (paper) or ``"autodiff"`` (exact gradient).
       adhesion_rule: how the Morse adhesion and chi are integrated (`energies.ADHESION_RULES`):
@@ -102,6 +107,7 @@ class Terms:
     force_mode: str = "analytic"
     adhesion_rule: str = "vertex"
     normal_forces: bool = False
+    tether: bool = False
 
     def __post_init__(self):
         if self.adhesion_rule not in E.ADHESION_RULES:
@@ -135,6 +141,8 @@ class Terms:
             out.append("distance_bias")
         if self.excluded_volume:
             out.append("excluded_volume")
+        if self.tether:
+            out.append("tether")
         return tuple(out)
 
 
@@ -165,12 +173,17 @@ class Params:
     kT: jax.Array          # thermal energy of the Brownian route (0: deterministic)
     k_dist: jax.Array      # stiffness of the distance bias (Terms.distance_bias)
     dist_target: jax.Array  # its target distance between the two particles' centres
+    k_tether: jax.Array    # stiffness of the edge tether (Terms.tether), energy
+    tether_min: jax.Array  # its bounds l_min < l_max (length): zero between them
+    tether_max: jax.Array
+    tether_ref: jax.Array  # its reference length l_ref (length): walls of stiffness 2 k_tether / l_ref^2
 
 
 def make_params(*, kappa_b=0.01, H0=0.0, kappa_G=0.0, kappa_a=1.0, A0=4.0 * jnp.pi,
                 kappa_v=0.0, V0=4.0 / 3.0 * jnp.pi, gamma=1.0, dt=0.01, gamma_p=100.0,
                 mobility=None, radius=(), u=2.0, rho=0.01, chi_target=None, k_chi=DEFAULT_K_CHI,
-                k_ev=DEFAULT_K_EV, kT=0.0, k_dist=0.0, dist_target=1.0, dtype=jnp.float64) -> Params:
+                k_ev=DEFAULT_K_EV, kT=0.0, k_dist=0.0, dist_target=1.0, k_tether=0.0, tether_min=0.0,
+                tether_max=float("inf"), tether_ref=1.0, dtype=jnp.float64) -> Params:
     """`Params` with the paper's Table 1 defaults; validates before tracing.
 
     ``radius`` is a sequence of particle radii (P,); ``u`` (reduced adhesion,
@@ -181,11 +194,14 @@ def make_params(*, kappa_b=0.01, H0=0.0, kappa_G=0.0, kappa_a=1.0, A0=4.0 * jnp.
     (`integrators.Brownian`); the other routes ignore it, and kT = 0 is the deterministic
     dynamics. A traced value: a sweep over kT does not recompile. ``k_dist`` (energy/length^2,
     >= 0) and ``dist_target`` (length, > 0): the distance bias of two particles
-    (`Terms.distance_bias`; ignored without it).
+    (`Terms.distance_bias`; ignored without it). ``k_tether`` (energy, >= 0), ``tether_min``,
+    ``tether_max`` (length, ``0 <= tether_min < tether_max``; the defaults 0 and inf are no wall)
+    and ``tether_ref`` (length, > 0): the edge tether (`Terms.tether`, `energies.tether`;
+    ignored without it).
 
     Raises:
       ValueError: non-positive moduli, radii, rho, dt, gamma or gamma_p, a negative or
-        non-finite kT, or a target chi outside (0, 1).
+        non-finite kT, a target chi outside (0, 1), or tether bounds out of order.
     """
     import numpy as np
 
@@ -200,11 +216,17 @@ def make_params(*, kappa_b=0.01, H0=0.0, kappa_G=0.0, kappa_a=1.0, A0=4.0 * jnp.
                       ("gamma", gamma), ("dt", dt)):
         if not np.isfinite(val) or val <= 0:
             raise ValueError(f"{name} must be positive and finite, got {val!r}")
-    for name, val in (("kappa_v", kappa_v), ("k_chi", k_chi), ("k_ev", k_ev), ("kT", kT), ("k_dist", k_dist)):
+    for name, val in (("kappa_v", kappa_v), ("k_chi", k_chi), ("k_ev", k_ev), ("kT", kT), ("k_dist", k_dist),
+                      ("k_tether", k_tether), ("tether_min", tether_min)):
         if not np.isfinite(val) or val < 0:
             raise ValueError(f"{name} must be non-negative and finite, got {val!r}")
     if not np.isfinite(dist_target) or dist_target <= 0:
         raise ValueError(f"dist_target must be positive and finite, got {dist_target!r}")
+    if not np.isfinite(tether_ref) or tether_ref <= 0:
+        raise ValueError(f"tether_ref must be positive and finite, got {tether_ref!r}")
+    if not tether_max > tether_min:
+        raise ValueError(f"tether_max must exceed tether_min (the tether is zero between them), got "
+                         f"tether_min = {tether_min!r}, tether_max = {tether_max!r}")
     if (radius <= 0).any() or not np.isfinite(radius).all():
         raise ValueError(f"particle radius must be positive, got {radius.tolist()}")
     u = per_particle("u", u)
@@ -232,7 +254,9 @@ def make_params(*, kappa_b=0.01, H0=0.0, kappa_G=0.0, kappa_a=1.0, A0=4.0 * jnp.
     return Params(kappa_b=c(kappa_b), H0=c(H0), kappa_G=c(kappa_G), kappa_a=c(kappa_a), A0=c(A0),
                   kappa_v=c(kappa_v), V0=c(V0), gamma=c(gamma), dt=c(dt), mobility=c(mobility),
                   radius=c(radius), U=c(U), rho=c(rho), chi_target=c(chi_target),
-                  k_chi=c(k_chi), k_ev=c(k_ev), kT=c(kT), k_dist=c(k_dist), dist_target=c(dist_target))
+                  k_chi=c(k_chi), k_ev=c(k_ev), kT=c(kT), k_dist=c(k_dist), dist_target=c(dist_target),
+                  k_tether=c(k_tether), tether_min=c(tether_min), tether_max=c(tether_max),
+                  tether_ref=c(tether_ref))
 
 
 @pytree
@@ -262,7 +286,8 @@ class BlockStats:
 
     Attributes:
       energies ``(7,)``: bending, area, volume, adhesion, bias, excluded
-        volume, total (total excludes the bias), in that order (`ENERGY_NAMES`).
+        volume, total (total excludes the bias), in that order (`ENERGY_NAMES`). The bias
+        holds the umbrella biases and the edge tether (`Terms.tether`).
       chi ``(P,)``: wrapping fraction of each particle.
       max_force: max_i |f_i| (force per vertex).
       max_force_density: max_i |f_i| / A_i (force per area; mesh independent).
@@ -356,6 +381,8 @@ def energy_terms(x, centers, faces, p: Params, t: Terms, geom: Geometry | None =
     ea, ev, ead, ebias, chi = collective_energies(g.area, g.volume, unit, p, t)
     if t.distance_bias:
         ebias = ebias + E.distance_bias(centers, p.dist_target, p.k_dist)
+    if t.tether:
+        ebias = ebias + E.tether(x, faces, p.k_tether, p.tether_min, p.tether_max, p.tether_ref)
     eev = E.excluded_volume(centers, p.radius, p.k_ev) if t.excluded_volume else zero
     total = eb + ea + ev + ead + eev
     return jnp.stack([eb, ea, ev, ead, ebias, eev, total]), chi
@@ -443,6 +470,8 @@ def compute_forces(x, centers, faces, p: Params, t: Terms, geom: Geometry | None
             kappa_v=p.kappa_v if t.volume else None, V0=p.V0, area_weights=w)
         if t.adhesion:
             fx = fx - jnp.sum(direct, axis=0) if vertex_rule else fx + fx_ad
+        if t.tether:
+            fx = fx - jax.grad(E.tether)(x, faces, p.k_tether, p.tether_min, p.tether_max, p.tether_ref)
     if t.normal_forces:
         n = g.vertex_normal
         fx = jnp.sum(fx * n, axis=-1, keepdims=True) * n

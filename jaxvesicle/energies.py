@@ -32,7 +32,7 @@ __all__ = [
     "bending_from_geometry", "bending_for_gradient", "area_from_geometry", "volume_from_geometry",
     "adhesion_from_geometry", "wrapping_fraction_from_geometry",
     "ADHESION_RULES", "triangle_rule", "unit_adhesion_quadrature", "unit_adhesion_faces", "adhesion_quadrature",
-    "area_penalty", "volume_penalty",
+    "area_penalty", "volume_penalty", "tether_potential", "tether",
 ]
 
 #: Below ``d = MORSE_LINEAR_BELOW * rho`` (deep penetration into the particle)
@@ -312,6 +312,41 @@ def distance_bias(centers, target, k_dist):
         raise ValueError(f"energies.distance_bias: needs two particles' centres (2, 3), got {centers.shape}")
     d = jnp.sqrt(jnp.sum((centers[0] - centers[1]) ** 2))
     return 0.5 * k_dist * (d - target) ** 2
+
+
+def tether_potential(length, k_t, l_min, l_max, l_ref):
+    """Flat-bottomed tether on an edge length: ``k_t [max(0, l - l_max)^2 + max(0, l_min - l)^2] / l_ref^2``.
+
+    Zero for ``l_min <= l <= l_max``; outside, a harmonic wall of stiffness ``2 k_t / l_ref^2``
+    (energy/length^2). The potential is C1 (value and first derivative continuous, the second
+    jumps at the bounds): all that the Brownian dynamics' gradient and a Metropolis energy change
+    need. The regulariser of dynamically triangulated (Monte Carlo) membranes, in soft form.
+
+    Args:
+      length: edge lengths, any shape [length]; k_t: stiffness [energy]; l_min, l_max: the bounds
+        [length], ``0 <= l_min < l_max``; l_ref: the reference length of the stiffness [length].
+    Returns the energy of each edge (the shape of ``length``).
+    """
+    over = jnp.maximum(length - l_max, 0.0)
+    under = jnp.maximum(l_min - length, 0.0)
+    return k_t * (over * over + under * under) / (l_ref * l_ref)
+
+
+def tether(vertices, faces, k_t, l_min, l_max, l_ref):
+    """Tether energy of a closed mesh: `tether_potential` summed over its edges (a scalar, energy).
+
+    Every edge of a closed manifold mesh is the side of two faces, so the sum over the ``3F``
+    face sides counts it twice: the energy is half that sum (no edge list is needed, and a flip
+    of a-b into c-d changes it by ``V(|x_c - x_d|) - V(|x_a - x_b|)``: `flips.flip_energy_changes`).
+
+    Args:
+      vertices: ``(V, 3)`` [length]; faces: ``(F, 3)`` int (closed, oriented); k_t, l_min, l_max,
+        l_ref: as `tether_potential`.
+    """
+    check_mesh_arrays(vertices, faces, where="energies.tether")
+    x = vertices[faces]                                   # (F, 3, 3)
+    side = jnp.roll(x, -1, axis=1) - x                    # the sides a->b, b->c, c->a
+    return 0.5 * jnp.sum(tether_potential(safe_norm(side), k_t, l_min, l_max, l_ref))
 
 
 def excluded_volume(centers, radii, k_ev):

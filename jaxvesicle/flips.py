@@ -12,7 +12,9 @@ Flipping the edge ``a-b`` of the faces ``(a, b, c)`` and ``(b, a, d)`` replaces 
   ``a, b, c, d``. ``A_i`` and ``L_i = sum_j (cot a_ij + cot b_ij)(x_i - x_j) = 2 A_i K_i`` are sums
   over the corners of a vertex's faces (`geometry.gradient_corner_columns`), so a vertex's new
   sums are its old ones minus the columns of the two removed faces plus those of the two new faces.
-  No other vertex has a face that changes.
+  No other vertex has a face that changes. With the edge tether (`dynamics.Terms.tether`,
+  `energies.tether`, a sum over edges), the edge a-b goes and c-d comes:
+  ``V(|x_c - x_d|) - V(|x_a - x_b|)`` of `energies.tether_potential`.
 * **through three collective sums** ``S = (A, V, E_ad,p / U_p)``: the total area, the enclosed
   volume and each particle's unit adhesion, each a sum over faces (the area, the volume and, with
   the ``"quadN"`` rules, `energies.unit_adhesion_faces`) or over vertices (the ``"vertex"`` rule's
@@ -127,6 +129,11 @@ def flip_energy_changes(x, centers, faces, quads, uniforms, valid, p: D.Params, 
     zero = jnp.zeros((K,), x.dtype)
     d_local = (jnp.sum(_vertex_bending(new, p.kappa_b) - _vertex_bending(old, p.kappa_b), axis=1)
                if t.bending else zero)
+    if t.tether:   # the edge a-b goes, c-d comes (energies.tether)
+        def v(i, j):
+            return E.tether_potential(jnp.sqrt(jnp.sum((x[i] - x[j]) ** 2, axis=-1)), p.k_tether, p.tether_min,
+                                      p.tether_max, p.tether_ref)
+        d_local = d_local + (v(c, d) - v(a, b))
     # the change of the collective sums
     half = (0.5 * fc.dbl).reshape(4, K)
     vol = face_volume_terms(fc).reshape(4, K)

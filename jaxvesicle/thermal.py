@@ -38,11 +38,12 @@ from . import dynamics as D
 from . import energies as E
 from . import engine
 from . import integrators as I
+from .geometry import mean_edge_length
 
 __all__ = ["OverlapWarning", "DEFAULT_KT", "DEFAULT_DT", "DEFAULT_REMESH_EVERY", "remesh_blocks", "PHYSICAL_KT_RATIO", "OVERLAP_MIN", "SampleResult", "thermal_terms", "sample_windows",
            "window_statistics", "check_overlap", "free_energy_profile", "FreeEnergy", "equipartition",
            "double_well_windows", "double_well_free_energy", "require_pymbar", "FREE_ENERGY_COLUMNS",
-           "WINDOW_COLUMNS"]
+           "WINDOW_COLUMNS", "Tether", "DEFAULT_TETHER_K_KT"]
 
 class OverlapWarning(UserWarning):
     """Two neighbouring umbrella windows whose chi histograms barely overlap (`check_overlap`)."""
@@ -99,6 +100,65 @@ over the samples, their number, the statistical inefficiency g, the autocorrelat
 time units: ``(g - 1) / 2`` sample intervals of ``record_every * dt``), the effective sample size
 ess = n_samples / g, the status, the mean area and volume penalties (energy) and the number of
 remeshes that repaired inverted triangles (`sample_windows`' ``repair_inverted``)."""
+
+
+DEFAULT_TETHER_K_KT = 100.0
+"""Default stiffness of the edge tether in units of kT (`Tether`): an edge that overshoots a bound
+by 0.1 l_ref costs kT; its walls (``2 k_t / l_ref^2`` per edge, about 1.8e4 energy/length^2 at
+level 4 with kT = 5e-4) stay far below the Euler limit ~ 2 gamma / dt of the sampling's
+dt = 0.002."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Tether:
+    """The edge tether of a sampled window (`energies.tether`, `dynamics.Terms.tether`).
+
+    ``E_t = k_t sum_edges [max(0, l - l_max)^2 + max(0, l_min - l)^2] / l_ref^2``, zero while
+    every edge length lies in ``[l_min, l_max]``: a regulariser of the triangulation (the
+    tangential positions of the vertices, which the membrane energy does not fix), in ``E_bias``.
+
+    Attributes:
+      k_t: stiffness (energy, > 0); None: `DEFAULT_TETHER_K_KT` kT of the run.
+      l_min, l_max: the bounds in units of l_ref, ``0 <= l_min < 1 < l_max``. Defaults 0.7 and
+        1.3: a ratio 1.86 < 2, so that no triangle within the bounds is flat (its smallest angle
+        is at least ``acos(l_max / (2 l_min))`` = 22 degrees), with the edges of the level-4 kT = 0
+        starts (0.67 ... 1.25 l_ref) inside or within 0.04 l_ref of them.
+      l_ref: the reference length (length); None: each window's mean edge length at the start
+        of the sampling (stored in the checkpoint as ``thermal_tether_ref (W,)``, so that a resumed
+        run uses the start's).
+    """
+
+    k_t: float | None = None
+    l_min: float = 0.7
+    l_max: float = 1.3
+    l_ref: float | None = None
+
+    def __post_init__(self):
+        if self.k_t is not None and not (math.isfinite(self.k_t) and self.k_t > 0):
+            raise ValueError(f"Tether.k_t must be positive and finite (energy; None: {DEFAULT_TETHER_K_KT:g} kT), "
+                             f"got {self.k_t!r}")
+        if not (math.isfinite(self.l_min) and math.isfinite(self.l_max) and 0 <= self.l_min < 1 < self.l_max):
+            raise ValueError(f"Tether bounds must satisfy 0 <= l_min < 1 < l_max (units of l_ref), got "
+                             f"l_min = {self.l_min!r}, l_max = {self.l_max!r}")
+        if self.l_ref is not None and not (math.isfinite(self.l_ref) and self.l_ref > 0):
+            raise ValueError(f"Tether.l_ref must be positive and finite (length; None: the start's mean edge), "
+                             f"got {self.l_ref!r}")
+
+    @classmethod
+    def of(cls, spec) -> "Tether | None":
+        """None, a `Tether`, True (the defaults) or a dict of its fields -> a `Tether` or None."""
+        if spec is None or spec is False:
+            return None
+        if spec is True:
+            return cls()
+        if isinstance(spec, cls):
+            return spec
+        if isinstance(spec, dict):
+            bad = set(spec) - {f.name for f in dataclasses.fields(cls)}
+            if bad:
+                raise ValueError(f"tether: unknown keys {sorted(bad)} (known: k_t, l_min, l_max, l_ref)")
+            return cls(**spec)
+        raise ValueError(f"tether must be None, True, a dict or a thermal.Tether, got {spec!r}")
 
 
 def require_pymbar():
@@ -165,7 +225,7 @@ def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_
                    remesh_every: int | None = None, averaging="default", flips: bool | str = True,
                    flip_sweeps: float = 1.0, repair_inverted: bool = True, devices=None,
                    batching=None, checkpoint: Callable | None = None, resume: dict | None = None,
-                   padding=None, callback: Callable | None = None) -> SampleResult:
+                   padding=None, callback: Callable | None = None, tether=None) -> SampleResult:
     """Run W umbrella windows at temperature ``kT`` and record their samples.
 
     Args:
@@ -201,10 +261,14 @@ def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_
         sampled step ``thermal_first (W,)``, so a resumed
         run returns the samples of an uninterrupted one, bit for bit.
       callback: called after every block with ``{"block", "step" (W,), "status", "chi" (W,)}``.
+      tether: None (default: off), True, a dict of `Tether`'s fields or a `Tether`: the edge
+        tether joins the sampled energy (the Brownian forces and, with ``flips="metropolis"``,
+        the flips' energy changes), l_ref each window's mean edge length at the start.
 
     Raises:
-      ValueError: a negative or non-finite kT, step counts that do not fit the blocks, or
-        ``flips="metropolis"`` with H0 != 0.
+      ValueError: a negative or non-finite kT, step counts that do not fit the blocks,
+        ``flips="metropolis"`` with H0 != 0, or a bad tether (`Tether`; its default stiffness
+        at kT = 0).
     """
     kT = _check_kT(kT)
     for name, v in (("equilibrate_steps", equilibrate_steps), ("sample_steps", sample_steps),
@@ -224,9 +288,28 @@ def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_
         averaging = None if metropolis else "tangential"
     integ = I.Brownian(seed=int(seed), record_every=int(record_every),
                        records_per_block=int(block_steps) // int(record_every))
+    tether = Tether.of(tether)
     terms = thermal_terms(batch.terms)
     W = batch.targets.shape[0]
     params = dataclasses.replace(batch.params, kT=jnp.full((W,), kT, batch.params.dt.dtype))
+    l_ref = None
+    if tether is not None:
+        if tether.k_t is None and kT == 0:
+            raise ValueError(f"the tether's default stiffness is {DEFAULT_TETHER_K_KT:g} kT, and kT = 0: give "
+                             "Tether(k_t=...) in energy units")
+        if tether.l_ref is not None:
+            l_ref = np.full(W, float(tether.l_ref))
+        elif resume is not None and "thermal_tether_ref" in resume:
+            l_ref = np.asarray(resume["thermal_tether_ref"], np.float64).reshape(W)
+        else:
+            xs, fs = np.asarray(batch.state.x), np.asarray(batch.faces)
+            l_ref = np.array([float(mean_edge_length(jnp.asarray(xs[w]), jnp.asarray(fs[w]))) for w in range(W)])
+        k_t = DEFAULT_TETHER_K_KT * kT if tether.k_t is None else float(tether.k_t)
+        dtype = batch.params.dt.dtype
+        params = dataclasses.replace(params, k_tether=jnp.full((W,), k_t, dtype), tether_ref=jnp.asarray(l_ref, dtype),
+                                     tether_min=jnp.asarray(tether.l_min * l_ref, dtype),
+                                     tether_max=jnp.asarray(tether.l_max * l_ref, dtype))
+        terms = dataclasses.replace(terms, tether=True)
     if dt is not None:
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be positive and finite (time), got {dt!r}")
@@ -269,6 +352,8 @@ def sample_windows(batch, *, kT: float = DEFAULT_KT, dt: float | None = DEFAULT_
         for w, r in enumerate(rows):
             pad[w, :len(r)] = r
         arrays = dict(arrays, thermal_samples=pad, thermal_counts=n, thermal_first=first)
+        if l_ref is not None:
+            arrays["thermal_tether_ref"] = l_ref
         checkpoint(arrays)
 
     res = engine.run_loop(integ, batch.state, np.asarray(batch.faces), params, terms, batch.targets, opts,

@@ -25,7 +25,7 @@ MESH_FUNCTIONS = [
     (G.vertex_normals, ()), (G.mean_curvature_vector, ()), (G.mean_curvature, ()),
     (G.gaussian_curvature, ()), (G.total_area, ()), (G.enclosed_volume, ()), (G.mean_edge_length, ()),
     (G.area_gradient, ()), (G.volume_gradient, ()),
-    (E.bending, (0.01,)), (E.area, (1.0, 12.0)), (E.volume, (2.0, 4.0)),
+    (E.bending, (0.01,)), (E.area, (1.0, 12.0)), (E.volume, (2.0, 4.0)), (E.tether, (0.05, 0.1, 0.3, 0.2)),
     (Fo.bending, (0.01,)), (Fo.area, (1.0, 12.0)), (Fo.volume, (2.0, 4.0)),
 ]
 CENTER_FUNCTIONS = [

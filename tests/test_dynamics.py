@@ -451,3 +451,40 @@ def test_the_distance_bias_needs_two_particles_and_sane_moduli():
         D.make_params(radius=[0.3, 0.3], dist_target=0.0)
     with pytest.raises(ValueError, match="two particles' centres"):
         energies.distance_bias(jnp.zeros((3, 3)), 1.0, 1.0)
+
+
+def test_the_tether_is_in_e_bias_and_in_both_force_modes():
+    """Terms.tether: energies.tether joins E_bias (not E_total), the exact gradient
+    (gradient_energy, the autodiff forces) and the analytic forces alike."""
+    from jaxvesicle.geometry import mean_edge_length
+
+    terms, grad_e, forces = D.energy_terms, D.gradient_energy, D.compute_forces
+
+    m = jv.icosphere(2)
+    x = jnp.asarray(m.vertices) * jnp.asarray([[1.0, 1.0, 1.15]])    # stretched: edges leave the bounds
+    f = jnp.asarray(m.faces, jnp.int32)
+    c = jnp.zeros((0, 3))
+    lr = float(mean_edge_length(x, f))
+    p = D.make_params(k_tether=0.05, tether_min=0.95 * lr, tether_max=1.05 * lr, tether_ref=lr)
+    t_off, t_on = D.Terms(), D.Terms(tether=True)
+    e_off, _ = terms(x, c, f, p, t=t_off)
+    e_on, _ = terms(x, c, f, p, t=t_on)
+    et = float(energies.tether(x, f, 0.05, 0.95 * lr, 1.05 * lr, lr))
+    assert et > 1e-3 and "tether" in t_on.names()
+    assert float(e_on[4] - e_off[4]) == pytest.approx(et, rel=1e-12)
+    assert float(e_on[6]) == float(e_off[6])
+    assert float(grad_e(x, c, f, p, t=t_on) - grad_e(x, c, f, p, t=t_off)) == pytest.approx(et, rel=1e-10)
+    gt = np.asarray(jax.grad(energies.tether)(x, f, 0.05, 0.95 * lr, 1.05 * lr, lr))
+    for mode in ("analytic", "autodiff"):
+        fo, _ = forces(x, c, f, p, t=D.Terms(force_mode=mode))
+        fn, _ = forces(x, c, f, p, t=D.Terms(force_mode=mode, tether=True))
+        np.testing.assert_allclose(np.asarray(fn - fo), -gt, atol=1e-12 * np.abs(gt).max())
+
+
+def test_tether_parameters_are_validated():
+    with pytest.raises(ValueError, match="k_tether must be non-negative"):
+        D.make_params(k_tether=-1.0)
+    with pytest.raises(ValueError, match="tether_ref must be positive"):
+        D.make_params(tether_ref=0.0)
+    with pytest.raises(ValueError, match="tether_max must exceed tether_min"):
+        D.make_params(tether_min=0.2, tether_max=0.1)

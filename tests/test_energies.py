@@ -138,3 +138,48 @@ def test_the_gradient_form_of_the_bending_energy_is_the_same_function(H0, kappa_
     assert abs(float(new(x)) - float(ref(x))) <= 1e-14 * abs(float(ref(x)))
     g_ref, g_new = jax.grad(ref)(x), jax.grad(new)(x)
     assert float(jnp.max(jnp.abs(g_new - g_ref))) <= 1e-12 * float(jnp.max(jnp.abs(g_ref)))
+
+
+def _tether_mesh():
+    x, f = sphere(2)
+    x = np.asarray(x) + 0.02 * np.random.default_rng(0).normal(size=np.shape(x))
+    return jnp.asarray(x), jnp.asarray(f), float(geometry.mean_edge_length(jnp.asarray(x), jnp.asarray(f)))
+
+
+def test_tether_potential_is_flat_bottomed_and_c1():
+    """k_t [(l - l_max)^2 above, (l_min - l)^2 below] / l_ref^2, zero between the bounds, with a
+    continuous first derivative (0 at both bounds)."""
+    l = jnp.array([0.3, 0.5, 0.8, 1.2, 1.5, 1.9])
+    v = energies.tether_potential(l, 2.0, 0.5, 1.5, 0.4)
+    np.testing.assert_allclose(np.asarray(v), 2.0 / 0.16 * np.array([0.04, 0, 0, 0, 0, 0.16]), rtol=1e-14, atol=0)
+    dv = jax.vmap(jax.grad(energies.tether_potential), in_axes=(0, None, None, None, None))
+    np.testing.assert_array_equal(np.asarray(dv(jnp.array([0.5, 1.0, 1.5]), 2.0, 0.5, 1.5, 0.4)), 0.0)
+    np.testing.assert_allclose(np.asarray(dv(jnp.array([1.5 + 1e-9, 0.5 - 1e-9]), 2.0, 0.5, 1.5, 0.4)),
+                               [2 * 2.0 * 1e-9 / 0.16, -2 * 2.0 * 1e-9 / 0.16], rtol=1e-6)
+
+
+def test_tether_sums_each_edge_once_and_is_zero_inside_its_bounds():
+    from jaxvesicle import remesh
+
+    x, f, lr = _tether_mesh()
+    topo = remesh.edge_topology(np.asarray(f), x.shape[0])
+    lengths = np.linalg.norm(np.asarray(x)[topo.edges[:, 0]] - np.asarray(x)[topo.edges[:, 1]], axis=1)
+    assert lengths.min() < 0.9 * lr and lengths.max() > 1.1 * lr
+    args = (0.3, 0.9 * lr, 1.1 * lr, lr)
+    want = float(np.sum(energies.tether_potential(jnp.asarray(lengths), *args)))
+    assert want > 0
+    assert float(energies.tether(x, f, *args)) == pytest.approx(want, rel=1e-13)
+    wide = (0.3, 0.99 * lengths.min(), 1.01 * lengths.max(), lr)
+    assert float(energies.tether(x, f, *wide)) == 0.0
+    assert np.all(np.asarray(jax.grad(energies.tether)(x, f, *wide)) == 0.0)
+
+
+def test_tether_gradient_matches_finite_differences():
+    x, f, lr = _tether_mesh()
+    args = (0.3, 0.9 * lr, 1.1 * lr, lr)
+    g = np.asarray(jax.grad(energies.tether)(x, f, *args))
+    assert np.abs(g).max() > 0.1
+    h = 1e-6
+    for i, k in [(0, 0), (5, 2), (17, 1), (40, 0)]:
+        e = [float(energies.tether(x.at[i, k].add(s * h), f, *args)) for s in (1, -1)]
+        assert (e[0] - e[1]) / (2 * h) == pytest.approx(float(g[i, k]), rel=1e-6, abs=1e-9)

@@ -20,15 +20,17 @@ from jaxvesicle import mesh as M
 from jaxvesicle import remesh as R
 from jaxvesicle import thermal as T
 from jaxvesicle import umbrella as U
-from jaxvesicle.geometry import enclosed_volume, total_area
+from jaxvesicle.geometry import enclosed_volume, mean_edge_length, total_area
 
 EPS = np.finfo(np.float64).eps
 _energy = jax.jit(D.gradient_energy, static_argnames=("t",))
 _test = jax.jit(FL.flip_energy_changes, static_argnames=("t",))
 
 
-def _window(level, rule, *, kT=1e-3, kappa_G=0.0, seed=1):
-    """A perturbed window of one particle in contact (chi* = 0.4, biased), with the volume term."""
+def _window(level, rule, *, kT=1e-3, kappa_G=0.0, seed=1, tether=False):
+    """A perturbed window of one particle in contact (chi* = 0.4, biased), with the volume term;
+    ``tether``: with the edge tether, its bounds 0.97 and 1.03 mean edge lengths (most edges
+    outside them)."""
     b = U.single_particle_windows([0.4], level=level, adhesion_rule=rule, force_mode="autodiff", kappa_v=1.0)
     terms = dataclasses.replace(T.thermal_terms(b.terms), volume=True)
     x = np.asarray(b.state.x[0])
@@ -38,6 +40,11 @@ def _window(level, rule, *, kT=1e-3, kappa_G=0.0, seed=1):
     V0 = 1.01 * float(enclosed_volume(jnp.asarray(x), jnp.asarray(f)))    # a small volume penalty
     p = dataclasses.replace(engine.window(b.params, 0), kT=jnp.asarray(kT), kappa_G=jnp.asarray(kappa_G),
                             V0=jnp.asarray(V0))
+    if tether:
+        lr = float(mean_edge_length(jnp.asarray(x), jnp.asarray(f)))
+        p = dataclasses.replace(p, k_tether=jnp.asarray(0.01), tether_min=jnp.asarray(0.97 * lr),
+                                tether_max=jnp.asarray(1.03 * lr), tether_ref=jnp.asarray(lr))
+        terms = dataclasses.replace(terms, tether=True)
     return x, np.asarray(b.state.centers[0]), f, p, terms, rng
 
 
@@ -52,12 +59,14 @@ def _e(x, c, f, p, t):
     return float(_energy(jnp.asarray(x), jnp.asarray(c), jnp.asarray(f, jnp.int32), p, t=t))
 
 
-@pytest.mark.parametrize("level, rule, kappa_G", [(2, "quad4", 0.0), (3, "vertex", 0.3)])
-def test_flip_energy_change_is_the_energy_difference(level, rule, kappa_G):
+@pytest.mark.parametrize("level, rule, kappa_G, tether", [(2, "quad4", 0.0, False), (3, "vertex", 0.3, False),
+                                                         (2, "quad4", 0.0, True), (3, "vertex", 0.0, True)])
+def test_flip_energy_change_is_the_energy_difference(level, rule, kappa_G, tether):
     """Each candidate's dE, alone and in the sequential scan after the flips accepted before it,
     equals gradient_energy(flipped) - gradient_energy(before) evaluated from scratch (to the
-    round-off of that difference of two totals)."""
-    x, c, f, p, t, rng = _window(level, rule, kappa_G=kappa_G)
+    round-off of that difference of two totals); with the edge tether too (its change
+    V(|cd|) - V(|ab|), checked to matter: the tether alone moves dE)."""
+    x, c, f, p, t, rng = _window(level, rule, kappa_G=kappa_G, tether=tether)
     topo, kept, quads = _candidates(f, x.shape[0], rng, 400)
     K = kept.size
     assert K >= 12
@@ -68,6 +77,12 @@ def test_flip_energy_change_is_the_energy_difference(level, rule, kappa_G):
 
     one = [_test(jnp.asarray(x), jnp.asarray(c), jnp.asarray(f), jnp.asarray(quads[i:i + 1]), jnp.ones(1),
                  jnp.ones(1, bool), p, t=t) for i in range(6)]
+    if tether:   # the tether's part is not negligible: without it dE is off by far more than the tolerance
+        off = dataclasses.replace(t, tether=False)
+        loose = [_test(jnp.asarray(x), jnp.asarray(c), jnp.asarray(f), jnp.asarray(quads[i:i + 1]), jnp.ones(1),
+                       jnp.ones(1, bool), p, t=off) for i in range(6)]
+        gap = max(abs(float(a.dE[0]) - float(b.dE[0])) for a, b in zip(one, loose))
+        assert gap > 1e-3 * max(abs(float(a.dE[0])) for a in one), gap
     for i, r in enumerate(one):
         f1, _ = R.flip_edges(f, kept[i:i + 1], topology=topo)
         assert bool(r.sound[0]) and bool(r.accepted[0]) == (float(r.dE[0]) <= 0)   # u = 1: only downhill
@@ -270,3 +285,46 @@ def test_sampling_with_metropolis_flips_resumes_bit_identically():
     delaunay = T.sample_windows(batch, equilibrate_steps=200, sample_steps=1000, seed=4,
                                 **dict(SPHERE, flips=True, averaging=None))
     assert not np.array_equal(whole.loop.faces, delaunay.loop.faces)
+
+
+def test_sampling_with_metropolis_flips_and_a_tether_resumes_bit_identically():
+    """sample_windows(tether=...): the tether is in the sampled energy (E_bias, no chi bias here,
+    is the tether's and becomes nonzero), l_ref is the start's mean edge (kept in the checkpoint),
+    and a run resumed from a checkpoint returns the samples, positions and faces of an
+    uninterrupted one, bit for bit."""
+    batch, _ = _sphere_batch()
+    saved = []
+    tether = T.Tether(l_min=0.8, l_max=1.2)
+    whole = T.sample_windows(batch, equilibrate_steps=200, sample_steps=1000, seed=4, tether=tether,
+                             checkpoint=lambda a: saved.append(a), **SPHERE)
+    assert all(str(s) == "step budget" for s in whole.status)
+    lr = float(mean_edge_length(batch.state.x[0], jnp.asarray(batch.faces[0])))
+    mid = saved[5]
+    np.testing.assert_array_equal(mid["thermal_tether_ref"], [lr, lr])
+    e_bias = np.concatenate([whole.column("E_bias", w) for w in range(2)])
+    assert e_bias.max() > 0 and e_bias.min() >= 0
+    at_mid = dataclasses.replace(batch, state=D.State(x=jnp.asarray(mid["x"]), centers=jnp.asarray(mid["centers"]),
+                                                      step=jnp.asarray(mid["step"]), time=jnp.asarray(mid["time"])))
+    again = T.sample_windows(at_mid, equilibrate_steps=200, sample_steps=1000, seed=4, tether=tether, resume=mid,
+                             **SPHERE)
+    for w in range(2):
+        assert np.array_equal(whole.samples[w], again.samples[w])
+    assert np.array_equal(np.asarray(whole.loop.state.x), np.asarray(again.loop.state.x))
+    assert np.array_equal(whole.loop.faces, again.loop.faces)
+    # the tether changes the run
+    plain = T.sample_windows(batch, equilibrate_steps=200, sample_steps=1000, seed=4, **SPHERE)
+    assert not np.array_equal(np.asarray(whole.loop.state.x), np.asarray(plain.loop.state.x))
+
+
+def test_bad_tethers_are_refused():
+    with pytest.raises(ValueError, match=r"0 <= l_min < 1 < l_max"):
+        T.Tether(l_min=0.8, l_max=0.9)
+    with pytest.raises(ValueError, match="Tether.k_t must be positive"):
+        T.Tether(k_t=0.0)
+    with pytest.raises(ValueError, match=r"unknown keys \['lmax'\]"):
+        T.Tether.of({"lmax": 1.2})
+    assert T.Tether.of({"l_max": 1.2}) == T.Tether(l_max=1.2) and T.Tether.of(True) == T.Tether()
+    assert T.Tether.of(None) is None
+    batch, _ = _sphere_batch()
+    with pytest.raises(ValueError, match="default stiffness is 100 kT, and kT = 0"):
+        T.sample_windows(batch, equilibrate_steps=0, sample_steps=100, tether=True, **dict(SPHERE, kT=0.0))
