@@ -618,6 +618,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the thermal sampling's remesh: delaunay (Delaunay flips and tangential averaging) or "
                          "metropolis (Metropolis-accepted flips at kT, no averaging: exp(-E/kT) invariant; at "
                          f"level 4 the mesh does not survive it, docs/thermal.md); default {LD['sample_flips']}")
+    pl.add_argument("--sample-tether", dest="sample_tether", action="store_const", const=True,
+                    help="add the edge tether (zero within 0.7-1.3 times the start's mean edge, 100 kT; in "
+                         "E_bias) to the sampled energy, e.g. with --sample-flips metropolis; default off")
     pl.add_argument("--out", default="runs/landscape", help="output folder")
     pl.add_argument("--resume", action="store_true", help="continue the run in --out from run.h5")
     pl.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)

@@ -297,6 +297,12 @@ class LandscapeConfig:
     level-2 sphere samples alike with both; at level 4 the mesh does not survive without the
     averaging (4 of 7 windows sampled to the end, 99 repairs, the area's variance 10.7 times
     kT/2), hence the default."""
+    sample_tether: bool = False
+    """Add the edge tether of `thermal.Tether` (its defaults: zero while every edge lies within
+    0.7 ... 1.3 times the window's mean edge at the start, 100 kT stiffness; in E_bias) to the
+    sampled energy. Measured at level 4 (docs/thermal.md) with ``sample_flips="metropolis"``: all
+    7 windows sample to the end with 2 repairs and F within RMS z 1.27 of the default's, but the
+    area's variance is 3.3 +- 1.0 times kT/2."""
 
     def __post_init__(self):
         self.validate()
@@ -409,6 +415,8 @@ class LandscapeConfig:
     def _validate_thermal(self) -> None:
         _number(self, "temperature", strict=False, example=5e-4)
         _number(self, "sample_dt", example=0.002)
+        if not isinstance(self.sample_tether, (bool, np.bool_)):
+            raise ValueError(f"sample_tether must be True or False, got {self.sample_tether!r}")
         if self.sample_flips not in SAMPLE_FLIPS:
             raise ValueError(f"sample_flips must be 'delaunay' or 'metropolis', got {self.sample_flips!r}")
         v = self.sample_remesh_every

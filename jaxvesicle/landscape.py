@@ -267,7 +267,7 @@ def _run_landscape(out, config, resume, devices, progress, timings) -> list:
 
 
 THERMAL_UNITS = {"thermal_samples": "mixed (columns: step, chi, energies, area, volume)", "thermal_counts": "1",
-                 "thermal_first": "steps",
+                 "thermal_first": "steps", "thermal_tether_ref": "length",
                  "thermal_start_block": "1", "thermal_slots": "1", "brownian_key": "1", "brownian_records": "mixed", "free_energy": "energy (columns chi: 1, F, dF, F_norm: 1)"}
 """Units of the thermal stage's arrays in run.h5 (``state/``)."""
 
@@ -335,6 +335,7 @@ def _thermal_stage(out, h5, config, meta, batch, table, history, slot_of, paddin
     res = thermal.sample_windows(
         batch, kT=config.temperature, dt=config.sample_dt, seed=config.seed, equilibrate_steps=config.equilibrate_steps,
         remesh_every=config.sample_remesh_every, flips="metropolis" if config.sample_flips == "metropolis" else True,
+        tether=thermal.Tether() if config.sample_tether else None,
         sample_steps=config.sample_steps, record_every=config.record_every, block_steps=config.block_steps,
         devices=devices, padding=padding, checkpoint=checkpoint, resume=resume,
         callback=None if progress is None else (lambda info: progress(dict(_in_target_order(info, slot_of),

@@ -56,7 +56,7 @@ DESCRIPTIONS = {
     "E_area": "area penalty kappa_a (A - A0)^2 / A0, eq. (2)",
     "E_volume": "volume penalty kappa_v (V - V0)^2 / V0, eq. (3)",
     "E_adhesion": "Morse adhesion energy, by the run's adhesion rule (eq. 14 or triangle quadrature)",
-    "E_bias": "umbrella bias k_chi / 2 (chi - chi*)^2 (not in E_total)",
+    "E_bias": "umbrella biases k_chi / 2 (chi - chi*)^2 (and the distance bias, the edge tether) (not in E_total)",
     "E_ev": "excluded-volume energy between particles",
     "E_total_norm": "E_total / (8 pi kappa_b)",
     "E_bending_norm": "E_bending / (8 pi kappa_b): 1 for a sphere",

@@ -74,9 +74,10 @@ def test_sample_remesh_interval_is_checked_and_reaches_the_sampler(tmp_path, mon
         landscape.run_landscape(str(tmp_path / "run"), cfg)
     assert seen["remesh_every"] == 3
     assert seen["flips"] is True                                  # sample_flips "delaunay", the default
+    assert seen["tether"] is None                                 # sample_tether off, the default
 
 
-def test_sample_flips_option_is_checked_and_reaches_the_sampler(tmp_path, monkeypatch):
+def test_sample_flips_and_tether_options_are_checked_and_reach_the_sampler(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="sample_flips must be 'delaunay' or 'metropolis', got 'monte carlo'"):
         LandscapeConfig(temperature=5e-4, sample_flips="monte carlo")
     assert LandscapeConfig().sample_flips == "delaunay"
@@ -94,15 +95,21 @@ def test_sample_flips_option_is_checked_and_reaches_the_sampler(tmp_path, monkey
         pass
 
     def sampler(batch, **kw):
-        seen.append(kw["flips"])
+        seen.append((kw["flips"], kw["tether"]))
         raise Stop
 
+    with pytest.raises(ValueError, match="sample_tether must be True or False, got 'yes'"):
+        LandscapeConfig(temperature=5e-4, sample_tether="yes")
+    args = build_parser().parse_args(["landscape", "--temperature", "5e-4", "--sample-tether"])
+    assert args.sample_tether is True
+    assert build_parser().parse_args(["landscape"]).sample_tether is None     # LandscapeConfig's False
     monkeypatch.setattr(T, "sample_windows", sampler)
     cfg = LandscapeConfig(level=2, targets="0.5", max_steps=200, temperature=5e-4, equilibrate_steps=0,
-                          sample_steps=100, sample_flips="metropolis")
+                          sample_steps=100, sample_flips="metropolis", sample_tether=True)
     with pytest.raises(Stop):
         landscape.run_landscape(str(tmp_path / "run"), cfg)
-    assert seen == ["metropolis"]       # "delaunay" (True): test_sample_remesh_interval_is_checked_...
+    # "delaunay" (True) and no tether: test_sample_remesh_interval_is_checked_...
+    assert seen == [("metropolis", T.Tether())]
 
 
 def test_cli_negative_temperature_exits_2(tmp_path):
