@@ -520,10 +520,18 @@ def free_energy_profile(chis, targets, *, k_chi: float, kT: float, kappa_b: floa
     if not ok.any():
         raise ValueError(f"no bin of chi holds {min_count} uncorrelated samples ({x_n.size} in all, "
                          f"{len(edges) - 1} bins): sample longer or use fewer bins")
-    with jax.numpy_rank_promotion("allow"):   # pymbar's JAX solver relies on implicit rank promotion
-        fes = pymbar.FES(u_kn, N_k)
-        fes.generate_fes(np.zeros_like(x_n), x_n, fes_type="histogram", histogram_parameters={"bin_edges": edges})
-        out = fes.get_fes(centres[ok], reference_point="from-lowest", uncertainty_method="analytical")
+    try:
+        with jax.numpy_rank_promotion("allow"):   # pymbar's JAX solver relies on implicit rank promotion
+            fes = pymbar.FES(u_kn, N_k)
+            fes.generate_fes(np.zeros_like(x_n), x_n, fes_type="histogram", histogram_parameters={"bin_edges": edges})
+            out = fes.get_fes(centres[ok], reference_point="from-lowest", uncertainty_method="analytical")
+    except pymbar.utils.ParameterError as err:
+        # e.g. "Should have sum_n W_nk = 1": the MBAR weights did not normalise, which a few
+        # samples in windows whose histograms barely overlap give
+        raise ValueError(f"MBAR could not combine the {targets.size} windows ({int(N_k.sum())} uncorrelated "
+                         f"samples in all; pymbar: {str(err).splitlines()[0]}). The windows' chi histograms "
+                         f"probably do not overlap (see the overlap warnings): place the windows closer, lower "
+                         f"k_chi, or sample longer") from err
     F = kT * np.asarray(out["f_i"], np.float64)
     dF = kT * np.asarray(out["df_i"], np.float64)
     F = F - np.nanmin(F)

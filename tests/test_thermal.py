@@ -112,6 +112,23 @@ def test_sample_flips_and_tether_options_are_checked_and_reach_the_sampler(tmp_p
     assert seen == [("metropolis", T.Tether())]
 
 
+def test_an_mbar_failure_is_a_clear_error(monkeypatch):
+    """pymbar's ParameterError (seen with a few samples in two barely overlapping windows of a
+    level-2 landscape) becomes a ValueError that names the windows and the fixes."""
+    pymbar = T.require_pymbar()
+
+    def fail(self, *a, **k):
+        raise pymbar.utils.ParameterError("Warning: Should have \\sum_n W_nk = 1. Actual column sum for state 0 "
+                                          "was 9.250000.\nThis generally indicates the free energies are not converged.")
+
+    monkeypatch.setattr(pymbar.FES, "get_fes", fail)
+    r = np.random.default_rng(0)
+    xs = [r.normal(0.40, 0.02, 200), r.normal(0.42, 0.02, 200)]
+    with pytest.raises(ValueError, match=r"MBAR could not combine the 2 windows .*pymbar: Warning: Should have .*"
+                                         r"place the windows closer, lower k_chi, or sample longer"):
+        T.free_energy_profile(xs, np.array([0.40, 0.42]), k_chi=5.0, kT=5e-4, bins=8, kappa_b=0.01)
+
+
 def test_cli_negative_temperature_exits_2(tmp_path):
     out = subprocess.run([sys.executable, "-m", "jaxvesicle.cli", "landscape", "--temperature", "-0.1",
                           "--out", str(tmp_path / "r"), "--quiet"], capture_output=True, text=True)
