@@ -43,7 +43,7 @@ from .geometry import Geometry, check_mesh_arrays, compute_geometry, face_areas,
 __all__ = ["Terms", "Params", "State", "BlockStats", "make_params", "init_state",
            "energy_terms", "total_energy", "gradient_energy", "compute_forces", "euler_step", "block_stats", "count_inverted", "inverted_faces",
            "frozen_scan", "pytree", "ENERGY_NAMES", "DEFAULT_K_CHI", "DEFAULT_K_EV", "surface_distances",
-           "unit_adhesions", "collective_energies"]
+           "unit_adhesions", "collective_energies", "state_from_arrays"]
 
 DEFAULT_K_CHI = 10.0
 """Default umbrella stiffness k_chi (energy). 8 pi kappa_b = 0.25 with Table 1,
@@ -277,6 +277,13 @@ def init_state(vertices, centers=None, *, dtype=None) -> State:
     c = jnp.zeros((0, 3), dtype) if centers is None else jnp.asarray(centers, dtype).reshape(-1, 3)
     return State(x=x, centers=c, step=jnp.asarray(0, jnp.int64 if jax.config.jax_enable_x64 else jnp.int32),
                  time=jnp.asarray(0.0, dtype))
+
+
+def state_from_arrays(arrays, like: State) -> State:
+    """The `State` stored in a checkpoint's arrays (``x``, ``centers``, ``step``, ``time``, with any
+    leading window axis), in the dtypes of ``like`` (`init_state`'s or a batch's state)."""
+    return State(x=jnp.asarray(arrays["x"], like.x.dtype), centers=jnp.asarray(arrays["centers"], like.x.dtype),
+                 step=jnp.asarray(arrays["step"], like.step.dtype), time=jnp.asarray(arrays["time"], like.x.dtype))
 
 
 @pytree

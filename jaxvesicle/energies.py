@@ -23,7 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .geometry import Geometry, GradientGeometry, check_mesh_arrays, compute_geometry, dot_last, safe_norm
+from .geometry import (Geometry, GradientGeometry, check_mesh_arrays, compute_geometry, dot_last, face_data,
+                       safe_norm)
 
 __all__ = [
     "morse", "morse_derivative", "MORSE_LINEAR_BELOW", "adhesion_strength",
@@ -344,9 +345,8 @@ def tether(vertices, faces, k_t, l_min, l_max, l_ref):
         l_ref: as `tether_potential`.
     """
     check_mesh_arrays(vertices, faces, where="energies.tether")
-    x = vertices[faces]                                   # (F, 3, 3)
-    side = jnp.roll(x, -1, axis=1) - x                    # the sides a->b, b->c, c->a
-    return 0.5 * jnp.sum(tether_potential(safe_norm(side), k_t, l_min, l_max, l_ref))
+    length = jnp.sqrt(jnp.stack(face_data(vertices, faces).l2))     # (3, F): the sides of every face
+    return 0.5 * jnp.sum(tether_potential(length, k_t, l_min, l_max, l_ref))
 
 
 def excluded_volume(centers, radii, k_ev):

@@ -45,7 +45,7 @@ import jax.numpy as jnp
 from . import dynamics as D
 from . import energies as E
 from .geometry import (check_mesh_arrays, curvature_vector_from_sums, face_data, face_volume_terms,
-                       gradient_corner_columns, gradient_geometry, scatter_face_columns)
+                       gradient_corner_columns, gradient_geometry)
 
 __all__ = ["FlipTest", "flip_energy_changes", "QUAD_COLUMNS"]
 
@@ -106,10 +106,11 @@ def flip_energy_changes(x, centers, faces, quads, uniforms, valid, p: D.Params, 
       candidate's flip with the earlier accepted ones applied (to round-off).
     """
     check_mesh_arrays(x, faces, centers=centers, where="flips.flip_energy_changes")
-    nv, K = x.shape[0], quads.shape[0]
+    K = quads.shape[0]
     # the sums of every vertex and the collective sums before the flips, as gradient_energy has them
-    vs = scatter_face_columns(gradient_corner_columns(face_data(x, faces)), faces, nv)   # (V, 4)
     gg = gradient_geometry(x, faces)
+    # its per-vertex sums of the corner columns: A_i and L_i = 2 A_i K_i  (V, 4)
+    vs = jnp.concatenate([gg.vertex_area[:, None], 2.0 * gg.vertex_area[:, None] * gg.K], axis=1)
     unit0 = D.unit_adhesions(gg, x, centers, faces, p, t) if t.adhesion else jnp.zeros((0,), x.dtype)
     S0 = jnp.concatenate([jnp.stack([gg.area, gg.volume]), unit0])
     # the two old and the two new faces of every candidate: (4K, 3)

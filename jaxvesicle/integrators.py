@@ -63,11 +63,6 @@ def _state_arrays(s: D.State) -> dict:
             "time": np.asarray(s.time)}
 
 
-def _state_from(arrays, like: D.State) -> D.State:
-    return D.State(x=jnp.asarray(arrays["x"], like.x.dtype), centers=jnp.asarray(arrays["centers"], like.x.dtype),
-                   step=jnp.asarray(arrays["step"], like.step.dtype), time=jnp.asarray(arrays["time"], like.x.dtype))
-
-
 def _need(arrays, keys, name):
     missing = [k for k in keys if k not in arrays]
     if missing:
@@ -117,7 +112,7 @@ class Euler:
 
     def from_arrays(self, arrays, like):
         _need(arrays, ("x", "centers", "step", "time"), self.name)
-        return _state_from(arrays, like)
+        return D.state_from_arrays(arrays, like)
 
 
 # --------------------------------------------------------------------------
@@ -276,7 +271,7 @@ class Brownian:
 
     def from_arrays(self, arrays, like: BrownianState) -> BrownianState:
         _need(arrays, ("brownian_key", "brownian_records"), self.name)
-        return BrownianState(state=_state_from(arrays, like.state),
+        return BrownianState(state=D.state_from_arrays(arrays, like.state),
                              key=jnp.asarray(arrays["brownian_key"], like.key.dtype),
                              records=jnp.asarray(arrays["brownian_records"], like.records.dtype))
 
@@ -418,7 +413,7 @@ class Fire:
     def from_arrays(self, arrays, like: FireState) -> FireState:
         _need(arrays, ("fire_v", "fire_vc", "fire_dt", "fire_alpha", "fire_n_pos"), self.name)
         dt = like.v.dtype
-        return FireState(state=_state_from(arrays, like.state), v=jnp.asarray(arrays["fire_v"], dt),
+        return FireState(state=D.state_from_arrays(arrays, like.state), v=jnp.asarray(arrays["fire_v"], dt),
                          vc=jnp.asarray(arrays["fire_vc"], dt), dt=jnp.asarray(arrays["fire_dt"], dt),
                          alpha=jnp.asarray(arrays["fire_alpha"], dt),
                          n_pos=jnp.asarray(arrays["fire_n_pos"], like.n_pos.dtype))
@@ -565,7 +560,7 @@ class SmoothedHeavyBall:
 
     def from_arrays(self, arrays, like: PrecondState) -> PrecondState:
         _need(arrays, ("precond_v",), self.name)
-        return PrecondState(state=_state_from(arrays, like.state), v=jnp.asarray(arrays["precond_v"], like.v.dtype))
+        return PrecondState(state=D.state_from_arrays(arrays, like.state), v=jnp.asarray(arrays["precond_v"], like.v.dtype))
 
 
 EULER, FIRE, PRECOND = Euler(), Fire(), SmoothedHeavyBall()

@@ -277,7 +277,7 @@ def _thermal_batch(config, state):
     with the stored state's shapes and window slots (the carry itself comes from the checkpoint)."""
     import jax.numpy as jnp
 
-    from .dynamics import State
+    from .dynamics import state_from_arrays
 
     targets = parse_targets(config.targets)
     slot_of = np.asarray(state["thermal_slots"]).astype(int)
@@ -291,9 +291,9 @@ def _thermal_batch(config, state):
                  adhesion_rule=config.adhesion, normal_forces=config.forces == "normal", kappa_a=config.kappa_a,
                  **({"start": config.start} if config.particles == 1 else _two_particle_options(config)),
                  **({} if config.dt is None else {"dt": config.dt}))
-    st = State(x=jnp.asarray(state["x"], dtype), centers=jnp.asarray(state["centers"], dtype),
-               step=jnp.asarray(state["step"]), time=jnp.asarray(state["time"], dtype))
-    return dataclasses.replace(batch, state=st, faces=np.asarray(state["faces"], np.int32)), slot_of, order >= len(targets)
+    batch = dataclasses.replace(batch, state=state_from_arrays(state, batch.state),
+                                faces=np.asarray(state["faces"], np.int32))
+    return batch, slot_of, order >= len(targets)
 
 
 def _resume_thermal(out, h5, config, state, history, devices, progress) -> list:

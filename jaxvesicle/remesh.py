@@ -272,14 +272,9 @@ def disjoint_flip_candidates(topology: EdgeTopology, proposals):
         used[a] = used[b] = used[c] = used[d] = 1
         sel.append(j)
     ids = props[np.asarray(sel, dtype=np.int64)]
-    a, b = topology.edges[ids, 0], topology.edges[ids, 1]
-    c, d = topology.opposite[ids, 0], topology.opposite[ids, 1]
-    nv = topology.n_vertices
-    new_key = np.minimum(c, d) * nv + np.maximum(c, d)
-    old_key = topology.edges[:, 0] * nv + topology.edges[:, 1]     # sorted (edges are lexsorted)
-    pos = np.clip(np.searchsorted(old_key, new_key), 0, old_key.size - 1)
-    deg = topology.degrees()
-    ok = (c != d) & (old_key[pos] != new_key) & (deg[a] >= 4) & (deg[b] >= 4)
+    # flip_edges' test; on vertex-disjoint quads its joint conditions (one flip a face, distinct
+    # new edges) hold, and what it checks is each flip alone
+    ok = _admissible(topology, ids)
     return ids[ok], len(sel)
 
 

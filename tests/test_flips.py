@@ -265,8 +265,7 @@ def test_sampling_with_metropolis_flips_resumes_bit_identically():
     assert whole.loop.flip_counts[:, 2].min() > 0
     mid = saved[5]   # after block 6 of 12: one remesh done
     assert int(np.asarray(mid["flip_counts"])[0, 0]) == 480
-    at_mid = dataclasses.replace(batch, state=D.State(x=jnp.asarray(mid["x"]), centers=jnp.asarray(mid["centers"]),
-                                                      step=jnp.asarray(mid["step"]), time=jnp.asarray(mid["time"])))
+    at_mid = dataclasses.replace(batch, state=D.state_from_arrays(mid, batch.state))
     again = T.sample_windows(at_mid, equilibrate_steps=200, sample_steps=1000, seed=4, resume=mid, **SPHERE)
     for w in range(2):
         assert np.array_equal(whole.samples[w], again.samples[w])
@@ -295,8 +294,7 @@ def test_sampling_with_metropolis_flips_and_a_tether_resumes_bit_identically():
     np.testing.assert_array_equal(mid["thermal_tether_ref"], [lr, lr])
     e_bias = np.concatenate([whole.column("E_bias", w) for w in range(2)])
     assert e_bias.max() > 0 and e_bias.min() >= 0
-    at_mid = dataclasses.replace(batch, state=D.State(x=jnp.asarray(mid["x"]), centers=jnp.asarray(mid["centers"]),
-                                                      step=jnp.asarray(mid["step"]), time=jnp.asarray(mid["time"])))
+    at_mid = dataclasses.replace(batch, state=D.state_from_arrays(mid, batch.state))
     again = T.sample_windows(at_mid, equilibrate_steps=200, sample_steps=1000, seed=4, tether=tether, resume=mid,
                              **SPHERE)
     for w in range(2):

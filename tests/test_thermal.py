@@ -312,8 +312,7 @@ def test_sampling_resumes_bit_identically():
     mid = saved[3]   # after block 4 of 7: equilibration done, two blocks sampled
     assert int(np.asarray(mid["thermal_counts"])[0]) == 10
     # as the landscape job does, the resumed batch's state is the checkpoint's (its step count is not 0)
-    at_mid = dataclasses.replace(batch, state=D.State(x=jnp.asarray(mid["x"]), centers=jnp.asarray(mid["centers"]),
-                                                      step=jnp.asarray(mid["step"]), time=jnp.asarray(mid["time"])))
+    at_mid = dataclasses.replace(batch, state=D.state_from_arrays(mid, batch.state))
     again = T.sample_windows(at_mid, equilibrate_steps=200, sample_steps=500, seed=4, resume=mid, **SPHERE)
     for w in range(2):
         assert np.array_equal(whole.samples[w], again.samples[w])
