@@ -68,6 +68,8 @@ def main(argv=None):
     ap.add_argument("--targets", type=float, nargs="+", default=[0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9])
     ap.add_argument("--level", type=int, default=4)
     ap.add_argument("--max-steps", type=int, default=None, help="per window (default: the preset's budget)")
+    ap.add_argument("--redistribute-above", type=float, default=None,
+                    help="the vertex area spread that triggers a redistribution (0: never; default: the preset's)")
     ap.add_argument("--out", help="JSON file (default runs/two_particle_ladder_SIDE.json)")
     ap.add_argument("--save", help="prefix of one .npz per window (final x, faces, centers) and a line on the "
                                    "vertex with the largest |f.n|/A")
@@ -81,8 +83,9 @@ def main(argv=None):
               adhesion_rule=pr.adhesion_rule, normal_forces=pr.normal_forces, force_mode=pr.force_mode)
     rows, prev = [], None
     t_all = time.perf_counter()
-    print("| chi* | start | chi_0 | chi_1 | E_total/8 pi kb | status | steps | remeshes | max abs(f.n)/A | wall s |")
-    print("|---:|---|---:|---:|---:|---|---:|---:|---:|---:|")
+    print("| chi* | start | chi_0 | chi_1 | E_total/8 pi kb | status | steps | remeshes | redistributions | "
+          "max abs(f.n)/A | wall s |")
+    print("|---:|---|---:|---:|---:|---|---:|---:|---:|---:|---:|")
     for t in a.targets:
         b = U.two_particle_windows([t], **kw)
         if prev is not None:   # the neighbour's end state: its positions and its triangulation
@@ -91,16 +94,19 @@ def main(argv=None):
         n_faces = b.faces.shape[1]
         t0 = time.perf_counter()
         r = U.run_windows(b, route=pr.route, test=pr.test, f_tol=pr.f_tol, remesh_every=pr.remesh_blocks(n_faces),
-                          max_steps=a.max_steps or pr.step_budget(n_faces))[0]
+                          max_steps=a.max_steps or pr.step_budget(n_faces),
+                          redistribute_above=pr.redistribute_above if a.redistribute_above is None
+                          else a.redistribute_above)[0]
         wall = time.perf_counter() - t0
         chis = np.array([r["chi_0"], r["chi_1"]])
         start = "touching" if prev is None else f"chi* = {prev['chi_target']:g}"
         print(f"| {t:.2f} | {start} | {chis[0]:.4f} | {chis[1]:.4f} | {r['E_total_norm']:.4f} | {r['status']} | "
-              f"{r['steps']} | {r['remeshes']} | {r['max_normal_force_density']:.2e} | {wall:.0f} |", flush=True)
+              f"{r['steps']} | {r['remeshes']} | {r['redistributions']} | {r['max_normal_force_density']:.2e} | "
+              f"{wall:.0f} |", flush=True)
         rows.append({"chi_target": t, "start": start, "chi_0": float(chis[0]), "chi_1": float(chis[1]),
                      "wall_s": wall, **{k: v for k, v in r.items() if k in (
                          "E_total_norm", "E_bending_norm", "status", "steps", "remeshes", "max_normal_force_density",
-                         "distance")}})
+                         "distance", "redistributions")}})
         if a.save:   # the end state, and where its largest normal force sits
             np.savez(f"{a.save}_{t:g}.npz", x=np.asarray(r["x"]), faces=np.asarray(r["faces"]),
                      centers=np.asarray(r["centers"]))

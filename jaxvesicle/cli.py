@@ -580,6 +580,10 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--averaging-relax", dest="averaging_relax", type=float,
                     help="how far each remesh's vertex averaging moves a vertex towards its target, in (0, 1] "
                          f"[dimensionless]; default {LD['averaging_relax']}")
+    lo.add_argument("--redistribute-above", dest="redistribute_above", type=float, metavar="SPREAD",
+                    help="remesh a window whose largest vertex area exceeds SPREAD times the median by letting "
+                         "the vertices flow to an even density (remesh.redistribute; 0: never) [dimensionless]; "
+                         + by_preset(lambda pr: f"{pr.redistribute_above:g}"))
     lo.add_argument("--k-chi", type=float, help=f"umbrella stiffness [energy]; default {LD['k_chi']}")
     lo.add_argument("--e-tol", type=float, help=f"energy-rate tolerance [1/time]; default {LD['e_tol']}")
     lo.add_argument("--ramp", type=float,

@@ -223,6 +223,13 @@ class LandscapeConfig:
     (dimensionless; 1: all the way). Measured at level 4 (R_p = 0.2, equilibrium preset): with the
     full averaging the windows outside chi* = 0.7, 0.8 and inside 0.8 never reach a fixed point of
     relax-then-remesh; with 0.5 they converge within 20,000 steps (docs/validation.md)."""
+    redistribute_above: float | None = None
+    """Remesh a window whose largest vertex area exceeds this many times the median
+    (`remesh.vertex_area_spread`) by `remesh.redistribute`, which lets the vertices flow along the
+    surface to an even density (dimensionless; 0: never). None: the preset's (equilibrium 4,
+    `umbrella.REDISTRIBUTE_ABOVE`: two-particle windows wrapped from the touching sphere stretch
+    their membrane over the particles and otherwise never settle; the single-particle windows of
+    levels 4 and 5 stay below it; paper 0)."""
     k_chi: float = DEFAULT_K_CHI
     """Umbrella stiffness k_chi of E_bias = k_chi/2 (chi - chi*)^2 (energy)."""
     u: float = 2.0
@@ -318,7 +325,8 @@ class LandscapeConfig:
         for name, value in (("adhesion", pre.adhesion_rule), ("forces", "normal" if pre.normal_forces else "full"),
                             ("test", pre.test), ("f_tol", pre.f_tol), ("force_mode", pre.force_mode),
                             ("route", pre.route), ("remesh_every", pre.remesh_blocks(20 * 4 ** self.level)),
-                            ("max_steps", pre.step_budget(20 * 4 ** self.level))):
+                            ("max_steps", pre.step_budget(20 * 4 ** self.level)),
+                            ("redistribute_above", pre.redistribute_above)):
             if getattr(self, name) is None:
                 object.__setattr__(self, name, value)
         _choice(self, "adhesion", ADHESION_RULES)
@@ -368,6 +376,12 @@ class LandscapeConfig:
                              "through the adhesion forces, scaled by 1 - k_chi (chi - chi*) / (4 pi U R_p^2), "
                              "which U = u kappa_b / R_p^2 = 0 makes infinite. Fix: u > 0 (Table 1: 2)")
         _number(self, "rho")
+        r = self.redistribute_above
+        if isinstance(r, bool) or not (isinstance(r, (int, float, np.integer, np.floating)) and math.isfinite(r)
+                                       and (r == 0 or r > 1)):
+            raise ValueError(f"redistribute_above must be 0 (never) or a vertex area spread > 1, got {r!r}. "
+                             f"Fix: e.g. redistribute_above=4")
+        object.__setattr__(self, "redistribute_above", float(r))
         _number(self, "averaging_relax")
         if self.averaging_relax > 1.0:
             raise ValueError(f"averaging_relax must lie in (0, 1], got {self.averaging_relax!r}. Fix: e.g. "

@@ -172,6 +172,13 @@ class LoopOptions:
       rebalance: with the ``"map"`` batching over several devices, re-deal the windows to the
         devices before every block so that each advances as many running windows
         (`balanced_slots`; the results do not change). False: each window keeps its slot.
+      redistribute_above: a window whose mesh has a vertex area above this many times the median
+        (`remesh.vertex_area_spread`, checked after every block) is remeshed at once, by
+        `remesh.redistribute` (the vertices flow along the surface to an even density) instead of
+        `remesh.regularize`; 0 (default): never. The count is `LoopResult.redistributions`. Not
+        with ``flips="metropolis"``. Where the membrane is stretched over a particle faster than
+        the one-ring averaging evens it out (two particles wrapped from the touching sphere:
+        spread 11-13), the windows otherwise never settle (docs/landscapes_equilibrium.md).
     """
 
     block_steps: int = 100
@@ -196,6 +203,7 @@ class LoopOptions:
     fixed_point_tol: float = 1e-4
     fixed_point_cycles: int = 2
     rebalance: bool = True
+    redistribute_above: float = 0.0
 
     def __post_init__(self):
         if self.test not in TESTS:
@@ -226,6 +234,13 @@ class LoopOptions:
             raise ValueError(f"flip_sweeps must be a positive number (proposals per edge), got {self.flip_sweeps!r}")
         if isinstance(self.flip_seed, bool) or int(self.flip_seed) != self.flip_seed or self.flip_seed < 0:
             raise ValueError(f"flip_seed must be an integer >= 0, got {self.flip_seed!r}")
+        r = self.redistribute_above
+        if isinstance(r, bool) or not (isinstance(r, (int, float, np.integer, np.floating)) and math.isfinite(r)
+                                       and (r == 0 or r > 1)):
+            raise ValueError(f"redistribute_above must be 0 (never) or a vertex area spread > 1, got {r!r}")
+        if r and isinstance(self.flips, str):
+            raise ValueError("redistribute_above needs the Delaunay remesh: it is not offered with "
+                             "flips='metropolis' (set redistribute_above=0)")
 
 
 # --------------------------------------------------------------------------
@@ -448,6 +463,7 @@ class LoopResult:
       flip_counts: ``(W, 3)`` the Metropolis flips (``flips="metropolis"``) proposed, kept and
         accepted in each window, all remeshes together (zeros otherwise); flip_s: the wall time of
         those sweeps (seconds, part of the remeshing's).
+      redistributions: ``(W,)`` remeshes by `remesh.redistribute` (``redistribute_above``).
     """
 
     carry: object
@@ -469,6 +485,7 @@ class LoopResult:
     timings: dict = dataclasses.field(default_factory=dict)
     flip_counts: np.ndarray | None = None
     flip_s: float = 0.0
+    redistributions: np.ndarray | None = None
 
 
 LOOP_TIMINGS = ("start_s", "compile_s", "blocks_s", "judge_s", "callback_s", "remesh_s", "checkpoint_s")
@@ -698,12 +715,14 @@ def _remesh(carry, faces, status, repair, request, n_inverted, integrator, param
     repair); returns ``(carry, faces, failed)``."""
     W = len(status)
     scheduled = opts.test == "rate" and bool(opts.remesh_every) and n_blocks % opts.remesh_every == 0
-    if not (scheduled or request.any() or opts.remesh_min_angle > 0 or repair.any()):
+    if not (scheduled or request.any() or opts.remesh_min_angle > 0 or repair.any() or opts.redistribute_above):
         return carry, faces, np.zeros(W, bool)  # positions reach the host only for a remesh
     cur = integrator.state_of(carry)
     xs, centers, radii = np.asarray(cur.x), np.asarray(cur.centers), np.asarray(params.radius)
+    stretched = np.array([bool(opts.redistribute_above) and status[w].running
+                          and R.vertex_area_spread(xs[w], faces[w]) > opts.redistribute_above for w in range(W)])
     need = np.array([(status[w].running or repair[w]) and (
-        scheduled or request[w] or repair[w] or (opts.remesh_min_angle > 0 and np.degrees(
+        scheduled or request[w] or repair[w] or stretched[w] or (opts.remesh_min_angle > 0 and np.degrees(
             np.min(R.corner_angles(xs[w], faces[w]))) < opts.remesh_min_angle)) for w in range(W)])
     failed = np.zeros(W, bool)
     if not need.any():
@@ -724,6 +743,11 @@ def _remesh(carry, faces, status, repair, request, n_inverted, integrator, param
             if opts.averaging not in (None, "none"):
                 new_x[w] = R.vertex_averaging(new_x[w], new_f[w], mode=opts.averaging, relax=opts.averaging_relax)
                 new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w])
+        elif stretched[w]:   # an uneven vertex density: the vertices flow to an even one
+            new_x[w], new_f[w], info = R.redistribute(xs[w], faces[w])
+            loop["n_flipped"][w] += info["n_flipped"]
+            loop["redistributions"][w] += 1
+            new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w])
         else:
             new_x[w], new_f[w], info = R.regularize(xs[w], faces[w], flips=opts.flips, averaging=opts.averaging,
                                                     relax=opts.averaging_relax)
@@ -811,6 +835,8 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
         carry, stats, faces, status, n_blocks, loop = _restore(integrator, carry, resume, W)
         loop["flip_counts"] = (np.asarray(resume["flip_counts"], np.int64).reshape(W, 3).copy()
                                if "flip_counts" in resume else np.zeros((W, 3), np.int64))
+        loop["redistributions"] = (np.asarray(resume["redistributions"], np.int64).reshape(W).copy()
+                                   if "redistributions" in resume else np.zeros(W, np.int64))
     else:
         e0, chi0 = _start(state, faces, params, terms, W)
         kb = np.asarray(params.kappa_b, np.float64).reshape(W)
@@ -823,6 +849,7 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
                 "eff": (ramped_targets(targets, chi0, opts.ramp) if terms.bias and opts.ramp is not None
                         else targets.copy())}
         loop["flip_counts"] = np.zeros((W, 3), np.int64)
+        loop["redistributions"] = np.zeros(W, np.int64)
         pad = np.zeros(W, bool) if padding is None else np.asarray(padding, bool).reshape(W)
         stats, n_blocks = None, 0
         status = [PADDING if pad[w] else RUNNING for w in range(W)]
@@ -890,6 +917,8 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
             arrays = _checkpoint_arrays(integrator, carry, stats, faces, status, n_blocks, loop)
             if metropolis:
                 arrays["flip_counts"] = loop["flip_counts"].copy()
+            if opts.redistribute_above:
+                arrays["redistributions"] = loop["redistributions"].copy()
             checkpoint(arrays)
         tm["checkpoint_s"] += _time.perf_counter() - t5
     return LoopResult(carry=carry, state=integrator.state_of(carry), stats=stats, faces=faces, status=status, eff=loop["eff"], chi=loop["chi"],
@@ -897,4 +926,5 @@ def run_loop(integrator, state: D.State, faces, params: D.Params, terms: D.Terms
                       fail_step=loop["fail_step"], n_cycles=loop["n_cycles"], e_pre=loop["e_pre"],
                       n_blocks=n_blocks, compile_s=compile_s,
                       wall_s=_time.perf_counter() - t_start, timings=tm,
-                      flip_counts=loop["flip_counts"].copy(), flip_s=loop["flip_s"])
+                      flip_counts=loop["flip_counts"].copy(), flip_s=loop["flip_s"],
+                      redistributions=loop["redistributions"].copy())

@@ -3,7 +3,7 @@
 The jitted geometry of a step lives in `jaxvesicle.geometry`; this module is its
 host companion for the code that runs between blocks, before anything
 compiles or while building a start: array validation, total area, enclosed
-and reduced volume, winding numbers, point-surface distances, ray casts and
+and reduced volume, winding numbers, point-surface distances and closest points, ray casts and
 the placement of a particle at a named site of the membrane. It imports no
 other module of the package, so `mesh`, `remesh`, `checks` and `scenes` can
 all build on it.
@@ -22,7 +22,8 @@ import numpy as np
 
 __all__ = [
     "check_vertices", "check_faces", "total_area", "enclosed_volume", "reduced_volume",
-    "winding_number", "point_surface_distance", "ray_crossings", "nearest_vertex_gap",
+    "winding_number", "closest_points_on_triangles", "point_surface_distance", "closest_points_on_mesh",
+    "ray_crossings", "nearest_vertex_gap",
     "SITES", "site_center",
 ]
 
@@ -127,17 +128,21 @@ def winding_number(vertices, faces, point) -> float:
     return float(np.sum(2.0 * np.arctan2(num, den)) / (4.0 * np.pi))
 
 
-def point_surface_distance(vertices, faces, point) -> float:
-    """Euclidean distance from ``point (3,)`` to the closest point of the
-    triangles ``(vertices (V, 3), faces (F, 3))``; exact, vectorised over faces
-    (closest point on a triangle by Voronoi regions, Ericson 2005, §5.1.5).
-    Degenerate (zero-area) triangles fall back to their vertices' distance."""
-    p = np.asarray(point, dtype=np.float64)
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces)
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+def closest_points_on_triangles(points, a, b, c):
+    """The closest point of triangle ``(a[k], b[k], c[k])`` to ``points[k]``, row by row.
+
+    All four arguments are ``(N, 3)`` (``points`` may also be one ``(3,)`` point, compared with
+    every triangle). Exact, by the Voronoi regions of the triangle's vertices, edges and face
+    (Ericson 2005, Real-Time Collision Detection, §5.1.5). A degenerate (zero-area) triangle gives
+    NaN where its face region would be used; `point_surface_distance` falls back to its vertices.
+
+    Returns:
+      ``(N, 3)`` float64 closest points.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    a, b, c = (np.asarray(x, dtype=np.float64) for x in (a, b, c))
     ab, ac, ap = b - a, c - a, p - a
-    dot = lambda x, y: np.einsum("ij,ij->i", x, y)  # noqa: E731
+    dot = lambda x, y: np.einsum("ij,ij->i", *np.broadcast_arrays(x, y))  # noqa: E731
     d1, d2 = dot(ab, ap), dot(ac, ap)
     bp, cp = p - b, p - c
     d3, d4 = dot(ab, bp), dot(ac, bp)
@@ -160,11 +165,52 @@ def point_surface_distance(vertices, faces, point) -> float:
         q = np.where(on_ab[:, None], a + t_ab[:, None] * ab, q)
     q = np.where(((d6 >= 0) & (d5 <= d6))[:, None], c, q)
     q = np.where(((d3 >= 0) & (d4 <= d3))[:, None], b, q)
-    q = np.where(((d1 <= 0) & (d2 <= 0))[:, None], a, q)
+    return np.where(((d1 <= 0) & (d2 <= 0))[:, None], a, q)
+
+
+def point_surface_distance(vertices, faces, point) -> float:
+    """Euclidean distance from ``point (3,)`` to the closest point of the
+    triangles ``(vertices (V, 3), faces (F, 3))``; exact, vectorised over faces
+    (`closest_points_on_triangles`). Degenerate (zero-area) triangles fall back to their
+    vertices' distance."""
+    p = np.asarray(point, dtype=np.float64)
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    q = closest_points_on_triangles(p, a, b, c)
     dist = np.linalg.norm(q - p, axis=1)
     corner = np.min(np.stack([np.linalg.norm(x - p, axis=1) for x in (a, b, c)]), axis=0)
     dist = np.where(np.isfinite(dist), np.minimum(dist, corner), corner)
     return float(dist.min())
+
+
+def closest_points_on_mesh(points, vertices, faces, *, candidates: int = 8):
+    """The closest point of the surface ``(vertices (V, 3), faces (F, 3))`` to each of
+    ``points (N, 3)``, among the ``candidates`` triangles whose centroids lie nearest the point
+    (a k-d tree, `scipy.spatial.cKDTree`). Exact when the closest triangle is among them: for
+    points within about an edge length of a mesh of even triangles, 8 candidates are plenty.
+
+    Returns:
+      ``(N, 3)`` float64 closest points.
+    """
+    from scipy.spatial import cKDTree
+
+    p = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    v = check_vertices(vertices).astype(np.float64)
+    f = check_faces(faces, v.shape[0])
+    k = int(min(candidates, f.shape[0]))
+    if k < 1:
+        raise ValueError(f"candidates must be at least 1, got {candidates!r}")
+    _, idx = cKDTree(v[f].mean(axis=1)).query(p, k=k)
+    idx = idx.reshape(p.shape[0], k)
+    best, best_d = np.array(p), np.full(p.shape[0], np.inf)
+    for j in range(k):
+        t = f[idx[:, j]]
+        q = closest_points_on_triangles(p, v[t[:, 0]], v[t[:, 1]], v[t[:, 2]])
+        d = np.sum((q - p) ** 2, axis=1)
+        better = np.isfinite(d) & (d < best_d)
+        best[better], best_d[better] = q[better], d[better]
+    return best
 
 
 def ray_crossings(vertices, faces, origin, direction):

@@ -138,7 +138,7 @@ UNITS = {
     # the host loop
     "status": "text", "streak": "blocks", "e_prev": "energy", "t_prev": "time", "chi": "dimensionless",
     "rates": "1/time", "eff": "dimensionless", "n_blocks": "blocks", "repairs": "count", "e0": "energy",
-    "scale": "energy", "n_flipped": "count", "flip_counts": "count", "integrator": "text",
+    "scale": "energy", "n_flipped": "count", "flip_counts": "count", "redistributions": "count", "integrator": "text",
     # history and table columns
     "block": "blocks", "energy_rate": "1/time", "wall_s": "s", "chi_target": "dimensionless",
     "chi_target_eff": "dimensionless", "steps": "steps", "converged": "flag", "area_strain": "dimensionless",

@@ -225,6 +225,7 @@ def _run_landscape(out, config, resume, devices, progress, timings) -> list:
     rows = umbrella.run_windows(
         batch, route=config.route, block_steps=config.block_steps, max_steps=config.max_steps,
         remesh_every=config.remesh_every, averaging_relax=config.averaging_relax, e_tol=config.e_tol,
+        redistribute_above=config.redistribute_above,
         ramp=config.ramp, test=config.test,
         f_tol=config.f_tol,
         repair_inverted=config.repair_inverted, devices=devices,

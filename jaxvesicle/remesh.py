@@ -7,7 +7,10 @@ keeps the triangulation healthy, as the paper does:
   triangles ``(a, b, c)`` and ``(b, a, d)`` is replaced by ``c-d`` when the
   two corner angles opposite it sum to more than pi (the Delaunay criterion);
 * **vertex averaging**: each vertex moves towards the area-weighted mean of the
-  centroids of its incident faces.
+  centroids of its incident faces;
+* **redistribution** (`redistribute`): where the membrane has been stretched over a particle
+  faster than the averaging, one ring at a time, can even it out, the vertices flow along the
+  surface to an even density in a few global (Poisson) steps.
 
 Neither operation changes the number of vertices or faces, so the batched
 arrays of an umbrella run keep their shapes (only the contents of ``faces``
@@ -29,7 +32,7 @@ import dataclasses
 
 import numpy as np
 
-from .host_geometry import check_faces, check_vertices, enclosed_volume, total_area
+from .host_geometry import check_faces, check_vertices, closest_points_on_mesh, enclosed_volume, total_area
 
 __all__ = [
     "EdgeTopology",
@@ -41,6 +44,9 @@ __all__ = [
     "non_delaunay_edges",
     "equiangulate",
     "vertex_averaging",
+    "vertex_area_spread",
+    "cotan_laplacian",
+    "redistribute",
     "fold_region",
     "mesh_quality",
     "regularize",
@@ -493,6 +499,120 @@ def vertex_averaging(vertices, faces, *, mode: str = "tangential", relax: float 
                              f"{only.dtype} {only.shape}")
         delta[~only] = 0.0
     return (v + relax * delta).astype(v_in.dtype)
+
+
+def _barycentric_vertex_areas(v, f):
+    """``(A_i (V,), 2 A_t n_t (F, 3), A_t (F,))``: a third of the areas of the faces round each vertex."""
+    cr = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    area = 0.5 * np.linalg.norm(cr, axis=1)
+    return np.bincount(f.reshape(-1), weights=np.repeat(area / 3.0, 3), minlength=v.shape[0]), cr, area
+
+
+def vertex_area_spread(vertices, faces) -> float:
+    """``max_i A_i / median_i A_i``, with ``A_i`` a third of the areas of the faces round vertex i.
+
+    How unevenly the vertices cover the surface. Measured on the end states of the 108
+    converged single-particle windows of levels 4 and 5 (``runs/eq``, 2026-12-18): 1.75-3.2; a
+    two-particle window wrapped from the touching sphere, where the membrane is stretched over
+    the particles, reaches 11-13 (docs/landscapes_equilibrium.md). Dimensionless, >= 1.
+    """
+    v = check_vertices(vertices).astype(np.float64)
+    f = check_faces(faces, v.shape[0])
+    a = _barycentric_vertex_areas(v, f)[0]
+    return float(a.max() / np.median(a))
+
+
+def cotan_laplacian(vertices, faces):
+    """The cotangent Laplacian as a ``(V, V)`` `scipy.sparse.csr_matrix` L, symmetric positive
+    semi-definite: ``(L phi)_i = sum_j (cot alpha_ij + cot beta_ij) / 2 (phi_i - phi_j)`` over
+    the edges ij (alpha, beta the corners opposite the edge), so that ``-L phi`` is the integral
+    of the Laplace-Beltrami operator of the piecewise-linear phi over vertex i's cell."""
+    import scipy.sparse as sp
+
+    v = check_vertices(vertices).astype(np.float64)
+    f = check_faces(faces, v.shape[0])
+    rows, cols, w = [], [], []
+    for k in range(3):
+        i, j, o = f[:, (k + 1) % 3], f[:, (k + 2) % 3], f[:, k]
+        u, t = v[i] - v[o], v[j] - v[o]
+        cot = np.einsum("ij,ij->i", u, t) / np.linalg.norm(np.cross(u, t), axis=1)
+        rows += [i, j]
+        cols += [j, i]
+        w += [0.5 * cot, 0.5 * cot]
+    off = sp.coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))),
+                        shape=(v.shape[0],) * 2).tocsr()
+    return (sp.diags(np.asarray(off.sum(axis=1)).ravel()) - off).tocsr()
+
+
+def redistribute(vertices, faces, *, iterations: int = 8, candidates: int = 8, max_passes: int = 50):
+    """Even out the vertex density over the surface without changing the surface.
+
+    The tangential vertex averaging of `regularize` moves each vertex within its one ring, so it
+    evens out a density that varies over many rings only by diffusion: measured on a level-4
+    two-particle window whose membrane had been stretched over both particles (vertex area spread
+    13.5, `vertex_area_spread`), 400 averaging passes left a spread of 2.8. Here each iteration
+    solves for the displacement that would give every vertex the mean area to first order: with
+    A_i the vertex areas and Abar their mean, the divergence of the displacement field u should be
+    ``s_i = Abar / A_i - 1``; with ``u = grad phi`` that is the Poisson equation ``L phi = -M s``
+    (L = `cotan_laplacian`, M = diag(A_i), the mean of s over the surface removed), solved
+    sparse. Each vertex moves by the tangential part of its cell's mean gradient, then by one
+    tangential vertex averaging (which smooths what the linearisation leaves), is put back on the
+    input surface (its closest point on the input triangles, `closest_points_on_mesh`), and the
+    triangulation is equiangulated. On the same window 8 iterations took the spread to 1.5 in
+    0.3 s, and the window then converged in 6,500 FIRE steps (it had ended 40,000 on its budget).
+
+    The surface is the input's piecewise-linear one, so vertices that were on a curved particle
+    end on its chords, up to ``h^2 / 8 R`` inside it: callers with particles push them out again
+    (`engine`). Vertices and faces keep their number; the positions change, so the inertia of a
+    dynamics must restart.
+
+    Args:
+      vertices: ``(V, 3)`` float positions; faces: ``(F, 3)`` int (counter-clockwise from outside).
+      iterations: Poisson steps (>= 1).
+      candidates: triangles tried per vertex by the projection (`closest_points_on_mesh`).
+      max_passes: flip passes per `equiangulate` call.
+
+    Returns:
+      ``(new_vertices (V, 3) (input dtype), new_faces (F, 3) int32, info)``, info a dict with
+      ``spread_before``, ``spread_after`` (`vertex_area_spread`) and ``n_flipped``.
+    """
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    if int(iterations) != iterations or iterations < 1:
+        raise ValueError(f"iterations must be a positive integer, got {iterations!r}")
+    v_in = check_vertices(vertices)
+    ref = np.asarray(v_in, np.float64)
+    ref_f = check_faces(faces, ref.shape[0])
+    v, f = ref.copy(), ref_f.copy()
+    nv = v.shape[0]
+    spread0 = vertex_area_spread(v, f)
+    n_flipped = 0
+    for _ in range(int(iterations)):
+        a_v, cr, area = _barycentric_vertex_areas(v, f)
+        s = a_v.mean() / a_v - 1.0
+        s -= np.sum(a_v * s) / np.sum(a_v)          # the solvability condition: mean div u = 0
+        lap = cotan_laplacian(v, f)
+        # a tiny mass term removes the constant null space; phi's constant does not matter
+        phi = spla.spsolve((lap + 1e-10 * sp.diags(a_v)).tocsc(), -a_v * s)
+        n_t = cr / (2.0 * area)[:, None]
+        grad = np.zeros_like(cr)                     # the gradient of phi on each face
+        for k in range(3):
+            opposite = v[f[:, (k + 2) % 3]] - v[f[:, (k + 1) % 3]]
+            grad += phi[f[:, k]][:, None] * np.cross(n_t, opposite) / (2.0 * area)[:, None]
+        rep = lambda x: np.repeat(x, 3, axis=0)  # noqa: E731  (face value -> its 3 corners)
+        idx = f.reshape(-1)
+        g_v = _scatter_add(idx, rep(area[:, None] * grad), nv) / np.bincount(idx, weights=rep(area),
+                                                                              minlength=nv)[:, None]
+        n_v = _scatter_add(idx, rep(cr), nv)
+        n_v /= np.linalg.norm(n_v, axis=1, keepdims=True)
+        v = v + g_v - np.einsum("ij,ij->i", g_v, n_v)[:, None] * n_v
+        v = vertex_averaging(v, f)
+        v = closest_points_on_mesh(v, ref, ref_f, candidates=candidates)
+        f, n, _ = equiangulate(v, f, max_passes=max_passes, return_info=True)
+        n_flipped += n
+    info = {"spread_before": spread0, "spread_after": vertex_area_spread(v, f), "n_flipped": n_flipped}
+    return v.astype(v_in.dtype), np.asarray(f, np.int32), info
 
 
 def fold_region(faces, bad_faces, *, rings: int = 1) -> np.ndarray:

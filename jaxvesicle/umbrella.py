@@ -59,6 +59,8 @@ class Preset:
         `UNRELAXED_REFERENCE_FACES` triangles; finer meshes get more (`remesh_blocks`).
       max_steps: the step budget per window on a mesh of at most `UNRELAXED_REFERENCE_FACES`
         triangles; with the equilibrium test finer meshes get more (`step_budget`).
+      redistribute_above: the vertex area spread above which a remesh evens out the vertex
+        density (`engine.LoopOptions.redistribute_above`; 0: never).
     """
 
     name: str
@@ -70,6 +72,7 @@ class Preset:
     f_tol: float
     remesh_every: int
     max_steps: int = 10_000
+    redistribute_above: float = 0.0
 
     def step_budget(self, n_faces: int) -> int:
         """The preset's step budget per window for a mesh of ``n_faces`` triangles.
@@ -122,10 +125,17 @@ def _mesh_scale(n_faces: int) -> int:
     return max(1, math.ceil(int(n_faces) / UNRELAXED_REFERENCE_FACES))
 
 
+REDISTRIBUTE_ABOVE = 4.0
+"""The equilibrium preset's ``redistribute_above``: above the largest vertex area spread (1.75-3.2)
+of the 108 converged single-particle windows of levels 4 and 5, which therefore never trigger it,
+and below the 11-13 of two-particle windows wrapped from the touching sphere
+(docs/landscapes_equilibrium.md)."""
+
+
 PRESETS = {
     "equilibrium": Preset("equilibrium", adhesion_rule="quad4", normal_forces=True, force_mode="autodiff",
                           route="fire", test="equilibrium", f_tol=1e-3, remesh_every=40,
-                          max_steps=40_000),
+                          max_steps=40_000, redistribute_above=REDISTRIBUTE_ABOVE),
     "paper": Preset("paper", adhesion_rule="vertex", normal_forces=False, force_mode="analytic", route="euler",
                     test="rate", f_tol=math.inf, remesh_every=5),
 }
@@ -432,7 +442,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                 remesh_every=5, remesh_min_angle=DEFAULT_REMESH_MIN_ANGLE, averaging="tangential",
                 averaging_relax=1.0, flips=True, ramp=None, repair_inverted=False,
                 f_tol=math.inf, e_tol=1e-4, chi_tol=2e-3, patience=2, test="rate", fixed_point_tol=1e-4,
-                fixed_point_cycles=2,
+                fixed_point_cycles=2, redistribute_above=0.0,
                 devices=None, batching=None, callback=None, checkpoint=None, resume=None, padding=None,
                 timings=None):
     """Run every window to convergence (or the step budget) in one batch.
@@ -479,6 +489,9 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     damaged states (measured, level 4, R_p = 0.3 outside: after 2 repairs the
     chi* = 0.6 window ended at E_b/8 pi kb = 2.00 where the unrepaired run
     stopped at 1.53; after 1 repair the chi* = 0.7 window fell back to chi = 0.30).
+    ``redistribute_above`` (0: off; the equilibrium preset's is `REDISTRIBUTE_ABOVE`): a window
+    whose vertex area spread exceeds it after a block is remeshed at once by `remesh.redistribute`
+    (`engine.LoopOptions`); the count is returned per window (``redistributions``).
     A window is remeshed every ``remesh_every`` blocks and, with
     ``remesh_min_angle > 0``, also after any block that left a triangle
     corner below that many degrees (slivers form at a moving contact line
@@ -508,7 +521,8 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
       `integrators.Fire.stall_fraction` of an Euler block, and the window stops there, not
       converged; with the equilibrium test the budget ran out with FIRE's step collapsed) or
       ``"diverged: ..."``; `engine.WindowStatus`);
-      repairs: inverted-triangle repairs, see ``repair_inverted``;
+      repairs: inverted-triangle repairs, see ``repair_inverted``; redistributions: remeshes by
+        `remesh.redistribute`, see ``redistribute_above``;
       area_strain: ``A / A0 - 1`` of the final mesh; remeshes: how many;
       max_normal_force_density: of the last block; pre_remesh_energies: the equilibrium
       test's last recorded energies (E_total + E_bias before each remesh); chi_vertex,
@@ -528,7 +542,8 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                               repair_inverted=repair_inverted, f_tol=f_tol, e_tol=e_tol, chi_tol=chi_tol,
                               patience=patience, ramp=ramp, rate_from_start=False, test=test,
                               fixed_point_tol=fixed_point_tol,
-                              fixed_point_cycles=fixed_point_cycles)  # before anything compiles
+                              fixed_point_cycles=fixed_point_cycles,
+                              redistribute_above=redistribute_above)  # before anything compiles
     terms, params = batch.terms, batch.params
     norm = float(E.energy_norm(float(np.asarray(params.kappa_b).reshape(-1)[0])))
 
@@ -565,6 +580,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
             "E_total_norm": e["E_total"] / norm, "E_bending_norm": e["E_bending"] / norm,
             "steps": int(steps[w]), "converged": status[w].converged,
             "status": str(status[w]), "repairs": int(res.repairs[w]), "remeshes": int(res.n_cycles[w]),
+            "redistributions": int(res.redistributions[w]),
             "max_normal_force_density": float(res.stats.max_normal_force_density[w]),
             "pre_remesh_energies": [float(e) for e in res.e_pre[w] if np.isfinite(e)],
             "chi_vertex": float(np.mean(np.asarray(vert[w][1]))),

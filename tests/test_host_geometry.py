@@ -55,3 +55,41 @@ def test_site_center_refuses_what_it_cannot_place():
         HG.site_center(m.vertices, m.faces, "pole", 0.3, normals=n)
     with pytest.raises(ValueError, match="needs a direction"):
         HG.site_center(m.vertices, m.faces, "outside", 0.3, normals=n)
+
+
+def test_closest_points_on_triangles_against_a_dense_sampling():
+    rng = np.random.default_rng(3)
+    n = 200
+    a, b, c = (rng.normal(size=(n, 3)) for _ in range(3))
+    p = 2 * rng.normal(size=(n, 3))    # points off the triangles, in every Voronoi region
+    q = HG.closest_points_on_triangles(p, a, b, c)
+    # every point of the triangle on a fine barycentric grid is at least as far
+    s = np.linspace(0, 1, 81)
+    u, w = np.meshgrid(s, s)
+    keep = u + w <= 1
+    u, w = u[keep], w[keep]
+    grid = a[:, None] + u[None, :, None] * (b - a)[:, None] + w[None, :, None] * (c - a)[:, None]
+    d_grid = np.linalg.norm(grid - p[:, None], axis=2).min(axis=1)
+    d = np.linalg.norm(q - p, axis=1)
+    assert (d <= d_grid + 1e-12).all()
+    assert (d_grid - d).max() < 0.05          # the grid's spacing bounds how much closer q can be
+    # q lies in the triangle: non-negative barycentric coordinates summing to one
+    m = np.stack([b - a, c - a], axis=2)
+    for k in range(n):
+        coef, *_ = np.linalg.lstsq(m[k], (q - a)[k], rcond=None)
+        assert coef.min() >= -1e-9 and coef.sum() <= 1 + 1e-9
+        np.testing.assert_allclose(a[k] + m[k] @ coef, q[k], atol=1e-9)
+
+
+def test_closest_points_on_mesh_matches_the_exhaustive_distance():
+    m = jv.icosphere(2)
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(50, 3))
+    p *= (1 + 0.05 * rng.normal(size=(50, 1))) / np.linalg.norm(p, axis=1, keepdims=True)
+    q = HG.closest_points_on_mesh(p, m.vertices, m.faces)
+    for pk, qk in zip(p, q):
+        assert np.linalg.norm(qk - pk) == pytest.approx(HG.point_surface_distance(m.vertices, m.faces, pk),
+                                                        abs=1e-12)
+    np.testing.assert_allclose(HG.closest_points_on_mesh(m.vertices, m.vertices, m.faces), m.vertices, atol=1e-12)
+    with pytest.raises(ValueError, match="candidates"):
+        HG.closest_points_on_mesh(p, m.vertices, m.faces, candidates=0)

@@ -489,3 +489,66 @@ def test_vertex_averaging_face_weights_are_a_density_on_the_areas():
     for bad in (ones[:-1], -ones, np.full(len(f), np.nan)):
         with pytest.raises(ValueError, match="face_weights"):
             remesh.vertex_averaging(x, f, face_weights=bad)
+
+
+# --------------------------------------------------------------------------
+# Redistribution: an even vertex density over the same surface
+
+
+def polar_squeezed_sphere(level):
+    """A unit icosphere whose vertices slide to polar angle pi (theta / pi)^2: crowded at the
+    north pole (cells shrink to nothing), sparse at the south (four times the area). A smooth
+    one-to-one map of the sphere onto itself, so no triangle inverts."""
+    m = icosphere(level)
+    v = m.vertices
+    theta, phi = np.arccos(np.clip(v[:, 2], -1, 1)), np.arctan2(v[:, 1], v[:, 0])
+    t = np.pi * (theta / np.pi) ** 2
+    return np.stack([np.sin(t) * np.cos(phi), np.sin(t) * np.sin(phi), np.cos(t)], axis=1), m.faces
+
+
+def test_vertex_area_spread_is_the_largest_third_of_face_areas_over_the_median():
+    v, f = polar_squeezed_sphere(2)
+    a = np.zeros(len(v))
+    for tri in f:     # vertex by vertex: a third of each face's area to each of its corners
+        area = 0.5 * np.linalg.norm(np.cross(v[tri[1]] - v[tri[0]], v[tri[2]] - v[tri[0]]))
+        a[tri] += area / 3
+    assert remesh.vertex_area_spread(v, f) == pytest.approx(a.max() / np.median(a), rel=1e-12)
+    m = icosphere(0)   # the icosahedron: every vertex alike
+    assert remesh.vertex_area_spread(m.vertices, m.faces) == pytest.approx(1.0, rel=1e-12)
+
+
+def test_cotan_laplacian_is_symmetric_kills_constants_and_gives_the_area():
+    v, f = jittered_sphere(2)
+    L = remesh.cotan_laplacian(v, f)
+    assert L.shape == (len(v), len(v))
+    assert abs(L - L.T).max() < 1e-12
+    np.testing.assert_allclose(L @ np.ones(len(v)), 0.0, atol=1e-12)
+    # the Dirichlet energy of the coordinates: |grad x|^2 + |grad y|^2 + |grad z|^2 = 2 on every
+    # face, so trace(X^T L X) is twice the area, exactly for the piecewise-linear surface
+    assert np.trace(v.T @ (L @ v)) == pytest.approx(2 * remesh.mesh_quality(v, f)["area"], rel=1e-12)
+
+
+def test_redistribute_evens_out_the_density_on_the_same_surface():
+    v, f = polar_squeezed_sphere(3)
+    before = remesh.vertex_area_spread(v, f)
+    assert before > 5
+    w, g, info = remesh.redistribute(v, f)
+    assert info["spread_before"] == pytest.approx(before)
+    assert info["spread_after"] == pytest.approx(remesh.vertex_area_spread(w, g))
+    assert info["spread_after"] < 1.6           # a fresh icosphere of the level: 1.20
+    assert_healthy(w, g, f.shape[0])
+    r = np.linalg.norm(w, axis=1)
+    # on the input triangles, all inscribed in the unit sphere: no point of them lies outside it,
+    # nor nearer the centre than the nearest of their planes
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    plane = np.einsum("ij,ij->i", n / np.linalg.norm(n, axis=1, keepdims=True), v[f[:, 0]])
+    assert r.max() <= 1.0 + 1e-12 and r.min() >= plane.min() - 1e-12
+    assert r.min() < 0.999                      # (the projection is not onto the sphere)
+    assert w.dtype == v.dtype and g.dtype == np.int32
+
+
+def test_redistribute_refuses_bad_iterations():
+    m = icosphere(1)
+    for bad in (0, 1.5, -2):
+        with pytest.raises(ValueError, match="iterations must be a positive integer"):
+            remesh.redistribute(m.vertices, m.faces, iterations=bad)
