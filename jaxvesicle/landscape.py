@@ -33,11 +33,13 @@ __all__ = ["landscape_complete",
 
 LANDSCAPE_COLUMNS = ["chi_target", "chi", "E_total", "E_bending", "E_area", "E_volume", "E_adhesion",
                      "E_bias", "E_total_norm", "E_bending_norm", "steps", "converged", "status", "repairs",
-                     "area_strain", "chi_vertex", "E_adhesion_vertex", "max_normal_force_density", "remeshes"]
+                     "area_strain", "chi_vertex", "E_adhesion_vertex", "max_normal_force_density", "remeshes",
+                     "redistributions"]
 """Columns of landscape.csv (E_total excludes the bias; *_norm divide by 8 pi kappa_b).
 ``chi`` and ``E_adhesion`` are by the run's adhesion rule; ``chi_vertex`` and
 ``E_adhesion_vertex`` by eq. (14) on the same final mesh (equal under ``adhesion = "vertex"``);
-``max_normal_force_density`` is max |f.n|/A_i of the last block; ``remeshes`` how many the window had."""
+``max_normal_force_density`` is max |f.n|/A_i of the last block; ``remeshes`` how many the window had,
+``redistributions`` how many of them evened out the vertex density (``redistribute_above``)."""
 
 DEFAULTS = dataclasses.asdict(LandscapeConfig())
 """The embedded default job, `config.LandscapeConfig`'s defaults as a dict (its fields say

@@ -172,3 +172,46 @@ def test_balanced_slots_deals_the_running_windows_evenly():
     assert balanced_slots(np.array([True, True, False, False]), 2).tolist() == [0, 2, 1, 3]
     with pytest.raises(ValueError, match="do not split"):
         balanced_slots(np.ones(5, bool), 2)
+
+
+def test_a_window_is_redistributed_when_its_vertex_area_spread_exceeds_the_threshold():
+    """LoopOptions.redistribute_above: a window is remeshed by remesh.redistribute after exactly
+    the blocks that leave it running with a vertex area spread above the threshold (replayed here
+    from the block reports); a threshold no state reaches changes nothing, to the bit."""
+    from jaxvesicle import remesh as R
+
+    b = _window_batch(2)
+    runs = {}
+    for thr in (0.0, 1e6, 1.1):
+        expect, seen = np.zeros(2, int), []
+
+        def on_block(rep, expect=expect, thr=thr):
+            for w in range(2):
+                if thr and rep.status[w].running and R.vertex_area_spread(np.asarray(rep.state.x)[w],
+                                                                          rep.faces[w]) > thr:
+                    expect[w] += 1
+        opts = engine.LoopOptions(block_steps=20, max_steps=160, remesh_every=4, e_tol=0.0, ramp=0.1,
+                                  rate_from_start=False, redistribute_above=thr)
+        res = engine.run_loop(I.FIRE, b.state, np.asarray(b.faces), b.params, b.terms, b.targets, opts,
+                              batching="map", on_block=on_block, checkpoint=seen.append)
+        runs[thr] = (res, expect, seen)
+    r0, r_big, r_low = runs[0.0][0], runs[1e6][0], runs[1.1][0]
+    np.testing.assert_array_equal(r0.redistributions, [0, 0])
+    np.testing.assert_array_equal(r_big.redistributions, [0, 0])
+    np.testing.assert_array_equal(np.asarray(r0.state.x), np.asarray(r_big.state.x))
+    assert "redistributions" not in runs[0.0][2][-1] and "redistributions" in runs[1e6][2][-1]
+    expect = runs[1.1][1]
+    assert expect.sum() > 0
+    np.testing.assert_array_equal(r_low.redistributions, expect)
+    np.testing.assert_array_equal(runs[1.1][2][-1]["redistributions"], expect)
+    assert np.abs(np.asarray(r_low.state.x) - np.asarray(r0.state.x)).max() > 1e-3
+
+
+def test_redistribution_options_are_checked():
+    for bad in (1.0, 0.5, -1.0, float("inf"), True):
+        with pytest.raises(ValueError, match="redistribute_above must be 0"):
+            engine.LoopOptions(redistribute_above=bad)
+    with pytest.raises(ValueError, match="not offered with flips='metropolis'"):
+        engine.LoopOptions(redistribute_above=4.0, flips="metropolis")
+    assert U.PRESETS["equilibrium"].redistribute_above == U.REDISTRIBUTE_ABOVE == 4.0
+    assert U.PRESETS["paper"].redistribute_above == 0.0
