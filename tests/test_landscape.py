@@ -270,3 +270,19 @@ def test_the_averaging_fraction_is_checked():
     for bad in (0, -1.0, 1.5, True):
         with pytest.raises(ValueError, match="averaging_relax"):
             LandscapeConfig(averaging_relax=bad)
+
+
+def test_the_redistribution_threshold_comes_from_the_preset_and_is_checked():
+    """--redistribute-above: the preset's when not given (equilibrium 4, paper 0: never), stored
+    as given, refused at 1 or below (but 0), and passed from the command line to the config."""
+    from jaxvesicle import cli
+
+    assert LandscapeConfig().redistribute_above == 4.0
+    assert LandscapeConfig(preset="paper").redistribute_above == 0.0
+    assert LandscapeConfig(redistribute_above=0).redistribute_above == 0.0
+    assert LandscapeConfig(preset="paper", redistribute_above=6).redistribute_above == 6.0
+    for bad in (1.0, 0.5, -3.0, float("nan"), True, "4"):
+        with pytest.raises(ValueError, match="redistribute_above must be 0"):
+            LandscapeConfig(redistribute_above=bad)
+    args = cli.build_parser().parse_args(["landscape", "--redistribute-above", "2.5"])
+    assert args.redistribute_above == 2.5
