@@ -584,6 +584,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="remesh a window whose largest vertex area exceeds SPREAD times the median by letting "
                          "the vertices flow to an even density (remesh.redistribute; 0: never) [dimensionless]; "
                          + by_preset(lambda pr: f"{pr.redistribute_above:g}"))
+    lo.add_argument("--neighbour-restarts", dest="neighbour_restarts", type=int, metavar="N",
+                    help="rounds in which each window that did not converge runs again from the end state of "
+                         "the nearest converged window in chi* (0: none); "
+                         + by_preset(lambda pr: f"{pr.neighbour_restarts}"))
     lo.add_argument("--k-chi", type=float, help=f"umbrella stiffness [energy]; default {LD['k_chi']}")
     lo.add_argument("--e-tol", type=float, help=f"energy-rate tolerance [1/time]; default {LD['e_tol']}")
     lo.add_argument("--ramp", type=float,

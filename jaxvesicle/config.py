@@ -230,6 +230,13 @@ class LandscapeConfig:
     `umbrella.REDISTRIBUTE_ABOVE`: two-particle windows wrapped from the touching sphere stretch
     their membrane over the particles and otherwise never settle; the single-particle windows of
     levels 4 and 5 stay below it; paper 0)."""
+    neighbour_restarts: int | None = None
+    """Rounds of restarts (>= 0): after the windows end, each one that did not converge runs
+    again, with a fresh step budget, from the end state of the nearest converged window in chi*
+    (the lower on a tie): its mesh, triangulation and particle centres. None: the preset's
+    (equilibrium 1, paper 0). Measured on the two-particle windows (body frame, level 4;
+    docs/landscapes_equilibrium.md). A single-particle landscape whose windows all converge never
+    restarts."""
     k_chi: float = DEFAULT_K_CHI
     """Umbrella stiffness k_chi of E_bias = k_chi/2 (chi - chi*)^2 (energy)."""
     u: float = 2.0
@@ -326,7 +333,8 @@ class LandscapeConfig:
                             ("test", pre.test), ("f_tol", pre.f_tol), ("force_mode", pre.force_mode),
                             ("route", pre.route), ("remesh_every", pre.remesh_blocks(20 * 4 ** self.level)),
                             ("max_steps", pre.step_budget(20 * 4 ** self.level)),
-                            ("redistribute_above", pre.redistribute_above)):
+                            ("redistribute_above", pre.redistribute_above),
+                            ("neighbour_restarts", pre.neighbour_restarts)):
             if getattr(self, name) is None:
                 object.__setattr__(self, name, value)
         _choice(self, "adhesion", ADHESION_RULES)
@@ -382,6 +390,11 @@ class LandscapeConfig:
             raise ValueError(f"redistribute_above must be 0 (never) or a vertex area spread > 1, got {r!r}. "
                              f"Fix: e.g. redistribute_above=4")
         object.__setattr__(self, "redistribute_above", float(r))
+        n = self.neighbour_restarts
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+            raise ValueError(f"neighbour_restarts must be an integer >= 0 (rounds of restarts), got {n!r}. "
+                             f"Fix: e.g. neighbour_restarts=1")
+        object.__setattr__(self, "neighbour_restarts", int(n))
         _number(self, "averaging_relax")
         if self.averaging_relax > 1.0:
             raise ValueError(f"averaging_relax must lie in (0, 1], got {self.averaging_relax!r}. Fix: e.g. "

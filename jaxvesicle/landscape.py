@@ -27,21 +27,28 @@ from .driver import relax_checkpoint_keys
 from .dynamics import ENERGY_NAMES
 from .engine import STATS_NAMES
 
-__all__ = ["landscape_complete",
+__all__ = ["landscape_complete", "NOT_RESTARTED",
            "device_slots", "LANDSCAPE_COLUMNS", "TWO_PARTICLE_COLUMNS", "ONE_PARTICLE_COLUMNS", "DEFAULTS", "LandscapeConfig",
            "parse_targets", "run_landscape"]
 
 LANDSCAPE_COLUMNS = ["chi_target", "chi", "E_total", "E_bending", "E_area", "E_volume", "E_adhesion",
                      "E_bias", "E_total_norm", "E_bending_norm", "steps", "converged", "status", "repairs",
                      "area_strain", "chi_vertex", "E_adhesion_vertex", "max_normal_force_density", "remeshes",
-                     "redistributions"]
+                     "redistributions", "restarted_from"]
 """Columns of landscape.csv (E_total excludes the bias; *_norm divide by 8 pi kappa_b).
 ``chi`` and ``E_adhesion`` are by the run's adhesion rule; ``chi_vertex`` and
 ``E_adhesion_vertex`` by eq. (14) on the same final mesh (equal under ``adhesion = "vertex"``);
 ``max_normal_force_density`` is max |f.n|/A_i of the last block; ``remeshes`` how many the window had,
-``redistributions`` how many of them evened out the vertex density (``redistribute_above``)."""
+``redistributions`` how many of them evened out the vertex density (``redistribute_above``);
+``restarted_from`` the chi* of the converged window whose end state the window was restarted from
+(``neighbour_restarts``; NaN: not restarted), with ``steps``, ``remeshes``, ``redistributions``
+and ``repairs`` then the sums over both runs."""
 
 DEFAULTS = dataclasses.asdict(LandscapeConfig())
+
+NOT_RESTARTED = float("nan")
+"""``restarted_from`` of a window that was not restarted (one float object, so that two tables of
+the same run compare equal in Python, as NaN != NaN)."""
 """The embedded default job, `config.LandscapeConfig`'s defaults as a dict (its fields say
 what each option means): R_p = 0.3 outside, level 4, chi* = 0.1 .. 0.9, one particle."""
 
@@ -195,12 +202,13 @@ def _run_landscape(out, config, resume, devices, progress, timings) -> list:
     if resume and pad != stored_pad:
         raise ValueError(f"--resume: {h5} was run with {stored_pad} padding windows for its devices, this "
                          f"call needs {pad}: resume on the same number of devices (--devices)")
-    batch = make(run_targets, radius=config.radius, side=config.side, level=config.level, u=config.u,
+    model = dict(radius=config.radius, side=config.side, level=config.level, u=config.u,
                  rho=config.rho, k_chi=config.k_chi, force_mode=config.force_mode, dtype=dtype,
                  adhesion_rule=config.adhesion, normal_forces=config.forces == "normal",
                  kappa_a=config.kappa_a,
                  **({"start": config.start} if n_part == 1 else _two_particle_options(config)),
                  **({} if config.dt is None else {"dt": config.dt}))
+    batch = make(run_targets, **model)
     if resume:
         _check_stored_shapes(h5, state, batch, dtype)
     timings["setup_s"] = time.perf_counter() - t_setup
@@ -224,18 +232,24 @@ def _run_landscape(out, config, resume, devices, progress, timings) -> list:
         io.write_run(h5, meta, arrays, history, columns=energy_columns)
         last["arrays"] = arrays
 
+    loop_kw = dict(route=config.route, block_steps=config.block_steps, max_steps=config.max_steps,
+                   remesh_every=config.remesh_every, averaging_relax=config.averaging_relax, e_tol=config.e_tol,
+                   redistribute_above=config.redistribute_above, ramp=config.ramp, test=config.test,
+                   f_tol=config.f_tol, repair_inverted=config.repair_inverted, devices=devices)
     rows = umbrella.run_windows(
-        batch, route=config.route, block_steps=config.block_steps, max_steps=config.max_steps,
-        remesh_every=config.remesh_every, averaging_relax=config.averaging_relax, e_tol=config.e_tol,
-        redistribute_above=config.redistribute_above,
-        ramp=config.ramp, test=config.test,
-        f_tol=config.f_tol,
-        repair_inverted=config.repair_inverted, devices=devices,
+        batch, **loop_kw,
         callback=None if progress is None else (lambda info: progress(_in_target_order(info, slot_of))),
         checkpoint=checkpoint, resume=state, padding=order >= len(targets), timings=timings)
-    t_out = time.perf_counter()
     slot_rows = rows
     rows = [rows[slot_of[i]] for i in range(len(targets))]  # target order, without the padding windows
+    for r in rows:
+        r["restarted_from"] = NOT_RESTARTED
+    for _ in range(config.neighbour_restarts):
+        if not _restart_from_neighbours(rows, targets, make, model, loop_kw, n_dev, progress, timings):
+            break
+    for i in range(len(targets)):
+        slot_rows[slot_of[i]] = rows[i]
+    t_out = time.perf_counter()
     if n_part == 1:
         for r in rows:
             r.update(zip(ONE_PARTICLE_COLUMNS, map(float, np.asarray(r["centers"])[0])))
@@ -267,6 +281,51 @@ def _run_landscape(out, config, resume, devices, progress, timings) -> list:
         _thermal_stage(out, h5, config, meta, tb, table, history, slot_of, order >= len(targets), devices,
                        progress, resume=None, start_block=len(history))
     return table
+
+
+def _restart_from_neighbours(rows, targets, make, model, loop_kw, n_dev, progress, timings) -> bool:
+    """One round of `LandscapeConfig.neighbour_restarts`: every window of ``rows`` (target order)
+    that did not converge runs again from the end state of the nearest converged window in chi*
+    (the lower on a tie), with a fresh step budget; its row is replaced in place, with
+    ``restarted_from`` the neighbour's chi* and the steps, remeshes, redistributions and repairs of
+    both runs added. Returns False when there is nothing to restart (all converged, or none).
+
+    Not checkpointed: a resume finds the first run finished and runs the round again (the same
+    windows from the same states, so the same result)."""
+    import jax.numpy as jnp
+
+    from .dynamics import State
+
+    todo = [i for i, r in enumerate(rows) if not r["converged"]]
+    done = [i for i, r in enumerate(rows) if r["converged"]]
+    if not todo or not done:
+        return False
+    src = {i: min(done, key=lambda j: (abs(targets[j] - targets[i]), targets[j] > targets[i])) for i in todo}
+    pad = (-len(todo)) % max(n_dev, 1)
+    slot_of = device_slots(len(todo) + pad, n_dev)
+    order = np.argsort(slot_of)
+    run = [(todo + [todo[-1]] * pad)[k] for k in order]     # the window (row index) in each slot
+    sub = make([targets[i] for i in run], **model)
+    dtype = sub.state.x.dtype
+    starts = [rows[src[i]] for i in run]
+    sub = dataclasses.replace(
+        sub, state=State(x=jnp.asarray(np.stack([r["x"] for r in starts]), dtype),
+                         centers=jnp.asarray(np.stack([r["centers"] for r in starts]), dtype),
+                         step=jnp.zeros((len(run),), sub.state.step.dtype), time=jnp.zeros((len(run),), dtype)),
+        faces=np.stack([np.asarray(r["faces"], np.int32) for r in starts]))
+    t = {}
+    new = umbrella.run_windows(
+        sub, **loop_kw, padding=order >= len(todo), timings=t,
+        callback=None if progress is None else (lambda info: progress(_in_target_order(info, slot_of))))
+    for k, v in t.items():
+        timings[k] = timings.get(k, 0.0) + v
+    for k, i in enumerate(todo):
+        r, old = new[slot_of[k]], rows[i]
+        r["restarted_from"] = float(targets[src[i]])
+        for name in ("steps", "remeshes", "redistributions", "repairs"):
+            r[name] += old[name]
+        rows[i] = r
+    return True
 
 
 THERMAL_UNITS = {"thermal_samples": "mixed (columns: step, chi, energies, area, volume)", "thermal_counts": "1",

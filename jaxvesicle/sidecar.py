@@ -31,7 +31,7 @@ UNITS_NOTE = ("reduced units: lengths in the units of the vertices (R_v = 1 in t
               "the euler route, fictitious for fire and precond); *_norm energies are divided by 8 pi kappa_b")
 """What the units of a sidecar mean (its ``units`` entry)."""
 
-UNITS = {"remeshes": "count", "redistributions": "count", "chi_vertex": "dimensionless", "status": "text", "task": "text", "radius": "length",
+UNITS = {"remeshes": "count", "redistributions": "count", "restarted_from": "dimensionless", "chi_vertex": "dimensionless", "status": "text", "task": "text", "radius": "length",
          "side": "text", "u": "dimensionless", "level": "index", "F": "energy", "dF": "energy",
          "F_norm": "dimensionless", "chi_mean": "dimensionless", "chi_std": "dimensionless", "n_samples": "count",
          "g": "dimensionless", "tau": "time", "ess": "count", "E_area_mean": "energy", "E_volume_mean": "energy"}
@@ -65,6 +65,8 @@ DESCRIPTIONS = {
     "status": "converged, step budget, stalled (FIRE's step collapsed), diverged: cause, or stopped: cause",
     "repairs": "inverted-triangle repairs by a remesh (--repair-inverted)",
     "redistributions": "remeshes that let the vertices flow to an even density (--redistribute-above)",
+    "restarted_from": "chi* of the converged window whose end state this one restarted from (--neighbour-restarts; "
+                      "NaN: not restarted)",
     "area_strain": "A / A0 - 1 of the final mesh",
     "chi_vertex": "chi by the vertex rule of eq. (14) on the same final mesh",
     "E_adhesion_vertex": "E_adhesion by the vertex rule of eq. (14) on the same final mesh",

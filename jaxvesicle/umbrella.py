@@ -61,6 +61,8 @@ class Preset:
         triangles; with the equilibrium test finer meshes get more (`step_budget`).
       redistribute_above: the vertex area spread above which a remesh evens out the vertex
         density (`engine.LoopOptions.redistribute_above`; 0: never).
+      neighbour_restarts: rounds in which the landscape job restarts each window that did not
+        converge from its nearest converged neighbour's end state (`LandscapeConfig`).
     """
 
     name: str
@@ -73,6 +75,7 @@ class Preset:
     remesh_every: int
     max_steps: int = 10_000
     redistribute_above: float = 0.0
+    neighbour_restarts: int = 0
 
     def step_budget(self, n_faces: int) -> int:
         """The preset's step budget per window for a mesh of ``n_faces`` triangles.
@@ -135,7 +138,7 @@ and below the 11-13 of two-particle windows wrapped from the touching sphere
 PRESETS = {
     "equilibrium": Preset("equilibrium", adhesion_rule="quad4", normal_forces=True, force_mode="autodiff",
                           route="fire", test="equilibrium", f_tol=1e-3, remesh_every=40,
-                          max_steps=40_000, redistribute_above=REDISTRIBUTE_ABOVE),
+                          max_steps=40_000, redistribute_above=REDISTRIBUTE_ABOVE, neighbour_restarts=1),
     "paper": Preset("paper", adhesion_rule="vertex", normal_forces=False, force_mode="analytic", route="euler",
                     test="rate", f_tol=math.inf, remesh_every=5),
 }

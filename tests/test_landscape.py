@@ -286,3 +286,74 @@ def test_the_redistribution_threshold_comes_from_the_preset_and_is_checked():
             LandscapeConfig(redistribute_above=bad)
     args = cli.build_parser().parse_args(["landscape", "--redistribute-above", "2.5"])
     assert args.redistribute_above == 2.5
+
+
+def test_windows_that_did_not_converge_restart_from_their_nearest_converged_neighbour(tmp_path, monkeypatch):
+    """neighbour_restarts: the second run gets exactly the windows that did not converge, each
+    started from the end state (mesh, faces, centre) of the nearest converged window in chi*, the
+    lower on a tie; its rows replace theirs with the steps etc. of both runs added and
+    ``restarted_from`` set. umbrella.run_windows is stubbed: each call's end states are its start
+    states scaled by a per-call factor, so that where a start came from can be read off."""
+    from jaxvesicle import landscape, umbrella
+
+    calls, good = [], [0.2, 0.5]
+
+    def fake(batch, **kw):
+        n = len(calls)
+        x = np.asarray(batch.state.x) * (1.0 + 0.01 * (n + 1))
+        calls.append({"targets": np.asarray(batch.targets)[:, 0].copy(), "x": np.asarray(batch.state.x).copy(),
+                      "faces": np.asarray(batch.faces).copy(), "padding": kw.get("padding")})
+        rows = []
+        for w, t in enumerate(np.asarray(batch.targets)[:, 0]):
+            ok = n > 0 or round(t, 3) in good             # the first run converges chi* in good
+            rows.append({"chi_target": float(t), "chi": float(t), "E_total": 1.0, "E_bending": 1.0, "E_area": 0.0,
+                         "E_volume": 0.0, "E_adhesion": 0.0, "E_bias": 0.0, "E_total_norm": 1.0,
+                         "E_bending_norm": 1.0, "steps": 100 * (n + 1), "converged": ok,
+                         "status": "converged" if ok else "step budget", "repairs": n, "area_strain": 0.0,
+                         "chi_vertex": float(t), "E_adhesion_vertex": 0.0, "max_normal_force_density": 0.0,
+                         "remeshes": 2 + n, "redistributions": n, "x": x[w],
+                         "faces": np.asarray(batch.faces)[w], "centers": np.asarray(batch.state.centers)[w]})
+        return rows
+
+    monkeypatch.setattr(umbrella, "run_windows", fake)
+    cfg = LandscapeConfig(level=2, targets="0.1,0.2,0.3,0.4,0.5,0.6", max_steps=200)
+    assert cfg.neighbour_restarts == 1                              # the equilibrium preset's
+    table = landscape.run_landscape(str(tmp_path / "run"), cfg)
+    assert len(calls) == 2
+    first, second = calls
+    np.testing.assert_allclose(second["targets"], [0.1, 0.3, 0.4, 0.6])
+    # nearest converged: 0.1 -> 0.2, 0.3 -> 0.2, 0.4 -> 0.5, 0.6 -> 0.5
+    src = {0.1: 0.2, 0.3: 0.2, 0.4: 0.5, 0.6: 0.5}
+    idx = {round(t, 3): w for w, t in enumerate(first["targets"])}
+    for w, t in enumerate(second["targets"]):
+        k = idx[src[round(t, 3)]]
+        np.testing.assert_allclose(second["x"][w], first["x"][k] * 1.01, rtol=1e-12)
+        np.testing.assert_array_equal(second["faces"][w], first["faces"][k])
+    by_t = {round(r["chi_target"], 3): r for r in table}
+    for t, s in src.items():
+        r = by_t[t]
+        assert r["restarted_from"] == pytest.approx(s) and r["steps"] == 300 and r["remeshes"] == 5
+        assert r["redistributions"] == 1 and r["repairs"] == 1 and r["converged"]
+    assert np.isnan(by_t[0.2]["restarted_from"]) and by_t[0.2]["steps"] == 100
+    # a tie (0.375 between 0.25 and 0.5, exact in binary) goes to the lower neighbour
+    calls.clear()
+    good[:] = [0.25, 0.5]
+    landscape.run_landscape(str(tmp_path / "tie"), LandscapeConfig(level=2, targets="0.25,0.375,0.5",
+                                                                   max_steps=200))
+    np.testing.assert_allclose(calls[1]["targets"], [0.375])
+    k = list(np.round(calls[0]["targets"], 3)).index(0.25)
+    np.testing.assert_allclose(calls[1]["x"][0], calls[0]["x"][k] * 1.01, rtol=1e-12)
+    # no restarts asked for, or no converged window: one run
+    calls.clear()
+    good[:] = []
+    landscape.run_landscape(str(tmp_path / "none"), LandscapeConfig(level=2, targets="0.1,0.2", max_steps=200))
+    assert len(calls) == 1
+    calls.clear()
+    good[:] = [0.2]
+    landscape.run_landscape(str(tmp_path / "off"), LandscapeConfig(level=2, targets="0.1,0.2,0.3", max_steps=200,
+                                                                   neighbour_restarts=0))
+    assert len(calls) == 1
+    for bad in (-1, 1.5, True, "1"):
+        with pytest.raises(ValueError, match="neighbour_restarts must be an integer >= 0"):
+            LandscapeConfig(neighbour_restarts=bad)
+    assert LandscapeConfig(preset="paper").neighbour_restarts == 0
