@@ -586,7 +586,7 @@ def build_parser() -> argparse.ArgumentParser:
                          + by_preset(lambda pr: f"{pr.redistribute_above:g}"))
     lo.add_argument("--neighbour-restarts", dest="neighbour_restarts", type=int, metavar="N",
                     help="rounds in which each window that did not converge runs again from the end state of "
-                         "the nearest converged window in chi* (0: none); "
+                         "the nearest converged window in chi* (0: none) [rounds]; "
                          + by_preset(lambda pr: f"{pr.neighbour_restarts}"))
     lo.add_argument("--k-chi", type=float, help=f"umbrella stiffness [energy]; default {LD['k_chi']}")
     lo.add_argument("--e-tol", type=float, help=f"energy-rate tolerance [1/time]; default {LD['e_tol']}")
