@@ -175,8 +175,9 @@ class LoopOptions:
       redistribute_above: a window whose mesh has a vertex area above this many times the median
         (`remesh.vertex_area_spread`, checked after every block) is remeshed at once, by
         `remesh.redistribute` (the vertices flow along the surface to an even density) instead of
-        `remesh.regularize`; 0 (default): never. The count is `LoopResult.redistributions`. Not
-        with ``flips="metropolis"``. Where the membrane is stretched over a particle faster than
+        `remesh.regularize`; 0 (default): never. The count is `LoopResult.redistributions`; a mesh
+        the redistribution stops on (a degenerate triangle: its ``info["stopped"]``) gets
+        `remesh.regularize` instead and is not counted. Not with ``flips="metropolis"``. Where the membrane is stretched over a particle faster than
         the one-ring averaging evens it out (two particles wrapped from the touching sphere:
         spread 11-13), the windows otherwise never settle (docs/landscapes_equilibrium.md).
     """
@@ -743,8 +744,10 @@ def _remesh(carry, faces, status, repair, request, n_inverted, integrator, param
             if opts.averaging not in (None, "none"):
                 new_x[w] = R.vertex_averaging(new_x[w], new_f[w], mode=opts.averaging, relax=opts.averaging_relax)
                 new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w])
-        elif stretched[w]:   # an uneven vertex density: the vertices flow to an even one
-            new_x[w], new_f[w], info = R.redistribute(xs[w], faces[w])
+        elif stretched[w] and (red := R.redistribute(xs[w], faces[w]))[2]["stopped"] is None:
+            # an uneven vertex density: the vertices flowed to an even one (a mesh the redistribution
+            # cannot take, with a degenerate triangle, gets the regular remesh below and is not counted)
+            new_x[w], new_f[w], info = red
             loop["n_flipped"][w] += info["n_flipped"]
             loop["redistributions"][w] += 1
             new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w])

@@ -574,7 +574,9 @@ def redistribute(vertices, faces, *, iterations: int = 8, candidates: int = 8, m
 
     Returns:
       ``(new_vertices (V, 3) (input dtype), new_faces (F, 3) int32, info)``, info a dict with
-      ``spread_before``, ``spread_after`` (`vertex_area_spread`) and ``n_flipped``.
+      ``spread_before``, ``spread_after`` (`vertex_area_spread`), ``n_flipped`` and ``stopped``:
+      None, or why the iterations stopped early (a degenerate triangle, or a step that is not
+      finite), the mesh then being the last good one (the input if that was the first step).
     """
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
@@ -587,9 +589,14 @@ def redistribute(vertices, faces, *, iterations: int = 8, candidates: int = 8, m
     v, f = ref.copy(), ref_f.copy()
     nv = v.shape[0]
     spread0 = vertex_area_spread(v, f)
-    n_flipped = 0
-    for _ in range(int(iterations)):
+    n_flipped, stopped = 0, None
+    for it in range(int(iterations)):
         a_v, cr, area = _barycentric_vertex_areas(v, f)
+        longest = np.max(np.stack([np.sum((v[f[:, k]] - v[f[:, (k + 1) % 3]]) ** 2, axis=1) for k in range(3)]),
+                         axis=0)
+        if np.any(2.0 * area <= DEGENERATE_TOL * longest):
+            stopped = f"iteration {it + 1}: a degenerate (zero-area) triangle; the mesh is returned as it was then"
+            break
         s = a_v.mean() / a_v - 1.0
         s -= np.sum(a_v * s) / np.sum(a_v)          # the solvability condition: mean div u = 0
         lap = cotan_laplacian(v, f)
@@ -606,12 +613,16 @@ def redistribute(vertices, faces, *, iterations: int = 8, candidates: int = 8, m
                                                                               minlength=nv)[:, None]
         n_v = _scatter_add(idx, rep(cr), nv)
         n_v /= np.linalg.norm(n_v, axis=1, keepdims=True)
-        v = v + g_v - np.einsum("ij,ij->i", g_v, n_v)[:, None] * n_v
-        v = vertex_averaging(v, f)
+        step = g_v - np.einsum("ij,ij->i", g_v, n_v)[:, None] * n_v
+        if not np.isfinite(step).all():
+            stopped = f"iteration {it + 1}: the Poisson step is not finite; the mesh is returned as it was then"
+            break
+        v = vertex_averaging(v + step, f)
         v = closest_points_on_mesh(v, ref, ref_f, candidates=candidates)
         f, n, _ = equiangulate(v, f, max_passes=max_passes, return_info=True)
         n_flipped += n
-    info = {"spread_before": spread0, "spread_after": vertex_area_spread(v, f), "n_flipped": n_flipped}
+    info = {"spread_before": spread0, "spread_after": vertex_area_spread(v, f), "n_flipped": n_flipped,
+            "stopped": stopped}
     return v.astype(v_in.dtype), np.asarray(f, np.int32), info
 
 

@@ -552,3 +552,16 @@ def test_redistribute_refuses_bad_iterations():
     for bad in (0, 1.5, -2):
         with pytest.raises(ValueError, match="iterations must be a positive integer"):
             remesh.redistribute(m.vertices, m.faces, iterations=bad)
+
+
+def test_redistribute_stops_on_a_degenerate_triangle_and_says_so():
+    m = icosphere(2)
+    v = m.vertices.copy()
+    a, b, c = m.faces[0]
+    v[c] = 0.5 * (v[a] + v[b])          # a flat triangle: its cotangents are infinite
+    w, g, info = remesh.redistribute(v, m.faces)
+    assert info["stopped"].startswith("iteration 1: a degenerate (zero-area) triangle")
+    np.testing.assert_array_equal(w, v)
+    np.testing.assert_array_equal(g, m.faces)
+    v, f = polar_squeezed_sphere(2)
+    assert remesh.redistribute(v, f)[2]["stopped"] is None
