@@ -384,12 +384,9 @@ class LandscapeConfig:
                              "through the adhesion forces, scaled by 1 - k_chi (chi - chi*) / (4 pi U R_p^2), "
                              "which U = u kappa_b / R_p^2 = 0 makes infinite. Fix: u > 0 (Table 1: 2)")
         _number(self, "rho")
-        r = self.redistribute_above
-        if isinstance(r, bool) or not (isinstance(r, (int, float, np.integer, np.floating)) and math.isfinite(r)
-                                       and (r == 0 or r > 1)):
-            raise ValueError(f"redistribute_above must be 0 (never) or a vertex area spread > 1, got {r!r}. "
-                             f"Fix: e.g. redistribute_above=4")
-        object.__setattr__(self, "redistribute_above", float(r))
+        from .engine import check_redistribute_above
+
+        object.__setattr__(self, "redistribute_above", check_redistribute_above(self.redistribute_above))
         n = self.neighbour_restarts
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
             raise ValueError(f"neighbour_restarts must be an integer >= 0 (rounds of restarts), got {n!r}. "

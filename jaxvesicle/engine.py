@@ -61,7 +61,7 @@ from . import flips as FL
 from . import remesh as R
 from .checks import check_run_options
 
-__all__ = ["Status", "WindowStatus", "LoopOptions", "BlockReport", "LoopResult", "run_loop", "batched_block",
+__all__ = ["Status", "WindowStatus", "LoopOptions", "check_redistribute_above", "BlockReport", "LoopResult", "run_loop", "batched_block",
            "window_placer", "window", "default_batching", "BATCHINGS", "push_out_of_particles",
            "ramped_targets", "energy_terms_jit", "STATS_NAMES", "balanced_slots", "LOOP_TIMINGS", "FLIP_MODES",
            "metropolis_flip_sweep", "flip_rng", "FLIP_SUBSWEEP", "check_metropolis_params"]
@@ -235,13 +235,20 @@ class LoopOptions:
             raise ValueError(f"flip_sweeps must be a positive number (proposals per edge), got {self.flip_sweeps!r}")
         if isinstance(self.flip_seed, bool) or int(self.flip_seed) != self.flip_seed or self.flip_seed < 0:
             raise ValueError(f"flip_seed must be an integer >= 0, got {self.flip_seed!r}")
-        r = self.redistribute_above
-        if isinstance(r, bool) or not (isinstance(r, (int, float, np.integer, np.floating)) and math.isfinite(r)
-                                       and (r == 0 or r > 1)):
-            raise ValueError(f"redistribute_above must be 0 (never) or a vertex area spread > 1, got {r!r}")
+        r = check_redistribute_above(self.redistribute_above)
         if r and isinstance(self.flips, str):
             raise ValueError("redistribute_above needs the Delaunay remesh: it is not offered with "
                              "flips='metropolis' (set redistribute_above=0)")
+
+
+def check_redistribute_above(r) -> float:
+    """``redistribute_above`` (`LoopOptions`, `config.LandscapeConfig`) as a float: 0 (never) or a
+    vertex area spread above 1; else ValueError."""
+    if isinstance(r, bool) or not (isinstance(r, (int, float, np.integer, np.floating)) and math.isfinite(r)
+                                   and (r == 0 or r > 1)):
+        raise ValueError(f"redistribute_above must be 0 (never) or a vertex area spread > 1, got {r!r}. "
+                         f"Fix: e.g. redistribute_above=4")
+    return float(r)
 
 
 # --------------------------------------------------------------------------

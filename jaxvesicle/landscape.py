@@ -268,19 +268,25 @@ def _run_landscape(out, config, resume, devices, progress, timings) -> list:
                           parameters={k: meta[k] for k in ("options", "targets", "params")},
                           timings={k: timings.get(k, 0.0) for k in LANDSCAPE_TIMINGS})
     if config.temperature > 0:
-        import jax.numpy as jnp
-
-        from .dynamics import State
-
-        tb = dataclasses.replace(
-            batch, state=State(x=jnp.asarray(np.stack([r["x"] for r in slot_rows]), dtype),
-                               centers=jnp.asarray(np.stack([r["centers"] for r in slot_rows]), dtype),
-                               step=jnp.zeros((len(slot_rows),), batch.state.step.dtype),
-                               time=jnp.zeros((len(slot_rows),), dtype)),
-            faces=np.stack([np.asarray(r["faces"], np.int32) for r in slot_rows]))
+        tb = _started_from_rows(batch, slot_rows)
         _thermal_stage(out, h5, config, meta, tb, table, history, slot_of, order >= len(targets), devices,
                        progress, resume=None, start_block=len(history))
     return table
+
+
+def _started_from_rows(batch, rows):
+    """``batch`` (its model, one window per row) started from the end states of ``rows`` (result
+    rows of `umbrella.run_windows`: ``x``, ``centers``, ``faces``), at step and time 0."""
+    import jax.numpy as jnp
+
+    from .dynamics import State
+
+    dtype = batch.state.x.dtype
+    return dataclasses.replace(
+        batch, state=State(x=jnp.asarray(np.stack([r["x"] for r in rows]), dtype),
+                           centers=jnp.asarray(np.stack([r["centers"] for r in rows]), dtype),
+                           step=jnp.zeros((len(rows),), batch.state.step.dtype), time=jnp.zeros((len(rows),), dtype)),
+        faces=np.stack([np.asarray(r["faces"], np.int32) for r in rows]))
 
 
 def _restart_from_neighbours(rows, targets, make, model, loop_kw, n_dev, progress, timings) -> bool:
@@ -292,10 +298,6 @@ def _restart_from_neighbours(rows, targets, make, model, loop_kw, n_dev, progres
 
     Not checkpointed: a resume finds the first run finished and runs the round again (the same
     windows from the same states, so the same result)."""
-    import jax.numpy as jnp
-
-    from .dynamics import State
-
     todo = [i for i, r in enumerate(rows) if not r["converged"]]
     done = [i for i, r in enumerate(rows) if r["converged"]]
     if not todo or not done:
@@ -305,14 +307,7 @@ def _restart_from_neighbours(rows, targets, make, model, loop_kw, n_dev, progres
     slot_of = device_slots(len(todo) + pad, n_dev)
     order = np.argsort(slot_of)
     run = [(todo + [todo[-1]] * pad)[k] for k in order]     # the window (row index) in each slot
-    sub = make([targets[i] for i in run], **model)
-    dtype = sub.state.x.dtype
-    starts = [rows[src[i]] for i in run]
-    sub = dataclasses.replace(
-        sub, state=State(x=jnp.asarray(np.stack([r["x"] for r in starts]), dtype),
-                         centers=jnp.asarray(np.stack([r["centers"] for r in starts]), dtype),
-                         step=jnp.zeros((len(run),), sub.state.step.dtype), time=jnp.zeros((len(run),), dtype)),
-        faces=np.stack([np.asarray(r["faces"], np.int32) for r in starts]))
+    sub = _started_from_rows(make([targets[i] for i in run], **model), [rows[src[i]] for i in run])
     t = {}
     new = umbrella.run_windows(
         sub, **loop_kw, padding=order >= len(todo), timings=t,

@@ -439,6 +439,18 @@ def _scatter_add(index, values, n):
                      for j in range(values.shape[1])], axis=1)
 
 
+def _face_frame(v, f):
+    """``(2 A_t n_t (F, 3), A_t (F,))``: each face's doubled vector area and its area."""
+    cr = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    return cr, 0.5 * np.linalg.norm(cr, axis=1)
+
+
+def _area_weighted_vertex_normals(f, cr, nv):
+    """``(nv, 3)`` unit vertex normals, the sum of the vector areas ``cr`` of the faces round each."""
+    n = _scatter_add(f.reshape(-1), np.repeat(cr, 3, axis=0), nv)
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
 def vertex_averaging(vertices, faces, *, mode: str = "tangential", relax: float = 1.0, only=None,
                      face_weights=None):
     """Move each vertex towards the area-weighted mean of its faces' centroids.
@@ -474,10 +486,8 @@ def vertex_averaging(vertices, faces, *, mode: str = "tangential", relax: float 
     v = np.asarray(v_in, dtype=np.float64)
     f = check_faces(faces, v.shape[0])
     nv = v.shape[0]
-    p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    cr = np.cross(p1 - p0, p2 - p0)                 # 2 A_t n_t
-    area = 0.5 * np.linalg.norm(cr, axis=1)
-    centroid = (p0 + p1 + p2) / 3.0
+    cr, area = _face_frame(v, f)                    # 2 A_t n_t, A_t
+    centroid = (v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]]) / 3.0
     if face_weights is not None:
         fw = np.asarray(face_weights, np.float64)
         if fw.shape != (f.shape[0],) or not (np.isfinite(fw).all() and (fw > 0).all()):
@@ -489,8 +499,7 @@ def vertex_averaging(vertices, faces, *, mode: str = "tangential", relax: float 
     den = np.bincount(idx, weights=rep(area), minlength=nv)
     delta = num / den[:, None] - v
     if mode == "tangential":
-        n = _scatter_add(idx, rep(cr), nv)
-        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        n = _area_weighted_vertex_normals(f, cr, nv)
         delta -= np.einsum("ij,ij->i", delta, n)[:, None] * n
     if only is not None:
         only = np.asarray(only)
@@ -503,8 +512,7 @@ def vertex_averaging(vertices, faces, *, mode: str = "tangential", relax: float 
 
 def _barycentric_vertex_areas(v, f):
     """``(A_i (V,), 2 A_t n_t (F, 3), A_t (F,))``: a third of the areas of the faces round each vertex."""
-    cr = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    area = 0.5 * np.linalg.norm(cr, axis=1)
+    cr, area = _face_frame(v, f)
     return np.bincount(f.reshape(-1), weights=np.repeat(area / 3.0, 3), minlength=v.shape[0]), cr, area
 
 
@@ -611,8 +619,7 @@ def redistribute(vertices, faces, *, iterations: int = 8, candidates: int = 8, m
         idx = f.reshape(-1)
         g_v = _scatter_add(idx, rep(area[:, None] * grad), nv) / np.bincount(idx, weights=rep(area),
                                                                               minlength=nv)[:, None]
-        n_v = _scatter_add(idx, rep(cr), nv)
-        n_v /= np.linalg.norm(n_v, axis=1, keepdims=True)
+        n_v = _area_weighted_vertex_normals(f, cr, nv)
         step = g_v - np.einsum("ij,ij->i", g_v, n_v)[:, None] * n_v
         if not np.isfinite(step).all():
             stopped = f"iteration {it + 1}: the Poisson step is not finite; the mesh is returned as it was then"
