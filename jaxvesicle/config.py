@@ -233,7 +233,9 @@ class LandscapeConfig:
     neighbour_restarts: int | None = None
     """Rounds of restarts (>= 0): after the windows end, each one that did not converge runs
     again, with a fresh step budget, from the end state of the nearest converged window in chi*
-    (the lower on a tie): its mesh, triangulation and particle centres. None: the preset's
+    (the lower on a tie) that it has not been started from before: its mesh, triangulation and
+    particle centres. A later round can so take a window that converged in an earlier one; the
+    rounds end when no window has a converged window left to try. None: the preset's
     (equilibrium 1, paper 0). Measured on the two-particle windows (body frame, level 4;
     docs/landscapes_equilibrium.md). A single-particle landscape whose windows all converge never
     restarts."""

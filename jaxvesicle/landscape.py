@@ -40,9 +40,9 @@ LANDSCAPE_COLUMNS = ["chi_target", "chi", "E_total", "E_bending", "E_area", "E_v
 ``E_adhesion_vertex`` by eq. (14) on the same final mesh (equal under ``adhesion = "vertex"``);
 ``max_normal_force_density`` is max |f.n|/A_i of the last block; ``remeshes`` how many the window had,
 ``redistributions`` how many of them evened out the vertex density (``redistribute_above``);
-``restarted_from`` the chi* of the converged window whose end state the window was restarted from
-(``neighbour_restarts``; NaN: not restarted), with ``steps``, ``remeshes``, ``redistributions``
-and ``repairs`` then the sums over both runs."""
+``restarted_from`` the chi* of the converged window whose end state the window was last restarted
+from (``neighbour_restarts``; NaN: not restarted), with ``steps``, ``remeshes``, ``redistributions``
+and ``repairs`` then the sums over all its runs."""
 
 DEFAULTS = dataclasses.asdict(LandscapeConfig())
 
@@ -244,8 +244,9 @@ def _run_landscape(out, config, resume, devices, progress, timings) -> list:
     rows = [rows[slot_of[i]] for i in range(len(targets))]  # target order, without the padding windows
     for r in rows:
         r["restarted_from"] = NOT_RESTARTED
+    tried = {}                                  # window -> the windows it was restarted from
     for _ in range(config.neighbour_restarts):
-        if not _restart_from_neighbours(rows, targets, make, model, loop_kw, n_dev, progress, timings):
+        if not _restart_from_neighbours(rows, targets, tried, make, model, loop_kw, n_dev, progress, timings):
             break
     for i in range(len(targets)):
         slot_rows[slot_of[i]] = rows[i]
@@ -289,20 +290,28 @@ def _started_from_rows(batch, rows):
         faces=np.stack([np.asarray(r["faces"], np.int32) for r in rows]))
 
 
-def _restart_from_neighbours(rows, targets, make, model, loop_kw, n_dev, progress, timings) -> bool:
+def _restart_from_neighbours(rows, targets, tried, make, model, loop_kw, n_dev, progress, timings) -> bool:
     """One round of `LandscapeConfig.neighbour_restarts`: every window of ``rows`` (target order)
     that did not converge runs again from the end state of the nearest converged window in chi*
-    (the lower on a tie), with a fresh step budget; its row is replaced in place, with
-    ``restarted_from`` the neighbour's chi* and the steps, remeshes, redistributions and repairs of
-    both runs added. Returns False when there is nothing to restart (all converged, or none).
+    (the lower on a tie) that it has not been restarted from before (``tried``: window -> the
+    set of windows it was started from, updated here), with a fresh step budget; its row is
+    replaced in place, with ``restarted_from`` the neighbour's chi* and the steps, remeshes,
+    redistributions and repairs of all its runs added. A window with no converged window left
+    to try is not run again. Returns False when there is nothing to restart.
 
-    Not checkpointed: a resume finds the first run finished and runs the round again (the same
+    Not checkpointed: a resume finds the first run finished and runs the rounds again (the same
     windows from the same states, so the same result)."""
-    todo = [i for i, r in enumerate(rows) if not r["converged"]]
     done = [i for i, r in enumerate(rows) if r["converged"]]
-    if not todo or not done:
+    src = {}
+    for i, r in enumerate(rows):
+        fresh = [j for j in done if j not in tried.get(i, ())]
+        if not r["converged"] and fresh:
+            src[i] = min(fresh, key=lambda j: (abs(targets[j] - targets[i]), targets[j] > targets[i]))
+    todo = sorted(src)
+    if not todo:
         return False
-    src = {i: min(done, key=lambda j: (abs(targets[j] - targets[i]), targets[j] > targets[i])) for i in todo}
+    for i in todo:
+        tried.setdefault(i, set()).add(src[i])
     pad = (-len(todo)) % max(n_dev, 1)
     slot_of = device_slots(len(todo) + pad, n_dev)
     order = np.argsort(slot_of)

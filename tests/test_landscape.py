@@ -357,3 +357,57 @@ def test_windows_that_did_not_converge_restart_from_their_nearest_converged_neig
         with pytest.raises(ValueError, match="neighbour_restarts must be an integer >= 0"):
             LandscapeConfig(neighbour_restarts=bad)
     assert LandscapeConfig(preset="paper").neighbour_restarts == 0
+
+
+def test_later_restart_rounds_try_a_converged_neighbour_not_tried_before(tmp_path, monkeypatch):
+    """neighbour_restarts > 1: each round restarts a window from the nearest converged window it
+    has not started from yet (windows converged in an earlier round included), and the rounds
+    end when no window has one left. umbrella.run_windows is stubbed as above: call n converges
+    the targets of good[n] and scales its start states by 1 + 0.01 (n + 1)."""
+    from jaxvesicle import landscape, umbrella
+
+    calls = []
+    good = [{0.2, 0.5}, {0.3}, set(), set(), set(), set()]
+
+    def fake(batch, **kw):
+        n = len(calls)
+        x = np.asarray(batch.state.x) * (1.0 + 0.01 * (n + 1))
+        calls.append({"targets": np.round(np.asarray(batch.targets)[:, 0], 3), "x": np.asarray(batch.state.x).copy()})
+        rows = []
+        for w, t in enumerate(np.asarray(batch.targets)[:, 0]):
+            ok = round(float(t), 3) in good[n]
+            rows.append({"chi_target": float(t), "chi": float(t), "E_total": 1.0, "E_bending": 1.0, "E_area": 0.0,
+                         "E_volume": 0.0, "E_adhesion": 0.0, "E_bias": 0.0, "E_total_norm": 1.0,
+                         "E_bending_norm": 1.0, "steps": 100, "converged": ok,
+                         "status": "converged" if ok else "step budget", "repairs": 0, "area_strain": 0.0,
+                         "chi_vertex": float(t), "E_adhesion_vertex": 0.0, "max_normal_force_density": 0.0,
+                         "remeshes": 1, "redistributions": 0, "x": x[w],
+                         "faces": np.asarray(batch.faces)[w], "centers": np.asarray(batch.state.centers)[w]})
+        return rows
+
+    monkeypatch.setattr(umbrella, "run_windows", fake)
+    table = landscape.run_landscape(str(tmp_path / "run"), LandscapeConfig(level=2, targets="0.1,0.2,0.3,0.4,0.5",
+                                                                           max_steps=200, neighbour_restarts=5))
+
+    def start_of(call, t):
+        return calls[call]["x"][list(calls[call]["targets"]).index(t)]
+
+    def end_of(call, t):
+        return start_of(call, t) * (1.0 + 0.01 * (call + 1))
+
+    # round 1: 0.1 <- 0.2, 0.3 <- 0.2 (converges), 0.4 <- 0.5
+    # round 2: 0.1 <- 0.3 (0.2 tried), 0.4 <- 0.3 (0.5 tried; 0.3 nearer than 0.2)
+    # round 3: 0.1 <- 0.5, 0.4 <- 0.2; round 4: nothing left to try, so no call
+    expect = [{0.1: (0, 0.2), 0.3: (0, 0.2), 0.4: (0, 0.5)}, {0.1: (1, 0.3), 0.4: (1, 0.3)},
+              {0.1: (0, 0.5), 0.4: (0, 0.2)}]
+    assert len(calls) == 1 + len(expect)
+    for k, want in enumerate(expect, start=1):
+        assert sorted(calls[k]["targets"]) == sorted(want)
+        for t, (call, s) in want.items():
+            np.testing.assert_allclose(start_of(k, t), end_of(call, s), rtol=1e-12)
+    by_t = {round(r["chi_target"], 3): r for r in table}
+    assert by_t[0.3]["converged"] and by_t[0.3]["restarted_from"] == pytest.approx(0.2)
+    assert by_t[0.3]["steps"] == 200
+    for t, s in ((0.1, 0.5), (0.4, 0.2)):                 # the last neighbour tried, all four runs counted
+        assert not by_t[t]["converged"] and by_t[t]["restarted_from"] == pytest.approx(s)
+        assert by_t[t]["steps"] == 400 and by_t[t]["remeshes"] == 4
