@@ -584,6 +584,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="remesh a window whose largest vertex area exceeds SPREAD times the median by letting "
                          "the vertices flow to an even density (remesh.redistribute; 0: never) [dimensionless]; "
                          + by_preset(lambda pr: f"{pr.redistribute_above:g}"))
+    lo.add_argument("--grading", type=float, metavar="GAIN",
+                    help="grade the mesh to a vertex density 1 + GAIN exp(-d / --grading-length) round the "
+                         "particles (d: the distance from their surfaces; 0: even) [dimensionless]; "
+                         + by_preset(lambda pr: f"{pr.grading:g}"))
+    lo.add_argument("--grading-length", dest="grading_length", type=float, metavar="L",
+                    help=f"the length over which the graded density falls off [R_v]; default {LD['grading_length']}")
     lo.add_argument("--neighbour-restarts", dest="neighbour_restarts", type=int, metavar="N",
                     help="rounds in which each window that did not converge runs again from the end state of "
                          "the nearest converged window in chi* (0: none) [rounds]; "

@@ -230,6 +230,14 @@ class LandscapeConfig:
     `umbrella.REDISTRIBUTE_ABOVE`: two-particle windows wrapped from the touching sphere stretch
     their membrane over the particles and otherwise never settle; the single-particle windows of
     levels 4 and 5 stay below it; paper 0)."""
+    grading: float | None = None
+    """The gain of the vertex density round the particles (`remesh.Grading`: ``1 + grading
+    exp(-d / grading_length)``, d the distance from the particle surfaces; dimensionless, >= 0;
+    0: an even density). The start is graded (`umbrella.grade_windows`) and the remesh keeps it
+    so. None: the preset's (equilibrium 0, paper 0). Measured at level 4, R_p = 0.3 outside
+    (docs/landscapes_equilibrium.md): 2 halves the error against the continuum at chi* = 0.8-0.9."""
+    grading_length: float = 0.15
+    """The length over which the graded density falls off (`remesh.Grading.length`; R_v, > 0)."""
     neighbour_restarts: int | None = None
     """Rounds of restarts (>= 0): after the windows end, each one that did not converge runs
     again, with a fresh step budget, from the end state of the nearest converged window in chi*
@@ -323,6 +331,12 @@ class LandscapeConfig:
     def __post_init__(self):
         self.validate()
 
+    def grading_spec(self):
+        """The `remesh.Grading` of ``grading`` and ``grading_length``; None where grading is 0."""
+        from .remesh import Grading
+
+        return Grading(self.grading, self.grading_length) if self.grading else None
+
     def _resolve_preset(self) -> None:
         """Fill the options left at None from `umbrella.PRESETS` [preset]; check the model's choices."""
         from .energies import ADHESION_RULES
@@ -336,6 +350,7 @@ class LandscapeConfig:
                             ("route", pre.route), ("remesh_every", pre.remesh_blocks(20 * 4 ** self.level)),
                             ("max_steps", pre.step_budget(20 * 4 ** self.level)),
                             ("redistribute_above", pre.redistribute_above),
+                            ("grading", pre.grading),
                             ("neighbour_restarts", pre.neighbour_restarts)):
             if getattr(self, name) is None:
                 object.__setattr__(self, name, value)
@@ -389,6 +404,13 @@ class LandscapeConfig:
         from .engine import check_redistribute_above
 
         object.__setattr__(self, "redistribute_above", check_redistribute_above(self.redistribute_above))
+        for name in ("grading", "grading_length"):
+            x = getattr(self, name)
+            if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)) or not (
+                    math.isfinite(x) and (x >= 0 if name == "grading" else x > 0)):
+                raise ValueError(f"{name} must be a {'number >= 0 (0: an even density)' if name == 'grading' else 'positive length'}"
+                                 f", got {x!r}. Fix: e.g. {name}={2 if name == 'grading' else 0.15}")
+            object.__setattr__(self, name, float(x))
         n = self.neighbour_restarts
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
             raise ValueError(f"neighbour_restarts must be an integer >= 0 (rounds of restarts), got {n!r}. "

@@ -48,7 +48,7 @@ import enum
 import math
 import re
 import time as _time
-from functools import lru_cache
+from functools import lru_cache, partial
 from typing import Callable
 
 import jax
@@ -180,6 +180,11 @@ class LoopOptions:
         `remesh.regularize` instead and is not counted. Not with ``flips="metropolis"``. Where the membrane is stretched over a particle faster than
         the one-ring averaging evens it out (two particles wrapped from the touching sphere:
         spread 11-13), the windows otherwise never settle (docs/landscapes_equilibrium.md).
+      grading: None (default: an even vertex density), or a `remesh.Grading`: the remesh keeps
+        each window's mesh at that density round its particles (the averaging weighs the faces
+        by it; ``redistribute_above`` then measures the spread against it, and the redistribution
+        goes to it). The start must be graded already (`umbrella.grade_windows`). Not with
+        ``flips="metropolis"``.
     """
 
     block_steps: int = 100
@@ -205,6 +210,7 @@ class LoopOptions:
     fixed_point_cycles: int = 2
     rebalance: bool = True
     redistribute_above: float = 0.0
+    grading: R.Grading | None = None
 
     def __post_init__(self):
         if self.test not in TESTS:
@@ -239,6 +245,11 @@ class LoopOptions:
         if r and isinstance(self.flips, str):
             raise ValueError("redistribute_above needs the Delaunay remesh: it is not offered with "
                              "flips='metropolis' (set redistribute_above=0)")
+        if self.grading is not None and not isinstance(self.grading, R.Grading):
+            raise ValueError(f"grading must be None or a remesh.Grading, got {self.grading!r}")
+        if self.grading is not None and isinstance(self.flips, str):
+            raise ValueError("grading needs the Delaunay remesh: it is not offered with flips='metropolis' "
+                             "(set grading=None)")
 
 
 def check_redistribute_above(r) -> float:
@@ -727,8 +738,11 @@ def _remesh(carry, faces, status, repair, request, n_inverted, integrator, param
         return carry, faces, np.zeros(W, bool)  # positions reach the host only for a remesh
     cur = integrator.state_of(carry)
     xs, centers, radii = np.asarray(cur.x), np.asarray(cur.centers), np.asarray(params.radius)
+    dens = [None if opts.grading is None else partial(opts.grading.density, centers=centers[w], radii=radii[w])
+            for w in range(W)]
     stretched = np.array([bool(opts.redistribute_above) and status[w].running
-                          and R.vertex_area_spread(xs[w], faces[w]) > opts.redistribute_above for w in range(W)])
+                          and R.vertex_area_spread(xs[w], faces[w], density=dens[w]) > opts.redistribute_above
+                          for w in range(W)])
     need = np.array([(status[w].running or repair[w]) and (
         scheduled or request[w] or repair[w] or stretched[w] or (opts.remesh_min_angle > 0 and np.degrees(
             np.min(R.corner_angles(xs[w], faces[w]))) < opts.remesh_min_angle)) for w in range(W)])
@@ -751,7 +765,7 @@ def _remesh(carry, faces, status, repair, request, n_inverted, integrator, param
             if opts.averaging not in (None, "none"):
                 new_x[w] = R.vertex_averaging(new_x[w], new_f[w], mode=opts.averaging, relax=opts.averaging_relax)
                 new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w])
-        elif stretched[w] and (red := R.redistribute(xs[w], faces[w]))[2]["stopped"] is None:
+        elif stretched[w] and (red := R.redistribute(xs[w], faces[w], density=dens[w]))[2]["stopped"] is None:
             # an uneven vertex density: the vertices flowed to an even one (a mesh the redistribution
             # cannot take, with a degenerate triangle, gets the regular remesh below and is not counted)
             new_x[w], new_f[w], info = red
@@ -760,7 +774,7 @@ def _remesh(carry, faces, status, repair, request, n_inverted, integrator, param
             new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w])
         else:
             new_x[w], new_f[w], info = R.regularize(xs[w], faces[w], flips=opts.flips, averaging=opts.averaging,
-                                                    relax=opts.averaging_relax)
+                                                    relax=opts.averaging_relax, density=dens[w])
             loop["n_flipped"][w] += info["n_flipped"]
             # averaging at the kinked contact line can push vertices into a particle
             new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w])

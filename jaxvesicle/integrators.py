@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import dynamics as D
-from .geometry import compute_geometry, dot_last, mean_edge_length
+from .geometry import compute_geometry, dot_last, face_data, mean_edge_length
 
 __all__ = ["Euler", "Brownian", "BrownianState", "brownian_noise", "record_names", "Fire", "FireState", "SmoothedHeavyBall", "PrecondState", "ROUTES", "PARTICLE_ROUTES",
            "route", "run_block", "graph_smoother", "EULER", "FIRE", "PRECOND"]
@@ -320,6 +320,12 @@ class Fire:
         by 1.8e-3 in 2,000 steps; capped at 0.05 the step never went uphill and the energy
         fell by 1.65e-2 in the same 2,000 steps. 0.14 leaves levels 3 and 4 (l >= 0.075 on the
         unit-area-4 pi sphere, cap >= 0.105) at ``dt_max_factor * dt = 0.1``.
+      edge_quantile: the ``l`` of the ``cfl`` cap: None (default), the mean edge length; a
+        number in (0, 1), that quantile of the edge lengths. On a graded mesh
+        (`remesh.Grading`) the small edges near the particles set the stable step, and the mean
+        does not see them: measured (level 4, R_p = 0.3 outside, chi* = 0.8, ``Grading(4,
+        0.15)``) the window converged in 27,600 steps under the mean's cap and in 8,000 under
+        the 0.1 quantile's, to the same energy within 1.1e-4.
       stall_fraction: a block that passes the convergence test with less fictitious time
         than this fraction of an Euler block (``block_steps * dt``) has *stalled* (`stalled`).
         FIRE halves its step at every uphill step; where the force field is discontinuous
@@ -337,10 +343,17 @@ class Fire:
     alpha0: float = 0.1
     f_alpha: float = 0.99
     cfl: float | None = 0.14
+    edge_quantile: float | None = None
     stall_fraction: float = 0.1
     name = "fire"
     takes_particles = True
     adaptive = True
+
+    def __post_init__(self):
+        q = self.edge_quantile
+        if q is not None and (isinstance(q, bool) or not isinstance(q, (int, float, np.integer, np.floating))
+                              or not 0.0 < q < 1.0):
+            raise ValueError(f"Fire.edge_quantile must be None (the mean edge length) or a number in (0, 1), got {q!r}")
 
     def init(self, state: D.State, params: D.Params) -> FireState:
         """A `FireState` at rest, starting with ``dt = params.dt``."""
@@ -352,8 +365,12 @@ class Fire:
         """The block's largest step (``dt_max_factor * dt``, capped by ``cfl``)."""
         dt_max = self.dt_max_factor * params.dt
         if self.cfl is not None:
-            dt_max = jnp.minimum(dt_max, self.cfl * mean_edge_length(carry.state.x, faces)
-                                 * jnp.sqrt(params.gamma / params.kappa_b))
+            if self.edge_quantile is None:
+                length = mean_edge_length(carry.state.x, faces)
+            else:
+                length = jnp.quantile(jnp.sqrt(jnp.stack(face_data(carry.state.x, faces).l2)).reshape(-1),
+                                      self.edge_quantile)
+            dt_max = jnp.minimum(dt_max, self.cfl * length * jnp.sqrt(params.gamma / params.kappa_b))
         return dt_max
 
     def step(self, fs: FireState, faces, p: D.Params, t: D.Terms, aux=None) -> FireState:

@@ -209,8 +209,11 @@ def _run_landscape(out, config, resume, devices, progress, timings) -> list:
                  **({"start": config.start} if n_part == 1 else _two_particle_options(config)),
                  **({} if config.dt is None else {"dt": config.dt}))
     batch = make(run_targets, **model)
+    grading = config.grading_spec()
     if resume:
         _check_stored_shapes(h5, state, batch, dtype)
+    elif grading is not None:
+        batch = umbrella.grade_windows(batch, grading)
     timings["setup_s"] = time.perf_counter() - t_setup
     columns = LANDSCAPE_COLUMNS + (TWO_PARTICLE_COLUMNS if n_part == 2 else ONE_PARTICLE_COLUMNS)
     meta = {"job": "landscape", "options": dataclasses.asdict(config), "targets": targets, "padded_windows": pad,
@@ -234,7 +237,7 @@ def _run_landscape(out, config, resume, devices, progress, timings) -> list:
 
     loop_kw = dict(route=config.route, block_steps=config.block_steps, max_steps=config.max_steps,
                    remesh_every=config.remesh_every, averaging_relax=config.averaging_relax, e_tol=config.e_tol,
-                   redistribute_above=config.redistribute_above, ramp=config.ramp, test=config.test,
+                   redistribute_above=config.redistribute_above, grading=grading, ramp=config.ramp, test=config.test,
                    f_tol=config.f_tol, repair_inverted=config.repair_inverted, devices=devices)
     rows = umbrella.run_windows(
         batch, **loop_kw,

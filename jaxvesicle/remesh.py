@@ -10,7 +10,9 @@ keeps the triangulation healthy, as the paper does:
   centroids of its incident faces;
 * **redistribution** (`redistribute`): where the membrane has been stretched over a particle
   faster than the averaging, one ring at a time, can even it out, the vertices flow along the
-  surface to an even density in a few global (Poisson) steps.
+  surface to an even density in a few global (Poisson) steps;
+* **grading** (`Grading`, `grade`): a vertex density that is higher near the particles, kept by
+  the averaging and the redistribution when they are given it.
 
 Neither operation changes the number of vertices or faces, so the batched
 arrays of an umbrella run keep their shapes (only the contents of ``faces``
@@ -47,6 +49,8 @@ __all__ = [
     "vertex_area_spread",
     "cotan_laplacian",
     "redistribute",
+    "Grading",
+    "grade",
     "fold_region",
     "mesh_quality",
     "regularize",
@@ -516,8 +520,12 @@ def _barycentric_vertex_areas(v, f):
     return np.bincount(f.reshape(-1), weights=np.repeat(area / 3.0, 3), minlength=v.shape[0]), cr, area
 
 
-def vertex_area_spread(vertices, faces) -> float:
+def vertex_area_spread(vertices, faces, *, density=None) -> float:
     """``max_i A_i / median_i A_i``, with ``A_i`` a third of the areas of the faces round vertex i.
+
+    With ``density`` (a callable, ``(n, 3)`` points -> ``(n,)`` positive numbers: the vertex
+    density the mesh should have, e.g. `Grading.density`) the spread of ``A_i density(x_i)``
+    instead: how far the mesh is from that density.
 
     How unevenly the vertices cover the surface. Measured on the end states of the 108
     converged single-particle windows of levels 4 and 5 (``runs/eq``, 2026-12-18): 1.75-3.2; a
@@ -527,6 +535,8 @@ def vertex_area_spread(vertices, faces) -> float:
     v = check_vertices(vertices).astype(np.float64)
     f = check_faces(faces, v.shape[0])
     a = _barycentric_vertex_areas(v, f)[0]
+    if density is not None:
+        a = a * _check_density(density, v)
     return float(a.max() / np.median(a))
 
 
@@ -552,7 +562,8 @@ def cotan_laplacian(vertices, faces):
     return (sp.diags(np.asarray(off.sum(axis=1)).ravel()) - off).tocsr()
 
 
-def redistribute(vertices, faces, *, iterations: int = 8, candidates: int = 8, max_passes: int = 50):
+def redistribute(vertices, faces, *, iterations: int = 8, candidates: int = 8, max_passes: int = 50,
+                 density=None, surface=None):
     """Even out the vertex density over the surface without changing the surface.
 
     The tangential vertex averaging of `regularize` moves each vertex within its one ring, so it
@@ -574,11 +585,21 @@ def redistribute(vertices, faces, *, iterations: int = 8, candidates: int = 8, m
     (`engine`). Vertices and faces keep their number; the positions change, so the inertia of a
     dynamics must restart.
 
+    With ``density`` the target is not the mean area but areas proportional to
+    ``1 / density(x_i)`` (same total), and the averaging weighs the faces by the density at their
+    centroids (`vertex_averaging`'s ``face_weights``). The step is first order in the density
+    change: a mesh far from the target density is better taken there in stages (`grade`).
+
     Args:
       vertices: ``(V, 3)`` float positions; faces: ``(F, 3)`` int (counter-clockwise from outside).
       iterations: Poisson steps (>= 1).
       candidates: triangles tried per vertex by the projection (`closest_points_on_mesh`).
       max_passes: flip passes per `equiangulate` call.
+      density: None (an even density), or a callable, ``(n, 3)`` points -> ``(n,)`` positive
+        numbers (e.g. `Grading.density`), evaluated at the moving vertices each iteration.
+      surface: ``(vertices, faces)`` of the surface the vertices are put back on; None: the
+        input's (repeated calls on their own output would otherwise each move onto the chords
+        of the last: measured, 20 calls took a level-3 sphere's vertices 2% inside).
 
     Returns:
       ``(new_vertices (V, 3) (input dtype), new_faces (F, 3) int32, info)``, info a dict with
@@ -592,9 +613,13 @@ def redistribute(vertices, faces, *, iterations: int = 8, candidates: int = 8, m
     if int(iterations) != iterations or iterations < 1:
         raise ValueError(f"iterations must be a positive integer, got {iterations!r}")
     v_in = check_vertices(vertices)
-    ref = np.asarray(v_in, np.float64)
-    ref_f = check_faces(faces, ref.shape[0])
-    v, f = ref.copy(), ref_f.copy()
+    v = np.asarray(v_in, np.float64).copy()
+    f = check_faces(faces, v.shape[0]).copy()
+    if surface is None:
+        ref, ref_f = v.copy(), f.copy()
+    else:
+        ref = check_vertices(surface[0]).astype(np.float64)
+        ref_f = check_faces(surface[1], ref.shape[0])
     nv = v.shape[0]
     spread0 = vertex_area_spread(v, f)
     n_flipped, stopped = 0, None
@@ -605,7 +630,13 @@ def redistribute(vertices, faces, *, iterations: int = 8, candidates: int = 8, m
         if np.any(2.0 * area <= DEGENERATE_TOL * longest):
             stopped = f"iteration {it + 1}: a degenerate (zero-area) triangle; the mesh is returned as it was then"
             break
-        s = a_v.mean() / a_v - 1.0
+        if density is None:
+            s = a_v.mean() / a_v - 1.0
+            fw = None
+        else:                                        # target areas proportional to 1 / density
+            inv = 1.0 / _check_density(density, v)
+            s = a_v.sum() * inv / inv.sum() / a_v - 1.0
+            fw = _check_density(density, (v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]]) / 3.0)
         s -= np.sum(a_v * s) / np.sum(a_v)          # the solvability condition: mean div u = 0
         lap = cotan_laplacian(v, f)
         # a tiny mass term removes the constant null space; phi's constant does not matter
@@ -624,13 +655,99 @@ def redistribute(vertices, faces, *, iterations: int = 8, candidates: int = 8, m
         if not np.isfinite(step).all():
             stopped = f"iteration {it + 1}: the Poisson step is not finite; the mesh is returned as it was then"
             break
-        v = vertex_averaging(v + step, f)
+        v = vertex_averaging(v + step, f, face_weights=fw)
         v = closest_points_on_mesh(v, ref, ref_f, candidates=candidates)
         f, n, _ = equiangulate(v, f, max_passes=max_passes, return_info=True)
         n_flipped += n
     info = {"spread_before": spread0, "spread_after": vertex_area_spread(v, f), "n_flipped": n_flipped,
             "stopped": stopped}
     return v.astype(v_in.dtype), np.asarray(f, np.int32), info
+
+
+@dataclasses.dataclass(frozen=True)
+class Grading:
+    """A vertex density that is higher near the particles: ``1 + gain exp(-d / length)``, with d
+    the distance from the particles' surfaces, ``min_p abs(|x - c_p| - R_p)``.
+
+    The bending energy's discretisation error grows with the curvature, which is largest on
+    and round the wrapped particle; at a fixed number of vertices a graded mesh puts more of them
+    there and fewer on the gently curved rest of the vesicle. Measured at level 4, R_p = 0.3
+    outside (docs/landscapes_equilibrium.md): ``Grading(2, 0.15)`` takes the error against the
+    continuum at chi* = 0.8 and 0.9 from -0.70% and -0.77% to -0.36% and -0.35%.
+
+    Attributes:
+      gain: the extra density at the particle surface (> 0; the density there is 1 + gain times
+        that far from the particles).
+      length: the distance over which it falls off (> 0; the units of the vertices, R_v).
+    """
+
+    gain: float
+    length: float
+
+    def __post_init__(self):
+        for name in ("gain", "length"):
+            x = getattr(self, name)
+            if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)) or not (
+                    np.isfinite(x) and x > 0):
+                raise ValueError(f"Grading.{name} must be a positive number, got {x!r}")
+
+    def density(self, points, centers, radii) -> np.ndarray:
+        """``(n,)`` the density at ``points (n, 3)`` round particles ``centers (P, 3)``,
+        ``radii (P,)`` (float64 numpy)."""
+        p = np.asarray(points, np.float64)
+        c = np.asarray(centers, np.float64).reshape(-1, 3)
+        r = np.asarray(radii, np.float64).reshape(-1)
+        d = np.min(np.abs(np.linalg.norm(p[:, None, :] - c[None], axis=-1) - r[None]), axis=1)
+        return 1.0 + self.gain * np.exp(-d / self.length)
+
+
+def grade(vertices, faces, density, *, stages: int = 10, iterations: int = 2, candidates: int = 8,
+          max_passes: int = 50):
+    """Take a mesh to the vertex density ``density`` in stages, without changing its surface.
+
+    `redistribute` towards ``density ** (k / stages)`` for k = 1 ... stages, ``iterations``
+    Poisson steps each: its step is first order in the density change, and a whole factor of
+    3-5 at once inverts triangles (measured: a level-4 window taken to ``Grading(4, 0.15)`` in one
+    go stopped at a degenerate triangle in its second step). Every stage puts the vertices back on
+    the input's triangles (`redistribute`'s ``surface``), so vertices on a particle end on its
+    chords: callers with particles push them out again (`umbrella.grade_windows`).
+
+    Args:
+      vertices: ``(V, 3)`` float; faces: ``(F, 3)`` int.
+      density: a callable, ``(n, 3)`` points -> ``(n,)`` positive numbers (`Grading.density`).
+      stages, iterations: as above (positive integers); candidates, max_passes: `redistribute`'s.
+
+    Returns:
+      ``(new_vertices (V, 3), new_faces (F, 3) int32, info)``: info has ``spread_before`` and
+      ``spread_after`` (`vertex_area_spread` against ``density``), ``n_flipped`` and ``stopped``
+      (None, or the stage and `redistribute`'s reason; the mesh is then the last good one).
+    """
+    for name, x in (("stages", stages), ("iterations", iterations)):
+        if isinstance(x, bool) or int(x) != x or x < 1:
+            raise ValueError(f"{name} must be a positive integer, got {x!r}")
+    v, f = check_vertices(vertices), check_faces(faces, np.asarray(vertices).shape[0])
+    surface = (np.asarray(v, np.float64).copy(), f.copy())   # every stage puts the vertices back on the input
+    spread0 = vertex_area_spread(v, f, density=density)
+    n_flipped, stopped = 0, None
+    for k in range(1, int(stages) + 1):
+        e = k / int(stages)
+        v_new, f_new, info = redistribute(v, f, iterations=iterations, candidates=candidates, max_passes=max_passes,
+                                          density=lambda x, e=e: _check_density(density, x) ** e, surface=surface)
+        n_flipped += info["n_flipped"]
+        if info["stopped"] is not None:
+            stopped = f"stage {k}: {info['stopped']}"
+            break
+        v, f = v_new, f_new
+    return v, np.asarray(f, np.int32), {"spread_before": spread0, "spread_after": vertex_area_spread(
+        v, f, density=density), "n_flipped": n_flipped, "stopped": stopped}
+
+
+def _check_density(density, points):
+    """``density(points)`` as a ``(n,)`` float64 array, checked positive and finite."""
+    d = np.asarray(density(points), np.float64)
+    if d.shape != (points.shape[0],) or not (np.isfinite(d).all() and (d > 0).all()):
+        raise ValueError(f"density must return ({points.shape[0]},) positive finite numbers, got shape {d.shape}")
+    return d
 
 
 def fold_region(faces, bad_faces, *, rings: int = 1) -> np.ndarray:
@@ -693,7 +810,8 @@ def mesh_quality(vertices, faces) -> dict:
 
 
 def regularize(vertices, faces, *, flips: bool = True, averaging: str | None = "tangential",
-               averaging_passes: int = 1, relax: float = 1.0, max_passes: int = 50, quality: bool = True):
+               averaging_passes: int = 1, relax: float = 1.0, max_passes: int = 50, quality: bool = True,
+               density=None):
     """One host regularisation step: flips, vertex averaging, flips again.
 
     Args:
@@ -708,6 +826,9 @@ def regularize(vertices, faces, *, flips: bool = True, averaging: str | None = "
       quality: report the mesh quality and the shape change (False: those entries of ``info``
         are None, and the two `mesh_quality` evaluations, half the time of a level-4 call,
         are skipped).
+      density: None, or a callable, ``(n, 3)`` points -> ``(n,)`` positive numbers (`Grading.density`):
+        the averaging weighs each face by it at the face's centroid (`vertex_averaging`'s
+        ``face_weights``), which keeps a graded mesh graded.
 
     Returns:
       ``(new_vertices, new_faces, info)``: ``(V, 3)`` (input dtype), ``(F, 3)``
@@ -737,7 +858,8 @@ def regularize(vertices, faces, *, flips: bool = True, averaging: str | None = "
         f = flip(v, f)
     if averaging not in (None, "none") and averaging_passes > 0:
         for _ in range(int(averaging_passes)):
-            v = vertex_averaging(v, f, mode=averaging, relax=relax)
+            fw = None if density is None else _check_density(density, np.asarray(v, np.float64)[f].mean(axis=1))
+            v = vertex_averaging(v, f, mode=averaging, relax=relax, face_weights=fw)
         if flips:
             f = flip(v, f)
     q1 = mesh_quality(v, f) if quality else None

@@ -33,12 +33,14 @@ from . import dynamics as D
 from . import energies as E
 from . import engine
 from . import integrators as I
+from . import remesh as R
 from .checks import check_particles
 from .engine import BATCHINGS, default_batching
 from .geometry import total_area
 from .mesh import icosphere
 
-__all__ = ["WindowBatch", "STARTS", "single_particle_windows", "two_particle_windows", "run_windows", "DEFAULT_RAMP",
+__all__ = ["WindowBatch", "STARTS", "single_particle_windows", "two_particle_windows", "grade_windows", "run_windows",
+           "DEFAULT_RAMP", "GRADED_EDGE_QUANTILE",
            "Preset", "PRESETS", "BATCHINGS", "default_batching"]
 
 
@@ -63,6 +65,8 @@ class Preset:
         density (`engine.LoopOptions.redistribute_above`; 0: never).
       neighbour_restarts: rounds in which the landscape job restarts each window that did not
         converge from its nearest converged neighbour's end state (`LandscapeConfig`).
+      grading: the gain of a `remesh.Grading` the landscape job grades its windows' meshes to
+        (0: an even density; `LandscapeConfig.grading`).
     """
 
     name: str
@@ -76,6 +80,7 @@ class Preset:
     max_steps: int = 10_000
     redistribute_above: float = 0.0
     neighbour_restarts: int = 0
+    grading: float = 0.0
 
     def step_budget(self, n_faces: int) -> int:
         """The preset's step budget per window for a mesh of ``n_faces`` triangles.
@@ -441,11 +446,45 @@ def _frozen_window_numbers(stats, final, faces, params, eff, terms, status):
     return en, chi
 
 
+GRADED_EDGE_QUANTILE = 0.1
+"""With ``grading``, `run_windows` caps FIRE's step by this quantile of the edge lengths instead of
+their mean (`integrators.Fire.edge_quantile`): the small edges near the particles set the stable
+step of a graded mesh."""
+
+
+def grade_windows(batch: WindowBatch, grading: R.Grading, *, stages: int = 10) -> WindowBatch:
+    """The batch with every window's mesh taken to ``grading``'s vertex density round its particles
+    (`remesh.grade`, then the vertices that the chords put inside a particle pushed out onto it).
+
+    The surface, the particles and everything else stay; the start of a run with
+    ``run_windows(grading=...)``, whose remesh keeps the density. About 1 s a window at level 4.
+    Raises ValueError where a window cannot be graded (`remesh.grade`'s ``stopped``).
+    """
+    if not isinstance(grading, R.Grading):
+        raise ValueError(f"grading must be a remesh.Grading, got {grading!r}")
+    xs, faces = np.asarray(batch.state.x), np.asarray(batch.faces)
+    centers, radii = np.asarray(batch.state.centers), np.asarray(batch.params.radius)
+    new_x, new_f = xs.copy(), faces.copy()
+    done = {}
+    for w in range(xs.shape[0]):
+        key = (xs[w].tobytes(), faces[w].tobytes(), centers[w].tobytes())
+        if key not in done:  # repeated windows (padding) are graded once
+            dens = lambda p, w=w: grading.density(p, centers[w], radii[w])  # noqa: E731
+            x, f, info = R.grade(xs[w], faces[w], dens, stages=stages)
+            if info["stopped"] is not None:
+                raise ValueError(f"window {w}: the mesh could not be graded ({info['stopped']}); try a smaller "
+                                 f"Grading.gain or a finer level")
+            done[key] = (engine.push_out_of_particles(x, centers[w], radii[w]), f)
+        new_x[w], new_f[w] = done[key]
+    state = dataclasses.replace(batch.state, x=jnp.asarray(new_x, batch.state.x.dtype))
+    return dataclasses.replace(batch, state=state, faces=jnp.asarray(new_f, batch.faces.dtype))
+
+
 def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=20_000,
                 remesh_every=5, remesh_min_angle=DEFAULT_REMESH_MIN_ANGLE, averaging="tangential",
                 averaging_relax=1.0, flips=True, ramp=None, repair_inverted=False,
                 f_tol=math.inf, e_tol=1e-4, chi_tol=2e-3, patience=2, test="rate", fixed_point_tol=1e-4,
-                fixed_point_cycles=2, redistribute_above=0.0,
+                fixed_point_cycles=2, redistribute_above=0.0, grading=None,
                 devices=None, batching=None, callback=None, checkpoint=None, resume=None, padding=None,
                 timings=None):
     """Run every window to convergence (or the step budget) in one batch.
@@ -495,6 +534,9 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     ``redistribute_above`` (0: off; the equilibrium preset's is `REDISTRIBUTE_ABOVE`): a window
     whose vertex area spread exceeds it after a block is remeshed at once by `remesh.redistribute`
     (`engine.LoopOptions`); the count is returned per window (``redistributions``).
+    ``grading`` (None: off): a `remesh.Grading` the remesh keeps the windows' meshes at
+    (`engine.LoopOptions.grading`; start from `grade_windows`); FIRE's step is then capped by the
+    `GRADED_EDGE_QUANTILE` of the edge lengths.
     A window is remeshed every ``remesh_every`` blocks and, with
     ``remesh_min_angle > 0``, also after any block that left a triangle
     corner below that many degrees (slivers form at a moving contact line
@@ -536,6 +578,8 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
       between their centres.
     """
     integrator = I.route(route, particles=True, where="for umbrella windows")
+    if grading is not None and isinstance(integrator, I.Fire) and integrator.edge_quantile is None:
+        integrator = dataclasses.replace(integrator, edge_quantile=GRADED_EDGE_QUANTILE)
     ramp = DEFAULT_RAMP.get(integrator.name, DEFAULT_RAMP["euler"]) if ramp is None else float(ramp)
     if not ramp > 0:
         raise ValueError(f"ramp must be positive, got {ramp!r}")
@@ -546,7 +590,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                               patience=patience, ramp=ramp, rate_from_start=False, test=test,
                               fixed_point_tol=fixed_point_tol,
                               fixed_point_cycles=fixed_point_cycles,
-                              redistribute_above=redistribute_above)  # before anything compiles
+                              redistribute_above=redistribute_above, grading=grading)  # before anything compiles
     terms, params = batch.terms, batch.params
     norm = float(E.energy_norm(float(np.asarray(params.kappa_b).reshape(-1)[0])))
 

@@ -215,3 +215,59 @@ def test_redistribution_options_are_checked():
         engine.LoopOptions(redistribute_above=4.0, flips="metropolis")
     assert U.PRESETS["equilibrium"].redistribute_above == U.REDISTRIBUTE_ABOVE == 4.0
     assert U.PRESETS["paper"].redistribute_above == 0.0
+
+
+def test_grading_options_are_checked():
+    from jaxvesicle import remesh as R
+
+    with pytest.raises(ValueError, match="grading must be None or a remesh.Grading"):
+        engine.LoopOptions(grading=(2.0, 0.15))
+    with pytest.raises(ValueError, match="grading needs the Delaunay remesh"):
+        engine.LoopOptions(grading=R.Grading(2.0, 0.15), flips="metropolis")
+    for bad in (0.0, 1.0, -0.1, True, "0.1"):
+        with pytest.raises(ValueError, match="Fire.edge_quantile must be None"):
+            I.Fire(edge_quantile=bad)
+    with pytest.raises(ValueError, match="grading must be a remesh.Grading"):
+        U.grade_windows(_window_batch(1), 2.0)
+    assert U.PRESETS["paper"].grading == 0.0
+
+
+def test_fire_caps_its_step_by_the_chosen_quantile_of_the_edge_lengths():
+    """Fire.prepare: cfl * l * sqrt(gamma / kappa_b), l the mean edge length or its quantile."""
+    b = _window_batch(1)
+    one = jax.tree_util.tree_map(lambda a: a[0], b.state)
+    p = jax.tree_util.tree_map(lambda a: a[0], b.params)
+    faces = np.asarray(b.faces)[0]
+    x = np.asarray(one.x)
+    length = np.concatenate([np.linalg.norm(x[faces[:, k]] - x[faces[:, (k + 1) % 3]], axis=1) for k in range(3)])
+    scale = float(np.sqrt(np.asarray(p.gamma) / np.asarray(p.kappa_b)))
+    for fire, l_ref in ((I.Fire(dt_max_factor=1e9), length.mean()),
+                        (I.Fire(dt_max_factor=1e9, edge_quantile=0.1), np.quantile(length, 0.1))):
+        got = float(fire.prepare(fire.init(one, p), jnp.asarray(faces), p))
+        assert got == pytest.approx(fire.cfl * l_ref * scale, rel=1e-10)
+    assert np.quantile(length, 0.1) < 0.95 * length.mean()
+
+
+def test_a_graded_window_stays_graded_through_its_remeshes():
+    """run_windows(grading=...) from a start graded by grade_windows: after the remeshes the vertex
+    areas far from the particle are still several times those on it (the even remesh would spread
+    them out again: tests/test_remesh.py)."""
+    from jaxvesicle import remesh as R
+
+    gr = R.Grading(3.0, 0.2)
+    b = U.single_particle_windows([0.5], radius=0.3, level=3, adhesion_rule="quad4", normal_forces=True,
+                                  force_mode="autodiff")
+    g = U.grade_windows(b, gr)
+    c, r = np.asarray(b.state.centers)[0], np.asarray(b.params.radius)[0]
+
+    def ratio(x, f):
+        a = R._barycentric_vertex_areas(x, f)[0]
+        d = np.abs(np.linalg.norm(x[:, None] - c[None], axis=-1) - r).min(axis=1)
+        return a[d > 1.0].mean() / a[d < 0.05].mean()
+
+    x0, f0 = np.asarray(g.state.x)[0], np.asarray(g.faces)[0]
+    even = ratio(np.asarray(b.state.x)[0], np.asarray(b.faces)[0])
+    assert ratio(x0, f0) > 2.5 * even
+    out = U.run_windows(g, max_steps=1200, block_steps=100, remesh_every=2, e_tol=0.0, grading=gr)[0]
+    assert out["remeshes"] >= 5 and out["status"] != "diverged"
+    assert ratio(np.asarray(out["x"]), np.asarray(out["faces"])) > 0.8 * ratio(x0, f0)

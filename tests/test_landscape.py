@@ -411,3 +411,37 @@ def test_later_restart_rounds_try_a_converged_neighbour_not_tried_before(tmp_pat
     for t, s in ((0.1, 0.5), (0.4, 0.2)):                 # the last neighbour tried, all four runs counted
         assert not by_t[t]["converged"] and by_t[t]["restarted_from"] == pytest.approx(s)
         assert by_t[t]["steps"] == 400 and by_t[t]["remeshes"] == 4
+
+
+def test_grading_grades_the_start_and_is_handed_to_the_loop(tmp_path, monkeypatch):
+    """LandscapeConfig(grading=g): the windows start from umbrella.grade_windows' meshes and
+    run_windows gets the same remesh.Grading (stubbed); grading=0 (the presets') passes None."""
+    from jaxvesicle import landscape, remesh, umbrella
+
+    seen = []
+
+    def fake(batch, **kw):
+        seen.append((batch, kw["grading"]))
+        return [{"chi_target": float(t), "chi": float(t), "E_total": 1.0, "E_bending": 1.0, "E_area": 0.0,
+                 "E_volume": 0.0, "E_adhesion": 0.0, "E_bias": 0.0, "E_total_norm": 1.0, "E_bending_norm": 1.0,
+                 "steps": 100, "converged": True, "status": "converged", "repairs": 0, "area_strain": 0.0,
+                 "chi_vertex": float(t), "E_adhesion_vertex": 0.0, "max_normal_force_density": 0.0, "remeshes": 1,
+                 "redistributions": 0, "x": np.asarray(batch.state.x)[w], "faces": np.asarray(batch.faces)[w],
+                 "centers": np.asarray(batch.state.centers)[w]} for w, t in enumerate(np.asarray(batch.targets)[:, 0])]
+
+    monkeypatch.setattr(umbrella, "run_windows", fake)
+    for gain in (0.0, 3.0):
+        landscape.run_landscape(str(tmp_path / f"run{gain}"), LandscapeConfig(level=3, targets="0.3,0.5", max_steps=200,
+                                                                             grading=gain, grading_length=0.2))
+    (even, none), (graded, gr) = seen
+    assert none is None and LandscapeConfig().grading == 0.0
+    assert gr == remesh.Grading(3.0, 0.2)
+    for w in range(2):
+        dens = lambda p, w=w: gr.density(p, np.asarray(even.state.centers)[w], np.asarray(even.params.radius)[w])  # noqa: E731
+        before = remesh.vertex_area_spread(np.asarray(even.state.x)[w], np.asarray(even.faces)[w], density=dens)
+        after = remesh.vertex_area_spread(np.asarray(graded.state.x)[w], np.asarray(graded.faces)[w], density=dens)
+        assert after < 0.6 * before
+    with pytest.raises(ValueError, match="grading must be a number >= 0"):
+        LandscapeConfig(grading=-1.0)
+    with pytest.raises(ValueError, match="grading_length must be a positive length"):
+        LandscapeConfig(grading=2.0, grading_length=0.0)

@@ -565,3 +565,76 @@ def test_redistribute_stops_on_a_degenerate_triangle_and_says_so():
     np.testing.assert_array_equal(g, m.faces)
     v, f = polar_squeezed_sphere(2)
     assert remesh.redistribute(v, f)[2]["stopped"] is None
+
+
+def cap_density(gain=3.0, length=0.3):
+    """A `remesh.Grading` round a particle of radius 0.3 touching the unit sphere's north pole from
+    outside, and its density function."""
+    g = remesh.Grading(gain, length)
+    c, r = np.array([[0.0, 0.0, 1.3]]), np.array([0.3])
+    return g, (lambda p: g.density(p, c, r)), c, r
+
+
+def test_grading_is_one_plus_gain_at_the_particle_and_falls_off_over_its_length():
+    g, dens, c, r = cap_density(3.0, 0.3)
+    p = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.7], [0.0, 0.0, 1.3 - 0.3 / 2], [0.0, 0.0, -1.0]])
+    np.testing.assert_allclose(dens(p), 1 + 3 * np.exp(-np.array([0.0, 0.3, 0.15, 2.0]) / 0.3), rtol=1e-12)
+    two = g.density(p, np.array([[0, 0, 1.3], [0, 0, -1.3]]), np.array([0.3, 0.3]))   # the nearer one counts
+    assert two[3] == pytest.approx(4.0) and two[0] == pytest.approx(4.0)
+    for bad in (0, -1.0, np.nan, np.inf, True, "2"):
+        with pytest.raises(ValueError, match="Grading.gain must be a positive number"):
+            remesh.Grading(bad, 0.1)
+        with pytest.raises(ValueError, match="Grading.length must be a positive number"):
+            remesh.Grading(1.0, bad)
+
+
+def test_spread_against_a_density_is_the_spread_of_area_times_density():
+    v, f = polar_squeezed_sphere(2)
+    a = remesh._barycentric_vertex_areas(v, f)[0]
+    _, dens, _, _ = cap_density()
+    q = a * dens(v)
+    assert remesh.vertex_area_spread(v, f, density=dens) == pytest.approx(q.max() / np.median(q), rel=1e-12)
+    with pytest.raises(ValueError, match="density must return"):
+        remesh.vertex_area_spread(v, f, density=lambda p: -np.ones(len(p)))
+
+
+def test_grade_puts_vertex_areas_in_proportion_to_one_over_the_density_on_the_same_surface():
+    m = icosphere(3)
+    _, dens, _, _ = cap_density(3.0, 0.3)
+    w, g, info = remesh.grade(m.vertices, m.faces, dens)
+    assert info["stopped"] is None
+    assert_healthy(w, g, m.faces.shape[0])
+    a = remesh._barycentric_vertex_areas(w, g)[0]
+    # the target: areas proportional to 1 / density; the icosphere's own areas vary by 1.2x
+    q = np.log(a * dens(w))
+    q0 = np.log(remesh._barycentric_vertex_areas(m.vertices, m.faces)[0] * dens(m.vertices))
+    assert np.std(q) < 0.3 * np.std(q0)
+    near, far = w[:, 2] > 0.95, w[:, 2] < -0.95   # d < 0.05 (density > 3.5) and d > 1.95 (density 1.00)
+    assert 3.0 < a[far].mean() / a[near].mean() < 4.5
+    assert info["spread_after"] == pytest.approx(remesh.vertex_area_spread(w, g, density=dens))
+    assert info["spread_after"] < info["spread_before"]
+    r = np.linalg.norm(w, axis=1)       # on the input's triangles, inscribed in the unit sphere
+    n = np.cross(m.vertices[m.faces[:, 1]] - m.vertices[m.faces[:, 0]], m.vertices[m.faces[:, 2]] - m.vertices[m.faces[:, 0]])
+    plane = np.einsum("ij,ij->i", n / np.linalg.norm(n, axis=1, keepdims=True), m.vertices[m.faces[:, 0]])
+    assert r.max() <= 1.0 + 1e-12 and r.min() >= plane.min() - 1e-12
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="stages must be a positive integer"):
+            remesh.grade(m.vertices, m.faces, dens, stages=bad)
+
+
+def test_the_density_weighted_averaging_keeps_a_graded_mesh_graded():
+    """Ten remeshes by regularize(density=...) keep the far/near ratio of vertex areas of a mesh
+    graded to that density (within 10%), where ten even ones take a fifth or more of it away (the
+    averaging's fixed point with face weights rho has cells of area ~ 1 / rho only to first order,
+    so the weighted one drifts a little too)."""
+    m = icosphere(3)
+    _, dens, _, _ = cap_density(3.0, 0.3)
+    w, g, _ = remesh.grade(m.vertices, m.faces, dens)
+    kept, even = (w, g), (w, g)
+    for _ in range(10):
+        kept = remesh.regularize(*kept, density=dens, quality=False)[:2]
+        even = remesh.regularize(*even, quality=False)[:2]
+    ratio = lambda x, f: (lambda a: a[x[:, 2] < -0.95].mean() / a[x[:, 2] > 0.95].mean())(  # noqa: E731
+        remesh._barycentric_vertex_areas(x, f)[0])
+    assert ratio(w, g) > 3.0
+    assert ratio(*kept) > 0.9 * ratio(w, g) and ratio(*even) < 0.85 * ratio(w, g)
