@@ -14,6 +14,19 @@ Writes (in the format of `docs/gen_tables.py`: ``# command:`` lines, a header, t
   matched chi (level 6: a few windows of `benchmarks/refined_start.py`);
 * ``docs/data/landscapes_status.csv``: for every (R_p, side, level), the windows converged and the
   largest difference from the continuum at the windows' chi.
+
+With ``--graded GRADED.csv --even EVEN.csv`` (two `compare_continuum.py` outputs: landscapes run
+with ``--grading`` and without) it writes ``docs/data/graded_levels.csv`` instead: R_p = 0.3, each
+side and chi*, every level of either run against the continuum, and level 4 against level 5 at
+matched chi where both ran::
+
+    jaxvesicle landscape --side outside --grading 2 --out runs/graded/R0.3_outside_L4   # and inside
+    jaxvesicle landscape --side outside --level 5 --grading 2 --targets 0.3,0.5,0.7,0.8,0.9 \
+        --out runs/graded/R0.3_outside_L5                                             # inside: 0.3,0.5,0.6,0.7,0.8
+    jaxvesicle landscape --side outside --out runs/even/R0.3_outside_L4                  # and inside
+    python benchmarks/compare_continuum.py --runs runs/graded --out runs/graded/compare.csv
+    python benchmarks/compare_continuum.py --runs runs/even --out runs/even/compare.csv
+    python benchmarks/landscape_tables.py --graded runs/graded/compare.csv --even runs/even/compare.csv
 """
 
 from __future__ import annotations
@@ -38,9 +51,58 @@ def _pct(x: float) -> str:
     return f"{100 * x:+.2f}%"
 
 
-def _write(path, header, rows, align, notes=()):
+GRADED_COMMANDS = [
+    "jaxvesicle landscape --side outside --grading 2 --out runs/graded/R0.3_outside_L4",
+    "jaxvesicle landscape --side inside --grading 2 --out runs/graded/R0.3_inside_L4",
+    "jaxvesicle landscape --side outside --level 5 --grading 2 --targets 0.3,0.5,0.7,0.8,0.9 --out runs/graded/R0.3_outside_L5",
+    "jaxvesicle landscape --side inside --level 5 --grading 2 --targets 0.3,0.5,0.6,0.7,0.8 --out runs/graded/R0.3_inside_L5",
+    "jaxvesicle landscape --side outside --out runs/even/R0.3_outside_L4",
+    "jaxvesicle landscape --side inside --out runs/even/R0.3_inside_L4",
+    "python benchmarks/compare_continuum.py --runs runs/graded --out runs/graded/compare.csv",
+    "python benchmarks/compare_continuum.py --runs runs/even --out runs/even/compare.csv",
+    "python benchmarks/landscape_tables.py --graded runs/graded/compare.csv --even runs/even/compare.csv",
+]
+
+
+def _read_cases(path):
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    cases = collections.defaultdict(list)
+    for r in rows:
+        cases[(float(r["radius"]), r["side"], int(r["level"]))].append(r)
+    return cases
+
+
+def graded_table(graded_csv, even_csv, out, notes):
+    """docs/data/graded_levels.csv (module docstring)."""
+    runs = {"even": _read_cases(even_csv), "graded": _read_cases(graded_csv)}
+    cols = [(kind, lv) for kind in ("even", "graded") for lv in sorted({k[2] for k in runs[kind] if k[0] == 0.3})]
+    table = []
+    for side in ("outside", "inside"):
+        by = {(kind, lv): {r["chi_target"]: r for r in runs[kind].get((0.3, side, lv), [])} for kind, lv in cols}
+        for target in sorted({t for d in by.values() for t in d}, key=float):
+            line = [side, f"{float(target):.1f}"]
+            for key in cols:
+                r = by[key].get(target)
+                line += ([f"{float(r['E_total_norm']):.4f} ({float(r['chi']):.3f}){'' if r['status'] == 'converged' else ' ' + r['status']}",
+                          _pct(float(r["rel_diff"]))] if r else ["–", "–"])
+            pairs = [kind for kind in ("even", "graded") if (kind, 4) in by and (kind, 5) in by]
+            for kind in pairs:
+                r = by[(kind, 4)].get(target)
+                d = r.get("rel_diff_level_5") if r else None
+                line.append(_pct(float(d)) if d not in (None, "") else "–")
+            table.append(line)
+    header = ["side", "chi*"]
+    for kind, lv in cols:
+        header += [f"level {lv} {kind}", "against the continuum"]
+    header += [f"4/5 {kind} at matched chi" for kind in pairs]
+    _write(os.path.join(out, "graded_levels.csv"), header, table, "lr" + "r" * (len(header) - 2), notes,
+           commands=GRADED_COMMANDS)
+
+
+def _write(path, header, rows, align, notes=(), commands=COMMANDS):
     with open(path, "w", newline="") as fh:
-        for c in COMMANDS:
+        for c in commands:
             fh.write(f"# command: {c}\n")
         for n in notes:
             fh.write(f"# note: {n}\n")
@@ -56,7 +118,14 @@ def main(argv=None):
     ap.add_argument("--compare", default="runs/eq/compare.csv", help="compare_continuum.py's --out CSV")
     ap.add_argument("--out", default="docs/data")
     ap.add_argument("--note", action="append", default=[], help="a note line for both CSVs")
+    ap.add_argument("--graded", default=None, help="compare_continuum.py's CSV of graded landscapes (with --even)")
+    ap.add_argument("--even", default=None, help="compare_continuum.py's CSV of the same landscapes without grading")
     a = ap.parse_args(argv)
+    if (a.graded is None) != (a.even is None):
+        ap.error("--graded and --even go together")
+    if a.graded:
+        graded_table(a.graded, a.even, a.out, a.note)
+        return
     with open(a.compare, newline="") as fh:
         rows = list(csv.DictReader(fh))
     cases = collections.defaultdict(list)

@@ -479,6 +479,10 @@ class LandscapeConfig:
             object.__setattr__(self, name, int(v))
         if not self.temperature > 0:
             return   # no sampling: the sampling options are not used (and not checked against the blocks)
+        if self.grading:
+            raise ValueError("grading is not offered with temperature > 0: the thermal stage's remesh keeps an "
+                             "even vertex density and would undo the landscape's graded meshes. Fix: --grading 0 "
+                             "for a run with --temperature")
         if self.block_steps % self.record_every:
             divisor = max(d for d in range(1, min(self.record_every, self.block_steps) + 1) if self.block_steps % d == 0)
             raise ValueError(f"--record-every {self.record_every} must divide --block-steps {self.block_steps} "

@@ -672,8 +672,9 @@ class Grading:
     The bending energy's discretisation error grows with the curvature, which is largest on
     and round the wrapped particle; at a fixed number of vertices a graded mesh puts more of them
     there and fewer on the gently curved rest of the vesicle. Measured at level 4, R_p = 0.3
-    outside (docs/landscapes_equilibrium.md): ``Grading(2, 0.15)`` takes the error against the
-    continuum at chi* = 0.8 and 0.9 from -0.70% and -0.77% to -0.36% and -0.35%.
+    (the default landscape, docs/validation.md): ``Grading(2, 0.15)`` takes the error against the
+    continuum at chi* = 0.8 and 0.9 from -0.70% and -0.78% to -0.32% and -0.28% outside, and from
+    +0.73% and +0.70% to +0.20% and +0.32% inside.
 
     Attributes:
       gain: the extra density at the particle surface (> 0; the density there is 1 + gain times

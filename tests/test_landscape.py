@@ -445,3 +445,5 @@ def test_grading_grades_the_start_and_is_handed_to_the_loop(tmp_path, monkeypatc
         LandscapeConfig(grading=-1.0)
     with pytest.raises(ValueError, match="grading_length must be a positive length"):
         LandscapeConfig(grading=2.0, grading_length=0.0)
+    with pytest.raises(ValueError, match="grading is not offered with temperature > 0"):
+        LandscapeConfig(grading=2.0, temperature=5e-4)
