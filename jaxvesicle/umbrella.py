@@ -467,7 +467,7 @@ def grade_windows(batch: WindowBatch, grading: R.Grading, *, stages: int = 10) -
     new_x, new_f = xs.copy(), faces.copy()
     done = {}
     for w in range(xs.shape[0]):
-        key = (xs[w].tobytes(), faces[w].tobytes(), centers[w].tobytes())
+        key = (xs[w].tobytes(), faces[w].tobytes(), centers[w].tobytes(), radii[w].tobytes())
         if key not in done:  # repeated windows (padding) are graded once
             dens = lambda p, w=w: grading.density(p, centers[w], radii[w])  # noqa: E731
             x, f, info = R.grade(xs[w], faces[w], dens, stages=stages)

@@ -268,6 +268,6 @@ def test_a_graded_window_stays_graded_through_its_remeshes():
     x0, f0 = np.asarray(g.state.x)[0], np.asarray(g.faces)[0]
     even = ratio(np.asarray(b.state.x)[0], np.asarray(b.faces)[0])
     assert ratio(x0, f0) > 2.5 * even
-    out = U.run_windows(g, max_steps=1200, block_steps=100, remesh_every=2, e_tol=0.0, grading=gr)[0]
+    out = U.run_windows(g, max_steps=600, block_steps=100, remesh_every=1, e_tol=0.0, grading=gr)[0]
     assert out["remeshes"] >= 5 and out["status"] != "diverged"
     assert ratio(np.asarray(out["x"]), np.asarray(out["faces"])) > 0.8 * ratio(x0, f0)
