@@ -404,12 +404,12 @@ class LandscapeConfig:
         from .engine import check_redistribute_above
 
         object.__setattr__(self, "redistribute_above", check_redistribute_above(self.redistribute_above))
-        for name in ("grading", "grading_length"):
+        for name, what, example in (("grading", "number >= 0 (0: an even density)", 2),
+                                    ("grading_length", "positive length", 0.15)):
             x = getattr(self, name)
             if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)) or not (
                     math.isfinite(x) and (x >= 0 if name == "grading" else x > 0)):
-                raise ValueError(f"{name} must be a {'number >= 0 (0: an even density)' if name == 'grading' else 'positive length'}"
-                                 f", got {x!r}. Fix: e.g. {name}={2 if name == 'grading' else 0.15}")
+                raise ValueError(f"{name} must be a {what}, got {x!r}. Fix: e.g. {name}={example}")
             object.__setattr__(self, name, float(x))
         n = self.neighbour_restarts
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:

@@ -457,7 +457,7 @@ def grade_windows(batch: WindowBatch, grading: R.Grading, *, stages: int = 10) -
     (`remesh.grade`, then the vertices that the chords put inside a particle pushed out onto it).
 
     The surface, the particles and everything else stay; the start of a run with
-    ``run_windows(grading=...)``, whose remesh keeps the density. About 1 s a window at level 4.
+    ``run_windows(grading=...)``, whose remesh keeps the density. 1-2 s a window at level 4 on the 2-core CPU.
     Raises ValueError where a window cannot be graded (`remesh.grade`'s ``stopped``).
     """
     if not isinstance(grading, R.Grading):
