@@ -18,7 +18,8 @@ Writes (in the format of `docs/gen_tables.py`: ``# command:`` lines, a header, t
 With ``--graded GRADED.csv --even EVEN.csv`` (two `compare_continuum.py` outputs: landscapes run
 with ``--grading`` and without) it writes ``docs/data/graded_levels.csv`` instead: R_p = 0.3, each
 side and chi*, every level of either run against the continuum, and level 4 against level 5 at
-matched chi where both ran::
+matched chi where both ran; and ``docs/data/graded_status.csv``: every (R_p, side, level) of either
+run, its windows converged and its largest difference from the continuum::
 
     jaxvesicle landscape --side outside --grading 2 --out runs/graded/R0.3_outside_L4   # and inside
     jaxvesicle landscape --side outside --level 5 --grading 2 --targets 0.3,0.5,0.7,0.8,0.9 \
@@ -58,6 +59,8 @@ GRADED_COMMANDS = [
     "jaxvesicle landscape --side inside --level 5 --grading 2 --targets 0.3,0.5,0.6,0.7,0.8 --out runs/graded/R0.3_inside_L5",
     "jaxvesicle landscape --side outside --out runs/even/R0.3_outside_L4",
     "jaxvesicle landscape --side inside --out runs/even/R0.3_inside_L4",
+    "jaxvesicle landscape --radius RP --side SIDE --grading 2 --out runs/graded/RRP_SIDE_L4 (RP = 0.2, 0.4; SIDE = outside, inside)",
+    "jaxvesicle landscape --radius RP --side SIDE --out runs/even/RRP_SIDE_L4",
     "python benchmarks/compare_continuum.py --runs runs/graded --out runs/graded/compare.csv",
     "python benchmarks/compare_continuum.py --runs runs/even --out runs/even/compare.csv",
     "python benchmarks/landscape_tables.py --graded runs/graded/compare.csv --even runs/even/compare.csv",
@@ -98,6 +101,20 @@ def graded_table(graded_csv, even_csv, out, notes):
     header += [f"4/5 {kind} at matched chi" for kind in pairs]
     _write(os.path.join(out, "graded_levels.csv"), header, table, "lr" + "r" * (len(header) - 2), notes,
            commands=GRADED_COMMANDS)
+    # every case of either run: windows converged and the largest difference from the continuum
+    status = []
+    for key in sorted({k for kind in runs for k in runs[kind]}):
+        for kind in ("even", "graded"):
+            rs = runs[kind].get(key)
+            if not rs:
+                continue
+            worst = max(rs, key=lambda r: abs(float(r["rel_diff"])))
+            status.append([f"{key[0]:g}", key[1], key[2], kind,
+                           f"{sum(r['status'] == 'converged' for r in rs)} of {len(rs)}",
+                           f"{_pct(float(worst['rel_diff']))} at chi = {float(worst['chi']):.3f}"])
+    _write(os.path.join(out, "graded_status.csv"),
+           ["R_p", "side", "level", "mesh", "converged", "largest difference from the continuum"], status, "lllllr",
+           notes, commands=GRADED_COMMANDS)
 
 
 def _write(path, header, rows, align, notes=(), commands=COMMANDS):
