@@ -462,20 +462,27 @@ def grade_windows(batch: WindowBatch, grading: R.Grading, *, stages: int = 10) -
     """
     if not isinstance(grading, R.Grading):
         raise ValueError(f"grading must be a remesh.Grading, got {grading!r}")
+    from concurrent.futures import ThreadPoolExecutor
+
     xs, faces = np.asarray(batch.state.x), np.asarray(batch.faces)
     centers, radii = np.asarray(batch.state.centers), np.asarray(batch.params.radius)
-    new_x, new_f = xs.copy(), faces.copy()
-    done = {}
+    first = {}                   # repeated windows (padding) are graded once
     for w in range(xs.shape[0]):
-        key = (xs[w].tobytes(), faces[w].tobytes(), centers[w].tobytes(), radii[w].tobytes())
-        if key not in done:  # repeated windows (padding) are graded once
-            dens = lambda p, w=w: grading.density(p, centers[w], radii[w])  # noqa: E731
-            x, f, info = R.grade(xs[w], faces[w], dens, stages=stages)
-            if info["stopped"] is not None:
-                raise ValueError(f"window {w}: the mesh could not be graded ({info['stopped']}); try a smaller "
-                                 f"Grading.gain or a finer level")
-            done[key] = (engine.push_out_of_particles(x, centers[w], radii[w]), f)
-        new_x[w], new_f[w] = done[key]
+        first.setdefault((xs[w].tobytes(), faces[w].tobytes(), centers[w].tobytes(), radii[w].tobytes()), w)
+
+    def one(w):
+        x, f, info = R.grade(xs[w], faces[w], lambda p: grading.density(p, centers[w], radii[w]), stages=stages)
+        if info["stopped"] is not None:
+            raise ValueError(f"window {w}: the mesh could not be graded ({info['stopped']}); try a smaller "
+                             f"Grading.gain or a finer level")
+        return engine.push_out_of_particles(x, centers[w], radii[w]), f
+
+    # numpy and scipy release the GIL in their kernels: 1.5x on 2 cores (9 level-4 windows: 9.6 -> 6.4 s)
+    with ThreadPoolExecutor(max_workers=max(1, min(cpu_core_count(), len(first)))) as pool:
+        graded = dict(zip(first, pool.map(one, first.values())))
+    new_x, new_f = xs.copy(), faces.copy()
+    for w in range(xs.shape[0]):
+        new_x[w], new_f[w] = graded[(xs[w].tobytes(), faces[w].tobytes(), centers[w].tobytes(), radii[w].tobytes())]
     state = dataclasses.replace(batch.state, x=jnp.asarray(new_x, batch.state.x.dtype))
     return dataclasses.replace(batch, state=state, faces=jnp.asarray(new_f, batch.faces.dtype))
 
