@@ -47,7 +47,8 @@ __all__ = [
     "mean_curvature", "gaussian_curvature", "laplace_beltrami", "total_area",
     "enclosed_volume", "cot_laplacian_apply", "area_gradient", "volume_gradient",
     "safe_norm", "weighted_area_gradient", "dot_last", "atan2_nonnegative",
-    "FaceData", "face_data", "scatter_face_columns", "cot_edge_terms", "GradientGeometry", "gradient_geometry", "mean_edge_length",
+    "FaceData", "face_data", "scatter_face_columns", "cot_edge_terms", "GradientGeometry", "gradient_geometry", "edge_lengths",
+    "mean_edge_length",
     "weighted_area_gradient_from_face_data", "check_mesh_arrays", "gradient_corner_columns",
     "face_volume_terms", "curvature_vector_from_sums",
 ]
@@ -442,10 +443,15 @@ def gradient_geometry(vertices, faces) -> GradientGeometry:
                             area=jnp.sum(area_t), volume=_volume_soa(fc))
 
 
+def edge_lengths(vertices, faces):
+    """``(3, F)`` the lengths of the face edges (each interior edge twice: once in each face)."""
+    check_mesh_arrays(vertices, faces, where="geometry.edge_lengths")
+    return jnp.sqrt(jnp.stack(face_data(vertices, faces).l2))
+
+
 def mean_edge_length(vertices, faces):
     """Mean length of the ``3F`` face edges (each interior edge counted twice: the same mean)."""
-    check_mesh_arrays(vertices, faces, where="geometry.mean_edge_length")
-    return jnp.mean(jnp.sqrt(jnp.stack(face_data(vertices, faces).l2)))
+    return jnp.mean(edge_lengths(vertices, faces))
 
 
 def vertex_areas(vertices, faces):

@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import dynamics as D
-from .geometry import compute_geometry, dot_last, face_data, mean_edge_length
+from .geometry import compute_geometry, dot_last, edge_lengths, mean_edge_length
 
 __all__ = ["Euler", "Brownian", "BrownianState", "brownian_noise", "record_names", "Fire", "FireState", "SmoothedHeavyBall", "PrecondState", "ROUTES", "PARTICLE_ROUTES",
            "route", "run_block", "graph_smoother", "EULER", "FIRE", "PRECOND"]
@@ -368,8 +368,7 @@ class Fire:
             if self.edge_quantile is None:
                 length = mean_edge_length(carry.state.x, faces)
             else:
-                length = jnp.quantile(jnp.sqrt(jnp.stack(face_data(carry.state.x, faces).l2)).reshape(-1),
-                                      self.edge_quantile)
+                length = jnp.quantile(edge_lengths(carry.state.x, faces), self.edge_quantile)
             dt_max = jnp.minimum(dt_max, self.cfl * length * jnp.sqrt(params.gamma / params.kappa_b))
         return dt_max
 

@@ -456,7 +456,7 @@ def _area_weighted_vertex_normals(f, cr, nv):
 
 
 def vertex_averaging(vertices, faces, *, mode: str = "tangential", relax: float = 1.0, only=None,
-                     face_weights=None):
+                     face_weights=None, density=None):
     """Move each vertex towards the area-weighted mean of its faces' centroids.
 
     The target of vertex i is ``sum_t A_t c_t / sum_t A_t`` over the faces t
@@ -478,6 +478,8 @@ def vertex_averaging(vertices, faces, *, mode: str = "tangential", relax: float 
       only: ``(V,)`` bool, the vertices to move (the others stay); None: all.
       face_weights: ``(F,)`` positive factors on the areas A_t in the target (a density: cells
         shrink where it is large); None: 1.
+      density: None, or a callable, ``(n, 3)`` points -> ``(n,)`` positive numbers (`Grading.density`):
+        the face weights are then the density at the faces' centroids (not with ``face_weights``).
 
     Returns:
       ``(V, 3)`` new positions, same dtype as ``vertices``.
@@ -492,6 +494,10 @@ def vertex_averaging(vertices, faces, *, mode: str = "tangential", relax: float 
     nv = v.shape[0]
     cr, area = _face_frame(v, f)                    # 2 A_t n_t, A_t
     centroid = (v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]]) / 3.0
+    if density is not None:
+        if face_weights is not None:
+            raise ValueError("give face_weights or density, not both")
+        face_weights = _check_density(density, centroid)
     if face_weights is not None:
         fw = np.asarray(face_weights, np.float64)
         if fw.shape != (f.shape[0],) or not (np.isfinite(fw).all() and (fw > 0).all()):
@@ -587,7 +593,7 @@ def redistribute(vertices, faces, *, iterations: int = 8, candidates: int = 8, m
 
     With ``density`` the target is not the mean area but areas proportional to
     ``1 / density(x_i)`` (same total), and the averaging weighs the faces by the density at their
-    centroids (`vertex_averaging`'s ``face_weights``). The step is first order in the density
+    centroids (`vertex_averaging`'s ``density``). The step is first order in the density
     change: a mesh far from the target density is better taken there in stages (`grade`).
 
     Args:
@@ -632,11 +638,9 @@ def redistribute(vertices, faces, *, iterations: int = 8, candidates: int = 8, m
             break
         if density is None:
             s = a_v.mean() / a_v - 1.0
-            fw = None
         else:                                        # target areas proportional to 1 / density
             inv = 1.0 / _check_density(density, v)
             s = a_v.sum() * inv / inv.sum() / a_v - 1.0
-            fw = _check_density(density, (v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]]) / 3.0)
         s -= np.sum(a_v * s) / np.sum(a_v)          # the solvability condition: mean div u = 0
         lap = cotan_laplacian(v, f)
         # a tiny mass term removes the constant null space; phi's constant does not matter
@@ -655,6 +659,8 @@ def redistribute(vertices, faces, *, iterations: int = 8, candidates: int = 8, m
         if not np.isfinite(step).all():
             stopped = f"iteration {it + 1}: the Poisson step is not finite; the mesh is returned as it was then"
             break
+        # the averaging's face weights: the density at the face centroids before this step
+        fw = None if density is None else _check_density(density, v[f].mean(axis=1))
         v = vertex_averaging(v + step, f, face_weights=fw)
         v = closest_points_on_mesh(v, ref, ref_f, candidates=candidates)
         f, n, _ = equiangulate(v, f, max_passes=max_passes, return_info=True)
@@ -829,7 +835,7 @@ def regularize(vertices, faces, *, flips: bool = True, averaging: str | None = "
         are skipped).
       density: None, or a callable, ``(n, 3)`` points -> ``(n,)`` positive numbers (`Grading.density`):
         the averaging weighs each face by it at the face's centroid (`vertex_averaging`'s
-        ``face_weights``), which keeps a graded mesh graded.
+        ``density``), which keeps a graded mesh graded.
 
     Returns:
       ``(new_vertices, new_faces, info)``: ``(V, 3)`` (input dtype), ``(F, 3)``
@@ -859,8 +865,7 @@ def regularize(vertices, faces, *, flips: bool = True, averaging: str | None = "
         f = flip(v, f)
     if averaging not in (None, "none") and averaging_passes > 0:
         for _ in range(int(averaging_passes)):
-            fw = None if density is None else _check_density(density, np.asarray(v, np.float64)[f].mean(axis=1))
-            v = vertex_averaging(v, f, mode=averaging, relax=relax, face_weights=fw)
+            v = vertex_averaging(v, f, mode=averaging, relax=relax, density=density)
         if flips:
             f = flip(v, f)
     q1 = mesh_quality(v, f) if quality else None

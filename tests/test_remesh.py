@@ -596,6 +596,11 @@ def test_spread_against_a_density_is_the_spread_of_area_times_density():
     assert remesh.vertex_area_spread(v, f, density=dens) == pytest.approx(q.max() / np.median(q), rel=1e-12)
     with pytest.raises(ValueError, match="density must return"):
         remesh.vertex_area_spread(v, f, density=lambda p: -np.ones(len(p)))
+    with pytest.raises(ValueError, match="give face_weights or density, not both"):
+        remesh.vertex_averaging(v, f, face_weights=np.ones(len(f)), density=dens)
+    centroid = v[f].mean(axis=1)
+    np.testing.assert_allclose(remesh.vertex_averaging(v, f, density=dens),
+                               remesh.vertex_averaging(v, f, face_weights=dens(centroid)), rtol=0, atol=1e-14)
 
 
 def test_grade_puts_vertex_areas_in_proportion_to_one_over_the_density_on_the_same_surface():
