@@ -451,6 +451,7 @@ def edge_lengths(vertices, faces):
 
 def mean_edge_length(vertices, faces):
     """Mean length of the ``3F`` face edges (each interior edge counted twice: the same mean)."""
+    check_mesh_arrays(vertices, faces, where="geometry.mean_edge_length")
     return jnp.mean(edge_lengths(vertices, faces))
 
 
