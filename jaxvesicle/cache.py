@@ -8,7 +8,8 @@ else ``~/.cache/jaxvesicle``):
   entry by the program, its shapes, the compile options, the JAX/jaxlib versions and the
   device, so an entry is never used for another program; a changed package compiles anew.
 * ``starts/``: the pre-wrapped window starts of `shapes.wrapped_vesicle` (host numpy, about 1 s
-  each at level 4), one ``.npz`` per start, keyed by every argument and by a hash of the source
+  each at level 4) and the graded windows of `umbrella.grade_windows` (keyed by the window's
+  arrays and the grading), one ``.npz`` per start, keyed by every argument and by a hash of the source
   of the modules that build them (`shapes`, `remesh`, `mesh`, `host_geometry`, `geometry`,
   `energies`), so an
   edited package never reads a stale start.

@@ -587,7 +587,8 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--grading", type=float, metavar="GAIN",
                     help="grade the mesh to a vertex density 1 + GAIN exp(-d / --grading-length) round the "
                          "particles (d: the distance from their surfaces; 0: even) [dimensionless]; "
-                         + by_preset(lambda pr: f"{pr.grading:g}"))
+                         + by_preset(lambda pr: f"{pr.grading:g}") + " with one particle at zero temperature, "
+                         "else 0")
     lo.add_argument("--grading-length", dest="grading_length", type=float, metavar="L",
                     help=f"the length over which the graded density falls off [R_v]; default {LD['grading_length']}")
     lo.add_argument("--neighbour-restarts", dest="neighbour_restarts", type=int, metavar="N",

@@ -234,8 +234,11 @@ class LandscapeConfig:
     """The gain of the vertex density round the particles (`remesh.Grading`: ``1 + grading
     exp(-d / grading_length)``, d the distance from the particle surfaces; dimensionless, >= 0;
     0: an even density). The start is graded (`umbrella.grade_windows`) and the remesh keeps it
-    so. None: the preset's (equilibrium 0, paper 0). Measured at level 4, R_p = 0.3 outside
-    (docs/landscapes_equilibrium.md): 2 halves the error against the continuum at chi* = 0.8-0.9."""
+    so. None: the preset's for one particle at zero temperature (equilibrium 2,
+    `umbrella.GRADING_GAIN`; paper 0), else 0: the two-particle windows were measured on the even
+    mesh, and the thermal stage's remesh keeps an even density. Measured at level 4 (docs/validation.md
+    "A graded mesh"): 2 takes the largest error against the continuum from 0.78% to 0.32% (R_p = 0.3),
+    and levels 4 and 5 at matched chi from 0.59% to 0.23% apart."""
     grading_length: float = 0.15
     """The length over which the graded density falls off (`remesh.Grading.length`; R_v, > 0)."""
     neighbour_restarts: int | None = None
@@ -350,7 +353,7 @@ class LandscapeConfig:
                             ("route", pre.route), ("remesh_every", pre.remesh_blocks(20 * 4 ** self.level)),
                             ("max_steps", pre.step_budget(20 * 4 ** self.level)),
                             ("redistribute_above", pre.redistribute_above),
-                            ("grading", pre.grading),
+                            ("grading", pre.grading if self.particles == 1 and self.temperature == 0 else 0.0),
                             ("neighbour_restarts", pre.neighbour_restarts)):
             if getattr(self, name) is None:
                 object.__setattr__(self, name, value)

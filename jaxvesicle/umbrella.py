@@ -20,6 +20,7 @@ as converged once its effective target equals chi*.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import os
 import re
@@ -29,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import cache
 from . import dynamics as D
 from . import energies as E
 from . import engine
@@ -65,8 +67,9 @@ class Preset:
         density (`engine.LoopOptions.redistribute_above`; 0: never).
       neighbour_restarts: rounds in which the landscape job restarts each window that did not
         converge from its nearest converged neighbour's end state (`LandscapeConfig`).
-      grading: the gain of a `remesh.Grading` the landscape job grades its windows' meshes to
-        (0: an even density; `LandscapeConfig.grading`).
+      grading: the gain of a `remesh.Grading` the landscape job grades its single-particle windows'
+        meshes to at zero temperature (0: an even density; `LandscapeConfig.grading`: two-particle
+        and thermal runs keep an even density unless told otherwise).
     """
 
     name: str
@@ -140,10 +143,19 @@ and below the 11-13 of two-particle windows wrapped from the touching sphere
 (docs/landscapes_equilibrium.md)."""
 
 
+GRADING_GAIN = 2.0
+"""The equilibrium preset's ``grading`` (`remesh.Grading(2, 0.15)`: the vertex density three times
+the far field's on the particle). Measured (docs/validation.md "A graded mesh"): R_p = 0.3 at level 4,
+the largest error against the continuum 0.78% -> 0.32%, levels 4 and 5 at matched chi 0.59% ->
+0.23%; R_p = 0.2 and 0.4 at level 4 1.95% -> 0.79% and 0.72% -> 0.38% at worst; gains 4 and 8
+coarsen the far field so much that chi* = 0.5 gets worse."""
+
+
 PRESETS = {
     "equilibrium": Preset("equilibrium", adhesion_rule="quad4", normal_forces=True, force_mode="autodiff",
                           route="fire", test="equilibrium", f_tol=1e-3, remesh_every=40,
-                          max_steps=40_000, redistribute_above=REDISTRIBUTE_ABOVE, neighbour_restarts=1),
+                          max_steps=40_000, redistribute_above=REDISTRIBUTE_ABOVE, neighbour_restarts=1,
+                          grading=GRADING_GAIN),
     "paper": Preset("paper", adhesion_rule="vertex", normal_forces=False, force_mode="analytic", route="euler",
                     test="rate", f_tol=math.inf, remesh_every=5),
 }
@@ -457,7 +469,9 @@ def grade_windows(batch: WindowBatch, grading: R.Grading, *, stages: int = 10) -
     (`remesh.grade`, then the vertices that the chords put inside a particle pushed out onto it).
 
     The surface, the particles and everything else stay; the start of a run with
-    ``run_windows(grading=...)``, whose remesh keeps the density. 1-2 s a window at level 4 on the 2-core CPU.
+    ``run_windows(grading=...)``, whose remesh keeps the density. 1-2 s a window at level 4 on the 2-core CPU;
+    with the user cache on (`cache.enable`, the command line's default) a window graded before is read
+    from it (keyed by its arrays and the grading).
     Raises ValueError where a window cannot be graded (`remesh.grade`'s ``stopped``).
     """
     if not isinstance(grading, R.Grading):
@@ -471,11 +485,21 @@ def grade_windows(batch: WindowBatch, grading: R.Grading, *, stages: int = 10) -
         first.setdefault((xs[w].tobytes(), faces[w].tobytes(), centers[w].tobytes(), radii[w].tobytes()), w)
 
     def one(w):
-        x, f, info = R.grade(xs[w], faces[w], lambda p: grading.density(p, centers[w], radii[w]), stages=stages)
-        if info["stopped"] is not None:
-            raise ValueError(f"window {w}: the mesh could not be graded ({info['stopped']}); try a smaller "
-                             f"Grading.gain or a finer level")
-        return engine.push_out_of_particles(x, centers[w], radii[w]), f
+        def build():
+            x, f, info = R.grade(xs[w], faces[w], lambda p: grading.density(p, centers[w], radii[w]), stages=stages)
+            if info["stopped"] is not None:
+                raise ValueError(f"window {w}: the mesh could not be graded ({info['stopped']}); try a smaller "
+                                 f"Grading.gain or a finer level")
+            return x, f, centers[w]
+
+        # the user cache (`cache.enable`) keeps graded starts as it keeps the wrapped ones: keyed by the
+        # window's arrays and the grading, so a second run of the same job does not grade again
+        digest = hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in
+                                         (xs[w], faces[w], centers[w], radii[w]))).hexdigest()
+        key = {"window": digest, "dtype": str(xs.dtype), "gain": float(grading.gain),
+               "length": float(grading.length), "stages": int(stages)}
+        x, f, _ = cache.start_mesh("graded_window", key, build)
+        return engine.push_out_of_particles(x, centers[w], radii[w]), np.asarray(f, faces.dtype)
 
     # numpy and scipy release the GIL in their kernels: 1.5x on 2 cores (9 level-4 windows: 9.6 -> 6.4 s)
     with ThreadPoolExecutor(max_workers=max(1, min(cpu_core_count(), len(first)))) as pool:

@@ -95,3 +95,26 @@ def test_cli_uses_the_cache_unless_told_not_to(tmp_path):
     r = _info(tmp_path, "--cache-dir", str(tmp_path / "other"))
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "other" / "xla").is_dir() and not (tmp_path / "cache").exists()
+
+
+def test_a_graded_start_is_read_back_from_the_cache(starts_cache, monkeypatch):
+    """umbrella.grade_windows keeps each graded window in the start cache: the second call grades
+    nothing (remesh.grade is not called) and gives the same arrays; another grading is graded anew."""
+    from jaxvesicle import remesh, umbrella
+
+    b = umbrella.single_particle_windows([0.5], radius=0.3, level=2)
+    first = umbrella.grade_windows(b, remesh.Grading(2.0, 0.15))
+    assert len(list((starts_cache / "starts").glob("graded_window-*.npz"))) == 1
+    calls = []
+    real = remesh.grade
+    monkeypatch.setattr(remesh, "grade", lambda *a, **k: (calls.append(1), real(*a, **k))[1])
+    again = umbrella.grade_windows(b, remesh.Grading(2.0, 0.15))
+    assert calls == []
+    np.testing.assert_array_equal(np.asarray(again.state.x), np.asarray(first.state.x))
+    np.testing.assert_array_equal(np.asarray(again.faces), np.asarray(first.faces))
+    assert again.faces.dtype == first.faces.dtype
+    umbrella.grade_windows(b, remesh.Grading(2.0, 0.2))
+    assert calls == [1]
+    cache.disable()
+    fresh = umbrella.grade_windows(b, remesh.Grading(2.0, 0.15))    # built afresh, the same mesh
+    np.testing.assert_array_equal(np.asarray(fresh.state.x), np.asarray(first.state.x))

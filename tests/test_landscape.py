@@ -415,7 +415,8 @@ def test_later_restart_rounds_try_a_converged_neighbour_not_tried_before(tmp_pat
 
 def test_grading_grades_the_start_and_is_handed_to_the_loop(tmp_path, monkeypatch):
     """LandscapeConfig(grading=g): the windows start from umbrella.grade_windows' meshes and
-    run_windows gets the same remesh.Grading (stubbed); grading=0 (the presets') passes None."""
+    run_windows gets the same remesh.Grading (stubbed); grading=0 passes None. The equilibrium
+    preset grades one particle at zero temperature (gain umbrella.GRADING_GAIN), nothing else."""
     from jaxvesicle import landscape, remesh, umbrella
 
     seen = []
@@ -434,7 +435,11 @@ def test_grading_grades_the_start_and_is_handed_to_the_loop(tmp_path, monkeypatc
         landscape.run_landscape(str(tmp_path / f"run{gain}"), LandscapeConfig(level=3, targets="0.3,0.5", max_steps=200,
                                                                              grading=gain, grading_length=0.2))
     (even, none), (graded, gr) = seen
-    assert none is None and LandscapeConfig().grading == 0.0
+    assert none is None and LandscapeConfig().grading == umbrella.GRADING_GAIN == 2.0
+    assert LandscapeConfig().grading_spec() == remesh.Grading(2.0, 0.15)
+    for even_by_default in (LandscapeConfig(preset="paper"), LandscapeConfig(particles=2),
+                            LandscapeConfig(temperature=5e-4)):
+        assert even_by_default.grading == 0.0 and even_by_default.grading_spec() is None
     assert gr == remesh.Grading(3.0, 0.2)
     for w in range(2):
         dens = lambda p, w=w: gr.density(p, np.asarray(even.state.centers)[w], np.asarray(even.params.radius)[w])  # noqa: E731
