@@ -48,7 +48,9 @@ def rows():
     for r in tt:
         if "fixed slots" in r["setting"]:
             continue   # a benchmark variant, not what a user runs
-        out.append([f"default landscape (level 4, 9 windows), {r['setting']} cache", f"{r['wall s']} s wall, "
+        cache, _, variant = r["setting"].partition(", ")   # e.g. "warm, --grading 0": a variant of the default
+        out.append([f"default landscape (level 4, 9 windows), {cache} cache" + (f", {variant}" if variant else ""),
+                    f"{r['wall s']} s wall, "
                     f"{r['converged']} converged", machine(meta), "time_to_landscape.csv"])
     meta, t5 = read("time_to_landscape_level5")
     for r in t5:
