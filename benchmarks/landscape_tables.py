@@ -19,7 +19,13 @@ With ``--graded GRADED.csv --even EVEN.csv`` (two `compare_continuum.py` outputs
 with ``--grading`` and without) it writes ``docs/data/graded_levels.csv`` instead: R_p = 0.3, each
 side and chi*, every level of either run against the continuum, and level 4 against level 5 at
 matched chi where both ran; and ``docs/data/graded_status.csv``: every (R_p, side, level) of either
-run, its windows converged and its largest difference from the continuum::
+run, its windows converged and its largest difference from the continuum.
+
+With ``--fig3 RUNS`` (the folder the compared landscapes ran in) it writes
+``docs/data/fig3_against_paper.csv`` from ``--compare``: level 4's outside maxima and inside
+minima (E_total/8 pi kb at the window's chi; the continuum's at the same chi beside them), the
+spread of the inside minima, and E_b/8 pi kb of the first and last window of each landscape
+(``RUNS/R{R_p}_{side}_L4/landscape.csv``), against Section 3.1's statements::
 
     jaxvesicle landscape --side outside --grading 2 --out runs/graded/R0.3_outside_L4   # and inside
     jaxvesicle landscape --side outside --level 5 --grading 2 --targets 0.3,0.5,0.7,0.8,0.9 \
@@ -117,6 +123,41 @@ def graded_table(graded_csv, even_csv, out, notes):
            notes, commands=GRADED_COMMANDS)
 
 
+def fig3_table(compare_csv, runs, out, notes, commands):
+    """docs/data/fig3_against_paper.csv (module docstring)."""
+    cases = _read_cases(compare_csv)
+    radii = sorted({k[0] for k in cases if k[2] == 4})
+
+    def extreme(radius, side):
+        rs = cases[(radius, side, 4)]
+        pick = max if side == "outside" else min
+        r = pick(rs, key=lambda r: float(r["E_total_norm"]))
+        c = pick(rs, key=lambda r: float(r["E_continuum_norm"]))
+        where = "" if c is r else f" at {float(c['chi']):.2f}"
+        return (f"{float(r['E_total_norm']):.3f} at {float(r['chi']):.2f} "
+                f"({float(c['E_continuum_norm']):.3f}{where})"), float(r["E_total_norm"])
+
+    def bending(radius, side):
+        path = os.path.join(runs, f"R{radius:g}_{side}_L4", "landscape.csv")
+        with open(path, newline="") as fh:
+            rows = [r for r in csv.DictReader(fh)]
+        rows.sort(key=lambda r: float(r["chi_target"]))
+        return f"{float(rows[0]['E_bending_norm']):.2f} -> {float(rows[-1]['E_bending_norm']):.2f}"
+
+    maxima = [extreme(r, "outside")[0] for r in radii]
+    minima = [extreme(r, "inside") for r in radii]
+    lo, hi = min(m[1] for m in minima), max(m[1] for m in minima)
+    table = [["outside maximum: E_total/8 pi kb at chi (level 4; continuum)", "above chi = 0.5", *maxima],
+             ["inside minimum", "above chi = 0.5", *[m[0] for m in minima]],
+             ["inside curves collapse", "yes", f"minima within {lo:.3f}–{hi:.3f} ({100 * (hi - lo) / lo:.1f}%)",
+              *[""] * (len(radii) - 1)],
+             ["E_b/8 pi kb from about 1 to about 2", "yes",
+              *[f"outside {bending(r, 'outside')}, inside {bending(r, 'inside')}" for r in radii]]]
+    _write(os.path.join(out, "fig3_against_paper.csv"),
+           ["quantity", "paper (Section 3.1)", *[f"R_p = {r:g}" for r in radii]], table, "l" * (2 + len(radii)),
+           notes, commands=commands)
+
+
 def _write(path, header, rows, align, notes=(), commands=COMMANDS):
     with open(path, "w", newline="") as fh:
         for c in commands:
@@ -137,11 +178,18 @@ def main(argv=None):
     ap.add_argument("--note", action="append", default=[], help="a note line for both CSVs")
     ap.add_argument("--graded", default=None, help="compare_continuum.py's CSV of graded landscapes (with --even)")
     ap.add_argument("--even", default=None, help="compare_continuum.py's CSV of the same landscapes without grading")
+    ap.add_argument("--fig3", default=None, metavar="RUNS",
+                    help="write fig3_against_paper.csv from --compare and the landscapes in RUNS")
+    ap.add_argument("--command", action="append", default=[],
+                    help="a '# command:' line for the --fig3 CSV (how its landscapes were run)")
     a = ap.parse_args(argv)
     if (a.graded is None) != (a.even is None):
         ap.error("--graded and --even go together")
     if a.graded:
         graded_table(a.graded, a.even, a.out, a.note)
+        return
+    if a.fig3:
+        fig3_table(a.compare, a.fig3, a.out, a.note, a.command or COMMANDS[:1])
         return
     with open(a.compare, newline="") as fh:
         rows = list(csv.DictReader(fh))
