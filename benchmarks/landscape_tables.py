@@ -67,6 +67,10 @@ GRADED_COMMANDS = [
     "jaxvesicle landscape --side inside --out runs/even/R0.3_inside_L4",
     "jaxvesicle landscape --radius RP --side SIDE --grading 2 --out runs/graded/RRP_SIDE_L4 (RP = 0.2, 0.4; SIDE = outside, inside)",
     "jaxvesicle landscape --radius RP --side SIDE --out runs/even/RRP_SIDE_L4",
+    "jaxvesicle landscape --radius 0.2 --side SIDE --level 5 --devices cores --out runs/graded/R0.2_SIDE_L5 "
+    "(graded: the default since 830ab47)",
+    "jaxvesicle landscape --radius 0.4 --side outside --level 5 --targets 0.3,0.5,0.7,0.8,0.9 --devices cores "
+    "--out runs/graded/R0.4_outside_L5 (inside: 0.3,0.5,0.6,0.7,0.8)",
     "python benchmarks/compare_continuum.py --runs runs/graded --out runs/graded/compare.csv",
     "python benchmarks/compare_continuum.py --runs runs/even --out runs/even/compare.csv",
     "python benchmarks/landscape_tables.py --graded runs/graded/compare.csv --even runs/even/compare.csv",
