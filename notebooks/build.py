@@ -601,8 +601,8 @@ DIFFERENTIABLE = [
         TARGETS = [0.5, 0.6, 0.7]        # window targets chi* around the minimum
         U0 = 2.0                         # reduced adhesion u (Table 1)
         DU = 0.05                        # the step of the prediction check
-        CHI_GOAL = 0.7                   # where the inverse problem puts the landscape's minimum
-        NEWTON = 5                       # Newton steps of the inverse problem
+        CHI_GOAL = 0.65                  # where the inverse problem puts the landscape's minimum
+        NEWTON = 3                       # Newton steps of the inverse problem
     """),
     ("md", """
         **For paper quality** set `LEVEL = 4` and `TARGETS = [0.4, 0.5, 0.6, 0.7, 0.8, 0.9]`,
