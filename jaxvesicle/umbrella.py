@@ -496,7 +496,8 @@ def grade_windows(batch: WindowBatch, grading: R.Grading, *, stages: int = 10) -
         # window's arrays and the grading, so a second run of the same job does not grade again
         digest = hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in
                                          (xs[w], faces[w], centers[w], radii[w]))).hexdigest()
-        key = {"window": digest, "dtype": str(xs.dtype), "gain": float(grading.gain),
+        key = {"window": digest, "dtype": str(xs.dtype), "shapes": f"{xs[w].shape} {faces[w].shape} {centers[w].shape}",
+               "gain": float(grading.gain),
                "length": float(grading.length), "stages": int(stages)}
         x, f, _ = cache.start_mesh("graded_window", key, build)
         return engine.push_out_of_particles(x, centers[w], radii[w]), np.asarray(f, faces.dtype)
