@@ -179,7 +179,9 @@ def _run_landscape(out, config, resume, devices, progress, timings) -> list:
         meta = io.check_resume(h5, "landscape", None if config is None else dataclasses.asdict(config),
                                required=RESUME_KEYS)
         _, state, history, _ = io.read_run(h5)
-        config = LandscapeConfig(**meta["options"])
+        # options a run file predates take the value they stood for then: before the grading option
+        # (2026-12-24) every mesh was even, and the default is graded since
+        config = LandscapeConfig(**{"grading": 0.0, **meta["options"]})
         if "thermal_counts" in state:   # interrupted in the thermal stage: the landscape is done
             return _resume_thermal(out, h5, config, state, history, devices, progress)
         stored_pad = int(meta["padded_windows"])

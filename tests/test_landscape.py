@@ -142,6 +142,39 @@ def test_interrupted_landscape_resumes_to_the_same_result(tmp_path):
     assert resumed == full
 
 
+def test_a_run_file_from_before_the_grading_option_resumes_on_the_even_mesh(tmp_path, monkeypatch):
+    """A run.h5 whose options have no 'grading' (written before the option, when every mesh was
+    even) resumes even, not on the graded default; one that stored its grading keeps it."""
+    from jaxvesicle import remesh, umbrella
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_2(info):
+        if info["block"] == 2:
+            raise Stop
+
+    with pytest.raises(Stop):
+        landscape.run_landscape(str(tmp_path / "cut"), SMALL, progress=stop_after_2)
+    h5 = tmp_path / "cut" / "run.h5"
+    meta, arrays, hist, _ = io.read_run(h5)
+    assert meta["options"]["grading"] == 2.0          # the default, stored resolved
+    seen = []
+
+    def fake(batch, **kw):
+        seen.append(kw["grading"])
+        raise Stop
+
+    monkeypatch.setattr(umbrella, "run_windows", fake)
+    with pytest.raises(Stop):
+        landscape.run_landscape(str(tmp_path / "cut"), resume=True)
+    old = {k: v for k, v in meta["options"].items() if k != "grading"}
+    io.write_run(h5, {**meta, "options": old}, arrays, hist)
+    with pytest.raises(Stop):
+        landscape.run_landscape(str(tmp_path / "cut"), resume=True)
+    assert seen == [remesh.Grading(2.0, 0.15), None]
+
+
 def test_resume_without_run_file_is_refused(tmp_path):
     with pytest.raises(ValueError, match="does not exist; start the run without --resume"):
         landscape.run_landscape(str(tmp_path), resume=True)
