@@ -353,7 +353,7 @@ class LandscapeConfig:
                             ("route", pre.route), ("remesh_every", pre.remesh_blocks(20 * 4 ** self.level)),
                             ("max_steps", pre.step_budget(20 * 4 ** self.level)),
                             ("redistribute_above", pre.redistribute_above),
-                            ("grading", pre.grading if self.particles == 1 and self.temperature == 0 else 0.0),
+                            ("grading", pre.grading_for(self.particles, self.temperature)),
                             ("neighbour_restarts", pre.neighbour_restarts)):
             if getattr(self, name) is None:
                 object.__setattr__(self, name, value)

@@ -102,6 +102,13 @@ class Preset:
             return int(self.max_steps)
         return int(self.max_steps * _mesh_scale(n_faces))
 
+    def grading_for(self, particles: int, temperature: float) -> float:
+        """The preset's ``grading`` for a landscape of ``particles`` particles at ``temperature``:
+        ``grading`` for one particle at zero temperature, else 0 (the two-particle windows gain
+        nothing from it, docs/landscapes_equilibrium.md; the thermal stage's remesh keeps an even
+        density)."""
+        return float(self.grading) if particles == 1 and temperature == 0 else 0.0
+
     def remesh_blocks(self, n_faces: int) -> int:
         """The preset's ``remesh_every`` for a mesh of ``n_faces`` triangles.
 

@@ -123,18 +123,23 @@ def test_cli_landscape_writes_every_output(tmp_path):
     np.testing.assert_allclose(hist[-1]["E_total"], [float(r["E_total"]) for r in rows])
 
 
-def test_interrupted_landscape_resumes_to_the_same_result(tmp_path):
-    full = landscape.run_landscape(str(tmp_path / "full"), SMALL)
+class Stop(Exception):
+    """Raised by a progress callback to cut a run short (as an interrupt would)."""
 
-    class Stop(Exception):
-        pass
 
-    def stop_after_4(info):
-        if info["block"] == 4:
+def _cut_at_block(out, block):
+    """Run SMALL into ``out`` and stop it when block ``block`` reports: blocks before it are on disk."""
+    def stop(info):
+        if info["block"] == block:
             raise Stop
 
     with pytest.raises(Stop):
-        landscape.run_landscape(str(tmp_path / "cut"), SMALL, progress=stop_after_4)
+        landscape.run_landscape(str(out), SMALL, progress=stop)
+
+
+def test_interrupted_landscape_resumes_to_the_same_result(tmp_path):
+    full = landscape.run_landscape(str(tmp_path / "full"), SMALL)
+    _cut_at_block(tmp_path / "cut", 4)
     assert not (tmp_path / "cut" / "landscape.csv").exists()
     _, arrays, hist, _ = io.read_run(tmp_path / "cut" / "run.h5")
     assert int(arrays["n_blocks"]) == 3 and len(hist) == 3  # every completed block is on disk
@@ -147,15 +152,7 @@ def test_a_run_file_from_before_the_grading_option_resumes_on_the_even_mesh(tmp_
     even) resumes even, not on the graded default; one that stored its grading keeps it."""
     from jaxvesicle import remesh, umbrella
 
-    class Stop(Exception):
-        pass
-
-    def stop_after_2(info):
-        if info["block"] == 2:
-            raise Stop
-
-    with pytest.raises(Stop):
-        landscape.run_landscape(str(tmp_path / "cut"), SMALL, progress=stop_after_2)
+    _cut_at_block(tmp_path / "cut", 2)
     h5 = tmp_path / "cut" / "run.h5"
     meta, arrays, hist, _ = io.read_run(h5)
     assert meta["options"]["grading"] == 2.0          # the default, stored resolved
