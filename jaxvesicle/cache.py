@@ -30,11 +30,15 @@ import warnings
 import numpy as np
 
 __all__ = ["CacheWarning", "cache_dir", "enable", "disable", "enabled", "clear", "start_mesh",
-           "MIN_COMPILE_TIME_S"]
+           "MIN_COMPILE_TIME_S", "MIN_COMPILE_ENV", "min_compile_time"]
 
 MIN_COMPILE_TIME_S = 0.2
 """Programs that compile faster than this (seconds) are not written to the XLA cache (JAX's
-default is 1 s; the landscape's small jitted helpers take 0.2-1 s each)."""
+default is 1 s; the landscape's small jitted helpers take 0.2-1 s each). ``$JAXVESICLE_CACHE_MIN_COMPILE_S``
+overrides it for every `enable` that is not given a value (the test suite sets 0: its processes
+share the op-by-op programs of the unit tests too)."""
+
+MIN_COMPILE_ENV = "JAXVESICLE_CACHE_MIN_COMPILE_S"
 
 _STATE = {"dir": None}
 _SOURCES = ("shapes.py", "remesh.py", "mesh.py", "host_geometry.py", "geometry.py", "energies.py")
@@ -60,16 +64,35 @@ def enabled() -> pathlib.Path | None:
     return _STATE["dir"]
 
 
+def min_compile_time() -> float:
+    """The default ``min_compile_time_s`` of `enable` (seconds): ``$JAXVESICLE_CACHE_MIN_COMPILE_S``
+    where set, else `MIN_COMPILE_TIME_S`. Raises ValueError for a value that is not a number >= 0."""
+    env = os.environ.get(MIN_COMPILE_ENV)
+    if env is None or env.strip() == "":
+        return MIN_COMPILE_TIME_S
+    try:
+        value = float(env)
+    except ValueError:
+        value = float("nan")
+    if not value >= 0:          # also NaN
+        raise ValueError(f"${MIN_COMPILE_ENV} must be a number of seconds >= 0, got {env!r}")
+    return value
+
+
 def enable(path=None, *, compilation: bool = True, starts: bool = True,
-           min_compile_time_s: float = MIN_COMPILE_TIME_S) -> pathlib.Path | None:
+           min_compile_time_s: float | None = None) -> pathlib.Path | None:
     """Turn on the persistent XLA compilation cache (``compilation``) and the start-mesh cache
     (``starts``) in ``path`` (default `cache_dir`); returns the folder, or None when it cannot be
     created or written (a `CacheWarning` says why, and the run goes on uncached).
 
     Call it before the first compilation that should be cached (the command line calls it
     before anything compiles): JAX reads its cache folder once per process, so a process that
-    has compiled with another folder keeps it. ``min_compile_time_s``: see `MIN_COMPILE_TIME_S`.
+    has compiled with another folder keeps it. ``min_compile_time_s`` (seconds): programs that
+    compile faster are not written; None: `min_compile_time` (`MIN_COMPILE_TIME_S` unless
+    ``$JAXVESICLE_CACHE_MIN_COMPILE_S`` says otherwise).
     """
+    if min_compile_time_s is None:
+        min_compile_time_s = min_compile_time()
     root = pathlib.Path(cache_dir() if path is None else path).expanduser()
     try:
         (root / "xla").mkdir(parents=True, exist_ok=True)

@@ -798,7 +798,11 @@ def main(argv=None) -> int:
     if hasattr(args, "no_cache") and not args.no_cache:
         from . import cache
 
-        cache.enable(args.cache_dir)   # before anything compiles
+        try:
+            cache.enable(args.cache_dir)   # before anything compiles
+        except ValueError as err:          # a bad $JAXVESICLE_CACHE_MIN_COMPILE_S
+            print(f"jaxvesicle: error: {err}", file=sys.stderr)
+            return 2
     old = {}
     if threading.current_thread() is threading.main_thread():  # signal handlers: main thread only
         _SIGNAL.update(signum=None, handled=False)

@@ -703,9 +703,11 @@ def metropolis_flip_sweep(x, centers, faces, params: D.Params, terms: D.Terms, *
     n_edges = 3 * f.shape[0] // 2
     total = int(math.ceil(float(sweeps) * n_edges))
     per = max(int(math.ceil(FLIP_SUBSWEEP * n_edges)), 1)
+    topo = None                       # the topology of f, rebuilt only after f changes
     while counts[0] < total:
         m = min(per, total - int(counts[0]))
-        topo = R.edge_topology(f, nv)
+        if topo is None:
+            topo = R.edge_topology(f, nv)
         props = rng.integers(0, topo.n_edges, size=m)
         kept, _ = R.disjoint_flip_candidates(topo, props)
         u = rng.random(kept.size)
@@ -718,12 +720,13 @@ def metropolis_flip_sweep(x, centers, faces, params: D.Params, terms: D.Terms, *
         uu = np.zeros(n_pad)
         uu[:kept.size] = u
         valid = np.arange(n_pad) < kept.size
-        res = _flip_test(xs, cs, jnp.asarray(f, jnp.int32), jnp.asarray(quads), jnp.asarray(uu, xs.dtype),
-                         jnp.asarray(valid), params, t=terms)
+        # host arrays of the final dtypes straight into the jitted test (no eager conversion ops)
+        res = _flip_test(xs, cs, f.astype(np.int32), quads, uu.astype(xs.dtype), valid, params, t=terms)
         acc = np.asarray(res.accepted)[:kept.size]
         if acc.any():
             f, _ = R.flip_edges(f, kept[acc], topology=topo, strict=True)
             f = f.astype(np.int64)
+            topo = None
             counts[2] += int(acc.sum())
     return f.astype(np.int32), counts
 

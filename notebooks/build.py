@@ -703,7 +703,7 @@ DIFFERENTIABLE = [
     ("code", """
         u, path = U0, []
         for k in range(NEWTON):
-            v, d = landscape(u)
+            v, d = (val, slope) if k == 0 else landscape(u)     # step 0 is the landscape at U0 above
             m, dm = minimum_and_slope(v, d)
             path.append((u, m))
             print(f"step {k}: u = {u:.4f}  chi_min = {m:.4f}  dchi_min/du = {dm:+.4f}")

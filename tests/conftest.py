@@ -19,7 +19,14 @@ os.environ["JAXVESICLE_CACHE_DIR"] = os.path.join(tempfile.gettempdir(), f"jaxve
 
 from jaxvesicle import cache as _cache  # noqa: E402
 
-_cache.enable(min_compile_time_s=0.2)
+# Every program is cached, however fast it compiles (the CLI's default keeps those of 0.2 s and
+# more), here and in the command lines and notebook kernels the tests start (they read
+# JAXVESICLE_CACHE_MIN_COMPILE_S): the unit tests' op-by-op dispatch compiles hundreds of small
+# programs per worker, and a worker loads the ones the other compiled. Measured (forces, geometry,
+# energies, production and fused forces, paraview: 90 tests, two workers): 82 s against 91-101 s,
+# user CPU 155 s against 175-190 s.
+os.environ[_cache.MIN_COMPILE_ENV] = "0"
+_cache.enable()
 
 
 def pytest_addoption(parser):

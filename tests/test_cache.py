@@ -78,8 +78,28 @@ def test_cache_dir_follows_the_environment(monkeypatch, tmp_path):
     assert cache.cache_dir() == tmp_path / "x" / "jaxvesicle"
 
 
-def _info(tmp_path, *extra):
-    env = dict(os.environ, JAXVESICLE_CACHE_DIR=str(tmp_path / "cache"))
+def test_the_shortest_cached_compile_follows_the_environment(monkeypatch):
+    monkeypatch.delenv(cache.MIN_COMPILE_ENV, raising=False)
+    assert cache.min_compile_time() == cache.MIN_COMPILE_TIME_S == 0.2
+    monkeypatch.setenv(cache.MIN_COMPILE_ENV, "1.5")
+    assert cache.min_compile_time() == 1.5
+    for bad in ("-1", "soon", "nan"):
+        monkeypatch.setenv(cache.MIN_COMPILE_ENV, bad)
+        with pytest.raises(ValueError, match="JAXVESICLE_CACHE_MIN_COMPILE_S must be a number of seconds >= 0"):
+            cache.min_compile_time()
+    # the suite's own enable (tests/conftest.py sets the variable to 0, then calls enable()) reached JAX
+    import jax
+    assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0
+
+
+def test_the_cli_refuses_a_bad_shortest_cached_compile(tmp_path):
+    r = _info(tmp_path, env={cache.MIN_COMPILE_ENV: "soon"})
+    assert r.returncode == 2 and "JAXVESICLE_CACHE_MIN_COMPILE_S must be a number" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def _info(tmp_path, *extra, env=None):
+    env = dict(os.environ, JAXVESICLE_CACHE_DIR=str(tmp_path / "cache"), **(env or {}))
     return subprocess.run([sys.executable, "-m", "jaxvesicle.cli", "info", "--level", "1", "--json", *extra],
                           env=env, capture_output=True, text=True, timeout=300)
 
