@@ -24,7 +24,7 @@ from jaxvesicle import cache as _cache  # noqa: E402
 # JAXVESICLE_CACHE_MIN_COMPILE_S): the unit tests' op-by-op dispatch compiles hundreds of small
 # programs per worker, and a worker loads the ones the other compiled. Measured (forces, geometry,
 # energies, production and fused forces, paraview: 90 tests, two workers): 82 s against 91-101 s,
-# user CPU 155 s against 175-190 s.
+# user CPU 155 s against 175-190 s; the whole suite 795 s against 797 s (docs/performance.md).
 os.environ[_cache.MIN_COMPILE_ENV] = "0"
 _cache.enable()
 
