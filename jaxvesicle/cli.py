@@ -569,8 +569,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="fire or euler; " + by_preset(lambda pr: pr.route))
     lo.add_argument("--max-steps", type=int,
                     help="step budget per window [steps]; default: the equilibrium preset's ten of the longest "
-                         "unrelaxed cycles, 40,000 up to level 5 and four times per level above 5; the "
-                         "paper preset's 10,000")
+                         "unrelaxed cycles, 40,000 up to level 5 and four times per level above 5, times "
+                         "1 + GAIN / 2 on a graded mesh (80,000 at the default --grading 2); the paper "
+                         "preset's 10,000")
     lo.add_argument("--block-steps", type=int, help=f"steps per jitted block [steps]; default {LD['block_steps']}")
     lo.add_argument("--remesh-every", type=int,
                     help="blocks between remeshes (rate test), or the most blocks a window goes unrelaxed "

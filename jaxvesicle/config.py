@@ -211,7 +211,8 @@ class LandscapeConfig:
     max_steps: int | None = None
     """Step budget per window (steps). None: the preset's: in the equilibrium preset ten of the
     longest unrelaxed cycles, 40,000 at levels up to 5 and four times per level above 5 (160,000 at
-    level 6; `umbrella.Preset.step_budget`); 10,000 in the paper preset."""
+    level 6), times ``1 + grading / 2`` on a graded mesh (80,000 and 320,000 at the default gain 2;
+    `umbrella.Preset.step_budget`); 10,000 in the paper preset."""
     block_steps: int = 100
     """Steps per jitted block; the host checks, remeshes and checkpoints between blocks (steps)."""
     remesh_every: int | None = None
@@ -348,12 +349,13 @@ class LandscapeConfig:
 
         _choice(self, "preset", tuple(PRESETS))
         pre = PRESETS[self.preset]
+        if self.grading is None:      # first: the step budget follows it
+            object.__setattr__(self, "grading", pre.grading_for(self.particles, self.temperature))
         for name, value in (("adhesion", pre.adhesion_rule), ("forces", "normal" if pre.normal_forces else "full"),
                             ("test", pre.test), ("f_tol", pre.f_tol), ("force_mode", pre.force_mode),
                             ("route", pre.route), ("remesh_every", pre.remesh_blocks(20 * 4 ** self.level)),
-                            ("max_steps", pre.step_budget(20 * 4 ** self.level)),
+                            ("max_steps", pre.step_budget(20 * 4 ** self.level, self.grading)),
                             ("redistribute_above", pre.redistribute_above),
-                            ("grading", pre.grading_for(self.particles, self.temperature)),
                             ("neighbour_restarts", pre.neighbour_restarts)):
             if getattr(self, name) is None:
                 object.__setattr__(self, name, value)

@@ -85,8 +85,9 @@ class Preset:
     neighbour_restarts: int = 0
     grading: float = 0.0
 
-    def step_budget(self, n_faces: int) -> int:
-        """The preset's step budget per window for a mesh of ``n_faces`` triangles.
+    def step_budget(self, n_faces: int, grading: float = 0.0) -> int:
+        """The preset's step budget per window for a mesh of ``n_faces`` triangles graded with
+        the gain ``grading`` (`remesh.Grading`; 0: an even mesh).
 
         With the rate test, ``max_steps`` as it is. With the equilibrium test it grows as the
         longest unrelaxed cycle does (`remesh_blocks`: ``max_steps * ceil(F / F_ref)``, ``F_ref`` =
@@ -96,11 +97,15 @@ class Preset:
         at most 6,700 steps a window at level 4 for R_p = 0.3 and 14,900 at level 5 (outside
         chi* = 0.9); R_p = 0.4 outside chi* = 0.8 at level 5 took 23,800 steps and 7 remeshes, and
         R_p = 0.2 outside chi* = 0.7 at level 4 23,400-32,000 (the earlier 10,000 and 20,000 cut them
-        off).
+        off). A graded mesh gets ``1 + grading / 2`` times that (twice at the default gain 2): its
+        level-5 windows took 1.5-2x the even mesh's steps (9,700-31,200 a window), and R_p = 0.4
+        outside chi* = 0.8 converged at 41,500 steps, past the even mesh's 40,000 (2026-12-25).
         """
         if self.test != "equilibrium":
             return int(self.max_steps)
-        return int(self.max_steps * _mesh_scale(n_faces))
+        if not (isinstance(grading, (int, float)) and grading >= 0):
+            raise ValueError(f"grading must be a number >= 0, got {grading!r}")
+        return int(self.max_steps * _mesh_scale(n_faces) * (1.0 + 0.5 * float(grading)))
 
     def grading_for(self, particles: int, temperature: float) -> float:
         """The preset's ``grading`` for a landscape of ``particles`` particles at ``temperature``:
