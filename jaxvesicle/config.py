@@ -349,8 +349,15 @@ class LandscapeConfig:
 
         _choice(self, "preset", tuple(PRESETS))
         pre = PRESETS[self.preset]
-        if self.grading is None:      # first: the step budget follows it
+        if self.grading is None:      # first, and checked: the step budget follows it
             object.__setattr__(self, "grading", pre.grading_for(self.particles, self.temperature))
+        for name, what, example in (("grading", "number >= 0 (0: an even density)", 2),
+                                    ("grading_length", "positive length", 0.15)):
+            x = getattr(self, name)
+            if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)) or not (
+                    math.isfinite(x) and (x >= 0 if name == "grading" else x > 0)):
+                raise ValueError(f"{name} must be a {what}, got {x!r}. Fix: e.g. {name}={example}")
+            object.__setattr__(self, name, float(x))
         for name, value in (("adhesion", pre.adhesion_rule), ("forces", "normal" if pre.normal_forces else "full"),
                             ("test", pre.test), ("f_tol", pre.f_tol), ("force_mode", pre.force_mode),
                             ("route", pre.route), ("remesh_every", pre.remesh_blocks(20 * 4 ** self.level)),
@@ -409,13 +416,6 @@ class LandscapeConfig:
         from .engine import check_redistribute_above
 
         object.__setattr__(self, "redistribute_above", check_redistribute_above(self.redistribute_above))
-        for name, what, example in (("grading", "number >= 0 (0: an even density)", 2),
-                                    ("grading_length", "positive length", 0.15)):
-            x = getattr(self, name)
-            if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)) or not (
-                    math.isfinite(x) and (x >= 0 if name == "grading" else x > 0)):
-                raise ValueError(f"{name} must be a {what}, got {x!r}. Fix: e.g. {name}={example}")
-            object.__setattr__(self, name, float(x))
         n = self.neighbour_restarts
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
             raise ValueError(f"neighbour_restarts must be an integer >= 0 (rounds of restarts), got {n!r}. "

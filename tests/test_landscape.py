@@ -478,6 +478,9 @@ def test_grading_grades_the_start_and_is_handed_to_the_loop(tmp_path, monkeypatc
         assert after < 0.6 * before
     with pytest.raises(ValueError, match="grading must be a number >= 0"):
         LandscapeConfig(grading=-1.0)
+    for bad in (float("inf"), "2"):   # checked before the step budget, which scales with it
+        with pytest.raises(ValueError, match=r"grading must be a number >= 0 \(0: an even density\), got .*Fix"):
+            LandscapeConfig(grading=bad)
     with pytest.raises(ValueError, match="grading_length must be a positive length"):
         LandscapeConfig(grading=2.0, grading_length=0.0)
     with pytest.raises(ValueError, match="grading is not offered with temperature > 0"):
