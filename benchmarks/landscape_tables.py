@@ -1,7 +1,7 @@
 """The landscape tables of docs/validation.md, from `compare_continuum.py`'s CSV output.
 
-    python benchmarks/landscapes.py --devices cores --levels 4 --out runs/eq
-    python benchmarks/landscapes.py --devices cores --levels 5 --max-steps 20000 --out runs/eq
+    python benchmarks/landscapes.py --devices cores --levels 4 --grading 0 --out runs/eq
+    python benchmarks/landscapes.py --devices cores --levels 5 --grading 0 --max-steps 20000 --out runs/eq
     python benchmarks/compare_continuum.py --runs runs/eq --out runs/eq/compare.csv --plot docs/landscapes_levels.png
     python benchmarks/landscape_tables.py --compare runs/eq/compare.csv     # writes docs/data/*.csv
     python docs/gen_tables.py                                                # renders them into the pages
@@ -28,9 +28,9 @@ spread of the inside minima, and E_b/8 pi kb of the first and last window of eac
 (``RUNS/R{R_p}_{side}_L4/landscape.csv``), against Section 3.1's statements::
 
     jaxvesicle landscape --side outside --grading 2 --out runs/graded/R0.3_outside_L4   # and inside
-    jaxvesicle landscape --side outside --level 5 --grading 2 --targets 0.3,0.5,0.7,0.8,0.9 \
+    jaxvesicle landscape --side outside --level 5 --targets 0.3,0.5,0.7,0.8,0.9 \
         --out runs/graded/R0.3_outside_L5                                             # inside: 0.3,0.5,0.6,0.7,0.8
-    jaxvesicle landscape --side outside --out runs/even/R0.3_outside_L4                  # and inside
+    jaxvesicle landscape --side outside --grading 0 --out runs/even/R0.3_outside_L4      # and inside
     python benchmarks/compare_continuum.py --runs runs/graded --out runs/graded/compare.csv
     python benchmarks/compare_continuum.py --runs runs/even --out runs/even/compare.csv
     python benchmarks/landscape_tables.py --graded runs/graded/compare.csv --even runs/even/compare.csv
@@ -44,11 +44,11 @@ import csv
 import os
 
 COMMANDS = [
-    "python benchmarks/landscapes.py --devices cores --levels 4 --out runs/eq",
-    "python benchmarks/landscapes.py --devices cores --levels 5 --max-steps 20000 --out runs/eq",
+    "python benchmarks/landscapes.py --devices cores --levels 4 --grading 0 --out runs/eq",
+    "python benchmarks/landscapes.py --devices cores --levels 5 --grading 0 --max-steps 20000 --out runs/eq",
     "python benchmarks/refined_start.py --source runs/eq/R0.3_outside_L5 --targets 0.3 0.5 0.7 --max-steps 8000",
     "python benchmarks/refined_start.py --source runs/eq/R0.3_inside_L5 --targets 0.3 0.5 0.7 --max-steps 8000",
-    "jaxvesicle landscape --radius 0.4 --side outside --level 5 --devices cores --out runs/eq/R0.4_outside_L5 --overwrite",
+    "jaxvesicle landscape --radius 0.4 --side outside --level 5 --grading 0 --devices cores --out runs/eq/R0.4_outside_L5 --overwrite",
     "python benchmarks/compare_continuum.py --runs runs/eq --out runs/eq/compare.csv --plot docs/landscapes_levels.png",
     "python benchmarks/landscape_tables.py --compare runs/eq/compare.csv",
 ]
@@ -61,14 +61,14 @@ def _pct(x: float) -> str:
 GRADED_COMMANDS = [
     "jaxvesicle landscape --side outside --grading 2 --out runs/graded/R0.3_outside_L4",
     "jaxvesicle landscape --side inside --grading 2 --out runs/graded/R0.3_inside_L4",
-    "jaxvesicle landscape --side outside --level 5 --grading 2 --targets 0.3,0.5,0.7,0.8,0.9 --out runs/graded/R0.3_outside_L5",
-    "jaxvesicle landscape --side inside --level 5 --grading 2 --targets 0.3,0.5,0.6,0.7,0.8 --out runs/graded/R0.3_inside_L5",
-    "jaxvesicle landscape --side outside --out runs/even/R0.3_outside_L4",
-    "jaxvesicle landscape --side inside --out runs/even/R0.3_inside_L4",
+    "jaxvesicle landscape --side outside --level 5 --targets 0.3,0.5,0.7,0.8,0.9 --out runs/graded/R0.3_outside_L5 "
+    "(the default graded mesh: --grading 1 at level 5)",
+    "jaxvesicle landscape --side inside --level 5 --targets 0.3,0.5,0.6,0.7,0.8 --out runs/graded/R0.3_inside_L5",
+    "jaxvesicle landscape --side outside --grading 0 --out runs/even/R0.3_outside_L4",
+    "jaxvesicle landscape --side inside --grading 0 --out runs/even/R0.3_inside_L4",
     "jaxvesicle landscape --radius RP --side SIDE --grading 2 --out runs/graded/RRP_SIDE_L4 (RP = 0.2, 0.4; SIDE = outside, inside)",
-    "jaxvesicle landscape --radius RP --side SIDE --out runs/even/RRP_SIDE_L4",
-    "jaxvesicle landscape --radius 0.2 --side SIDE --level 5 --devices cores --out runs/graded/R0.2_SIDE_L5 "
-    "(graded: the default since 830ab47)",
+    "jaxvesicle landscape --radius RP --side SIDE --grading 0 --out runs/even/RRP_SIDE_L4",
+    "jaxvesicle landscape --radius 0.2 --side SIDE --level 5 --devices cores --out runs/graded/R0.2_SIDE_L5",
     "jaxvesicle landscape --radius 0.4 --side outside --level 5 --targets 0.3,0.5,0.7,0.8,0.9 --devices cores "
     "--out runs/graded/R0.4_outside_L5 (inside: 0.3,0.5,0.6,0.7,0.8)",
     "python benchmarks/compare_continuum.py --runs runs/graded --out runs/graded/compare.csv",

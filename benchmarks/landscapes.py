@@ -66,7 +66,8 @@ def run_all(a):
                     L.run_landscape(out, L.LandscapeConfig(radius=radius, side=side, level=level, start=a.start,
                                                            max_steps=a.inside_max_steps if slow else a.max_steps,
                                                            ramp=a.inside_ramp if slow else None, preset=a.preset,
-                                                           route=a.route, adhesion=a.adhesion), devices=devices,
+                                                           route=a.route, adhesion=a.adhesion,
+                                                           grading=a.grading), devices=devices,
                                     overwrite=True)  # recomputed on purpose (--redo, or no CSV yet)
                     got = _read_csv(csv_path)
                     how = f"{time.perf_counter() - t0:.0f} s"
@@ -169,6 +170,9 @@ def main(argv=None):
                     help="how the windows run (umbrella.PRESETS; default equilibrium)")
     ap.add_argument("--route", choices=["fire", "euler"], help="override the preset's route")
     ap.add_argument("--adhesion", help="override the preset's adhesion rule (vertex, quad4, ...)")
+    ap.add_argument("--grading", type=float, default=None,
+                    help="the mesh's grading gain (jaxvesicle landscape --grading; default the preset's: "
+                         "graded for one particle; 0: the even mesh) [dimensionless]")
     ap.add_argument("--max-steps", type=int, default=None,
                     help="step budget per window (default: the job's, 10,000; 40,000 at level 5)")
     ap.add_argument("--start", choices=["wrapped", "touching"], default="wrapped",

@@ -521,7 +521,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.set_defaults(func=_relax_in_folder)
 
     from .landscape import DEFAULTS as LD
-    from .umbrella import DEFAULT_RAMP, PRESETS
+    from .umbrella import DEFAULT_RAMP, FINE_GRADING_LEVEL, PRESETS
 
     def by_preset(get) -> str:
         return "default: the preset's (" + ", ".join(f"{n}: {get(pr)}" for n, pr in PRESETS.items()) + ")"
@@ -570,7 +570,8 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--max-steps", type=int,
                     help="step budget per window [steps]; default: the equilibrium preset's ten of the longest "
                          "unrelaxed cycles, 40,000 up to level 5 and four times per level above 5, times "
-                         "1 + GAIN / 2 on a graded mesh (80,000 at the default --grading 2); the paper "
+                         "1 + GAIN / 2 on a graded mesh (at the default --grading 80,000 up to level 4, "
+                         "60,000 at level 5, 240,000 at level 6); the paper "
                          "preset's 10,000")
     lo.add_argument("--block-steps", type=int, help=f"steps per jitted block [steps]; default {LD['block_steps']}")
     lo.add_argument("--remesh-every", type=int,
@@ -588,8 +589,10 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--grading", type=float, metavar="GAIN",
                     help="grade the mesh to a vertex density 1 + GAIN exp(-d / --grading-length) round the "
                          "particles (d: the distance from their surfaces; 0: even) [dimensionless]; "
-                         + by_preset(lambda pr: f"{pr.grading:g}") + " with one particle at zero temperature, "
-                         "else 0")
+                         + by_preset(lambda pr: f"{pr.grading:g}" + ("" if pr.fine_grading is None else
+                                                                      f" ({pr.fine_grading:g} from level "
+                                                                      f"{FINE_GRADING_LEVEL})"))
+                         + " with one particle at zero temperature, else 0")
     lo.add_argument("--grading-length", dest="grading_length", type=float, metavar="L",
                     help=f"the length over which the graded density falls off [R_v]; default {LD['grading_length']}")
     lo.add_argument("--neighbour-restarts", dest="neighbour_restarts", type=int, metavar="N",

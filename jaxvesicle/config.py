@@ -235,9 +235,10 @@ class LandscapeConfig:
     """The gain of the vertex density round the particles (`remesh.Grading`: ``1 + grading
     exp(-d / grading_length)``, d the distance from the particle surfaces; dimensionless, >= 0;
     0: an even density). The start is graded (`umbrella.grade_windows`) and the remesh keeps it
-    so. None: the preset's for one particle at zero temperature (equilibrium 2,
-    `umbrella.GRADING_GAIN`; paper 0), else 0: the two-particle windows were measured on the even
-    mesh, and the thermal stage's remesh keeps an even density. Measured at level 4 (docs/validation.md
+    so. None: the preset's for one particle at zero temperature (equilibrium 2 up to level 4,
+    `umbrella.GRADING_GAIN`, and 1 from level 5, `umbrella.FINE_GRADING_GAIN`, which keeps gain 2's
+    accuracy there in about three quarters of the steps; paper 0), else 0: the two-particle
+    windows were measured on the even mesh, and the thermal stage's remesh keeps an even density. Measured at level 4 (docs/validation.md
     "A graded mesh"): 2 takes the largest error against the continuum from 0.78% to 0.32% (R_p = 0.3),
     and levels 4 and 5 at matched chi from 0.59% to 0.23% apart."""
     grading_length: float = 0.15
@@ -350,7 +351,7 @@ class LandscapeConfig:
         _choice(self, "preset", tuple(PRESETS))
         pre = PRESETS[self.preset]
         if self.grading is None:      # first, and checked: the step budget follows it
-            object.__setattr__(self, "grading", pre.grading_for(self.particles, self.temperature))
+            object.__setattr__(self, "grading", pre.grading_for(self.particles, self.temperature, self.level))
         for name, what, example in (("grading", "number >= 0 (0: an even density)", 2),
                                     ("grading_length", "positive length", 0.15)):
             x = getattr(self, name)

@@ -68,8 +68,9 @@ class Preset:
       neighbour_restarts: rounds in which the landscape job restarts each window that did not
         converge from its nearest converged neighbour's end state (`LandscapeConfig`).
       grading: the gain of a `remesh.Grading` the landscape job grades its single-particle windows'
-        meshes to at zero temperature (0: an even density; `LandscapeConfig.grading`: two-particle
-        and thermal runs keep an even density unless told otherwise).
+        meshes to at zero temperature up to level 4 (0: an even density; `LandscapeConfig.grading`:
+        two-particle and thermal runs keep an even density unless told otherwise).
+      fine_grading: the same gain from level `FINE_GRADING_LEVEL` up (None: ``grading``).
     """
 
     name: str
@@ -84,6 +85,7 @@ class Preset:
     redistribute_above: float = 0.0
     neighbour_restarts: int = 0
     grading: float = 0.0
+    fine_grading: float | None = None
 
     def step_budget(self, n_faces: int, grading: float = 0.0) -> int:
         """The preset's step budget per window for a mesh of ``n_faces`` triangles graded with
@@ -107,12 +109,17 @@ class Preset:
             raise ValueError(f"grading must be a number >= 0, got {grading!r}")
         return int(self.max_steps * _mesh_scale(n_faces) * (1.0 + 0.5 * float(grading)))
 
-    def grading_for(self, particles: int, temperature: float) -> float:
-        """The preset's ``grading`` for a landscape of ``particles`` particles at ``temperature``:
-        ``grading`` for one particle at zero temperature, else 0 (the two-particle windows gain
-        nothing from it, docs/landscapes_equilibrium.md; the thermal stage's remesh keeps an even
-        density)."""
-        return float(self.grading) if particles == 1 and temperature == 0 else 0.0
+    def grading_for(self, particles: int, temperature: float, level: int) -> float:
+        """The preset's gain for a landscape of ``particles`` particles at ``temperature`` on an
+        icosphere of ``level``: for one particle at zero temperature ``grading`` below level
+        `FINE_GRADING_LEVEL` and ``fine_grading`` (None: ``grading``) from it up; else 0 (the
+        two-particle windows gain nothing from it, docs/landscapes_equilibrium.md; the thermal
+        stage's remesh keeps an even density)."""
+        if particles != 1 or temperature != 0:
+            return 0.0
+        if level >= FINE_GRADING_LEVEL and self.fine_grading is not None:
+            return float(self.fine_grading)
+        return float(self.grading)
 
     def remesh_blocks(self, n_faces: int) -> int:
         """The preset's ``remesh_every`` for a mesh of ``n_faces`` triangles.
@@ -163,11 +170,23 @@ the largest error against the continuum 0.78% -> 0.32%, levels 4 and 5 at matche
 coarsen the far field so much that chi* = 0.5 gets worse."""
 
 
+FINE_GRADING_GAIN = 1.0
+"""The equilibrium preset's ``fine_grading``: the gain from level `FINE_GRADING_LEVEL` up, where the
+even mesh already puts 2x level 4's vertices round the particle. Measured at level 5 (29 windows of
+R_p = 0.2 inside, 0.3 and 0.4 both sides, docs/landscapes_equilibrium.md "The graded step budget,
+and a lower gain at level 5"): all converged with gain 1 as with gain 2, in about three quarters of
+the steps, within 0.04 points of gain 2's error against the continuum, levels 4 (gain 2) and 5
+within 0.50% at matched chi. Level 6 takes it unmeasured."""
+
+FINE_GRADING_LEVEL = 5
+"""The level from which the equilibrium preset grades with `FINE_GRADING_GAIN`."""
+
+
 PRESETS = {
     "equilibrium": Preset("equilibrium", adhesion_rule="quad4", normal_forces=True, force_mode="autodiff",
                           route="fire", test="equilibrium", f_tol=1e-3, remesh_every=40,
                           max_steps=40_000, redistribute_above=REDISTRIBUTE_ABOVE, neighbour_restarts=1,
-                          grading=GRADING_GAIN),
+                          grading=GRADING_GAIN, fine_grading=FINE_GRADING_GAIN),
     "paper": Preset("paper", adhesion_rule="vertex", normal_forces=False, force_mode="analytic", route="euler",
                     test="rate", f_tol=math.inf, remesh_every=5),
 }

@@ -138,8 +138,8 @@ def test_the_unrelaxed_cycle_grows_with_the_mesh():
 def test_the_step_budget_follows_the_unrelaxed_cycle_in_the_equilibrium_preset():
     """40,000 steps a window up to level 5, then four times per level, as the longest unrelaxed
     cycle (`Preset.remesh_blocks`: the budget is ten of them), and 1 + gain / 2 times that on a
-    graded mesh (the default for one particle: twice); the paper preset keeps 10,000; an explicit
-    budget is kept."""
+    graded mesh (the default for one particle: twice up to level 4, gain 2, and 1.5 times from
+    level 5, gain 1); the paper preset keeps 10,000; an explicit budget is kept."""
     from jaxvesicle.config import LandscapeConfig
     from jaxvesicle.umbrella import PRESETS
 
@@ -153,7 +153,7 @@ def test_the_step_budget_follows_the_unrelaxed_cycle_in_the_equilibrium_preset()
     assert [eq.step_budget(20 * 4 ** 5, g) for g in (0, 1, 2.0)] == [40_000, 60_000, 80_000]
     with pytest.raises(ValueError, match="grading must be a number >= 0"):
         eq.step_budget(20 * 4 ** 5, -1.0)
-    assert [LandscapeConfig(level=lv).max_steps for lv in (3, 4, 5, 6)] == [80_000, 80_000, 80_000, 320_000]
+    assert [LandscapeConfig(level=lv).max_steps for lv in (3, 4, 5, 6)] == [80_000, 80_000, 60_000, 240_000]
     assert [LandscapeConfig(level=lv, grading=0).max_steps for lv in (3, 4, 5, 6)] == [40_000, 40_000, 40_000,
                                                                                         160_000]
     assert LandscapeConfig(level=5, grading=1).max_steps == 60_000

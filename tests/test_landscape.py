@@ -446,7 +446,8 @@ def test_later_restart_rounds_try_a_converged_neighbour_not_tried_before(tmp_pat
 def test_grading_grades_the_start_and_is_handed_to_the_loop(tmp_path, monkeypatch):
     """LandscapeConfig(grading=g): the windows start from umbrella.grade_windows' meshes and
     run_windows gets the same remesh.Grading (stubbed); grading=0 passes None. The equilibrium
-    preset grades one particle at zero temperature (gain umbrella.GRADING_GAIN), nothing else."""
+    preset grades one particle at zero temperature (gain umbrella.GRADING_GAIN up to level 4,
+    umbrella.FINE_GRADING_GAIN from level 5), nothing else."""
     from jaxvesicle import landscape, remesh, umbrella
 
     seen = []
@@ -467,8 +468,13 @@ def test_grading_grades_the_start_and_is_handed_to_the_loop(tmp_path, monkeypatc
     (even, none), (graded, gr) = seen
     assert none is None and LandscapeConfig().grading == umbrella.GRADING_GAIN == 2.0
     assert LandscapeConfig().grading_spec() == remesh.Grading(2.0, 0.15)
+    assert [LandscapeConfig(level=lv).grading for lv in (2, 3, 4, 5, 6)] == [2.0, 2.0, 2.0, 1.0, 1.0]
+    assert umbrella.FINE_GRADING_GAIN == 1.0 and umbrella.FINE_GRADING_LEVEL == 5
+    assert LandscapeConfig(level=5, grading=2.0).grading == 2.0                  # an explicit gain is kept
+    assert LandscapeConfig(level=5, grading=0).grading_spec() is None
     for even_by_default in (LandscapeConfig(preset="paper"), LandscapeConfig(particles=2),
-                            LandscapeConfig(temperature=5e-4)):
+                            LandscapeConfig(temperature=5e-4), LandscapeConfig(level=5, particles=2),
+                            LandscapeConfig(level=5, preset="paper")):
         assert even_by_default.grading == 0.0 and even_by_default.grading_spec() is None
     assert gr == remesh.Grading(3.0, 0.2)
     for w in range(2):
