@@ -38,6 +38,12 @@ def main(argv=None):
     ap.add_argument("--targets", type=float, nargs="+", help="chi* of the source windows to refine (default: all)")
     ap.add_argument("--max-steps", type=int, default=20000)
     ap.add_argument("--devices", choices=["one", "cores"], default="one")
+    ap.add_argument("--grading", type=float, default=0.0,
+                    help="the gain the remesh keeps the refined mesh graded to (remesh.Grading with the "
+                         "landscape job's length; 0: even; a graded source: its gain) [dimensionless]")
+    ap.add_argument("--fire-mass", dest="fire_mass", choices=["area", "uniform"], default="uniform",
+                    help="FIRE's vertex masses (jaxvesicle landscape --fire-mass; the equilibrium preset's: area; "
+                         "default uniform, as the level-6 runs of docs/validation.md)")
     ap.add_argument("--flat", action="store_true", help="plain edge midpoints instead of `mesh.refine`'s curved ones")
     ap.add_argument("--out", help="output folder (default: beside the source, the next level)")
     a = ap.parse_args(argv)
@@ -87,7 +93,8 @@ def main(argv=None):
     st = dataclasses.replace(b0.state, x=jnp.asarray(np.stack(xs)), centers=jnp.asarray(np.asarray(cs)))
     b = dataclasses.replace(b0, state=st, faces=np.stack(fs).astype(np.int32))
     n_faces = b.faces.shape[1]
-    print(f"# {platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}, devices {a.devices}; "
+    print(f"# {platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}, devices {a.devices}, "
+          f"grading {a.grading:g}, FIRE masses {a.fire_mass}; "
           f"R_p = {radius} {side}: level {level} -> {level + 1} ({n_faces} triangles), chi* = {targets}")
     t0 = time.perf_counter()
 
@@ -99,8 +106,14 @@ def main(argv=None):
 
     timings = {}
     padding = np.array([False] * len(picks) + [True] * pad)
+    grading = None
+    if a.grading:
+        from jaxvesicle.config import LandscapeConfig
+        from jaxvesicle.remesh import Grading
+        grading = Grading(a.grading, LandscapeConfig.grading_length)
     res = U.run_windows(b, route=pr.route, test=pr.test, f_tol=pr.f_tol, remesh_every=pr.remesh_blocks(n_faces),
-                        max_steps=a.max_steps, devices=devices, padding=padding if pad else None,
+                        max_steps=a.max_steps, devices=devices, padding=padding if pad else None, grading=grading,
+                        fire_mass=a.fire_mass,
                         callback=progress, timings=timings)[:len(picks)]
     wall = time.perf_counter() - t0
     os.makedirs(out, exist_ok=True)

@@ -567,6 +567,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="analytic (eqs. 8-16) or autodiff (exact gradient); " + by_preset(lambda pr: pr.force_mode))
     lo.add_argument("--route", choices=list(PARTICLE_ROUTES),
                     help="fire or euler; " + by_preset(lambda pr: pr.route))
+    lo.add_argument("--fire-mass", dest="fire_mass", choices=["area", "uniform"],
+                    help="FIRE's fictitious vertex masses: area (each vertex's force scaled by its area over the "
+                         "mean, the same equilibria in fewer steps on a graded mesh) or uniform; "
+                         + by_preset(lambda pr: pr.fire_mass))
     lo.add_argument("--max-steps", type=int,
                     help="step budget per window [steps]; default: the equilibrium preset's ten of the longest "
                          "unrelaxed cycles, 40,000 up to level 5 and four times per level above 5, times "

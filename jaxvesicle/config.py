@@ -243,6 +243,12 @@ class LandscapeConfig:
     and levels 4 and 5 at matched chi from 0.59% to 0.23% apart."""
     grading_length: float = 0.15
     """The length over which the graded density falls off (`remesh.Grading.length`; R_v, > 0)."""
+    fire_mass: str | None = None
+    """FIRE's fictitious vertex masses (`umbrella.FIRE_MASSES`): ``"area"``, each vertex's mass the
+    mean vertex area over its own (`integrators.Fire.local_mass`, a diagonal preconditioner: the
+    same equilibria, and the small vertices of a graded mesh no longer set the step of the whole
+    mesh), or ``"uniform"``. None: the preset's (equilibrium ``"area"``, paper ``"uniform"``); only
+    the ``fire`` route uses it."""
     neighbour_restarts: int | None = None
     """Rounds of restarts (>= 0): after the windows end, each one that did not converge runs
     again, with a fresh step budget, from the end state of the nearest converged window in chi*
@@ -346,7 +352,7 @@ class LandscapeConfig:
         """Fill the options left at None from `umbrella.PRESETS` [preset]; check the model's choices."""
         from .energies import ADHESION_RULES
         from .engine import TESTS
-        from .umbrella import PRESETS
+        from .umbrella import FIRE_MASSES, PRESETS
 
         _choice(self, "preset", tuple(PRESETS))
         pre = PRESETS[self.preset]
@@ -364,11 +370,12 @@ class LandscapeConfig:
                             ("route", pre.route), ("remesh_every", pre.remesh_blocks(20 * 4 ** self.level)),
                             ("max_steps", pre.step_budget(20 * 4 ** self.level, self.grading)),
                             ("redistribute_above", pre.redistribute_above),
-                            ("neighbour_restarts", pre.neighbour_restarts)):
+                            ("neighbour_restarts", pre.neighbour_restarts), ("fire_mass", pre.fire_mass)):
             if getattr(self, name) is None:
                 object.__setattr__(self, name, value)
         _choice(self, "adhesion", ADHESION_RULES)
         _choice(self, "forces", ("normal", "full"))
+        _choice(self, "fire_mass", FIRE_MASSES)
         _choice(self, "test", TESTS)
         if not (isinstance(self.f_tol, (int, float)) and self.f_tol > 0):
             raise ValueError(f"f_tol must be a positive number (inf: not tested), got {self.f_tol!r}. "

@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import dynamics as D
-from .geometry import compute_geometry, dot_last, edge_lengths, mean_edge_length
+from .geometry import compute_geometry, dot_last, edge_lengths, face_areas, mean_edge_length
 
 __all__ = ["Euler", "Brownian", "BrownianState", "brownian_noise", "record_names", "Fire", "FireState", "SmoothedHeavyBall", "PrecondState", "ROUTES", "PARTICLE_ROUTES",
            "route", "run_block", "graph_smoother", "EULER", "FIRE", "PRECOND"]
@@ -326,6 +326,13 @@ class Fire:
         does not see them: measured (level 4, R_p = 0.3 outside, chi* = 0.8, ``Grading(4,
         0.15)``) the window converged in 27,600 steps under the mean's cap and in 8,000 under
         the 0.1 quantile's, to the same energy within 1.1e-4.
+      local_mass: give each vertex a fictitious mass ``A_mean / A_i`` (``A_i`` its barycentric
+        area at the block's start, ``A_mean`` their mean): its force is scaled by ``A_i / A_mean``
+        before it drives the velocity, a diagonal preconditioner that leaves the equilibria
+        (zero force) unchanged. A vertex's stable step grows as ``l_i sqrt(m_i)``, so on a graded
+        mesh the small vertices near the particles no longer set the step of the whole mesh and
+        the ``cfl`` cap uses the mean edge length (``edge_quantile`` is then ignored). The
+        uphill test uses the unscaled power ``f . v`` (the energy's rate).
       stall_fraction: a block that passes the convergence test with less fictitious time
         than this fraction of an Euler block (``block_steps * dt``) has *stalled* (`stalled`).
         FIRE halves its step at every uphill step; where the force field is discontinuous
@@ -344,6 +351,7 @@ class Fire:
     f_alpha: float = 0.99
     cfl: float | None = 0.14
     edge_quantile: float | None = None
+    local_mass: bool = False
     stall_fraction: float = 0.1
     name = "fire"
     takes_particles = True
@@ -362,15 +370,21 @@ class Fire:
                          alpha=jnp.asarray(self.alpha0, state.x.dtype), n_pos=jnp.asarray(0, jnp.int32))
 
     def prepare(self, carry: FireState, faces, params):
-        """The block's largest step (``dt_max_factor * dt``, capped by ``cfl``)."""
+        """The block's largest step (``dt_max_factor * dt``, capped by ``cfl``) and, with
+        ``local_mass``, the ``(V, 1)`` force scale ``A_i / A_mean`` (else None)."""
         dt_max = self.dt_max_factor * params.dt
+        x = carry.state.x
         if self.cfl is not None:
-            if self.edge_quantile is None:
-                length = mean_edge_length(carry.state.x, faces)
+            if self.edge_quantile is None or self.local_mass:
+                length = mean_edge_length(x, faces)
             else:
-                length = jnp.quantile(edge_lengths(carry.state.x, faces), self.edge_quantile)
+                length = jnp.quantile(edge_lengths(x, faces), self.edge_quantile)
             dt_max = jnp.minimum(dt_max, self.cfl * length * jnp.sqrt(params.gamma / params.kappa_b))
-        return dt_max
+        scale = None
+        if self.local_mass:
+            a = jnp.zeros(x.shape[:1], x.dtype).at[faces.reshape(-1)].add(jnp.repeat(face_areas(x, faces), 3) / 3.0)
+            scale = (a / jnp.mean(a))[:, None]
+        return dt_max, scale
 
     def step(self, fs: FireState, faces, p: D.Params, t: D.Terms, aux=None) -> FireState:
         """One FIRE step; ``aux`` is `prepare`'s largest step."""
@@ -383,7 +397,9 @@ class Fire:
         up = power > 0
         n_pos = jnp.where(up, fs.n_pos + 1, 0)
         grow = up & (n_pos > self.n_min)
-        dt_max = self.prepare(fs, faces, p) if aux is None else aux
+        dt_max, scale = self.prepare(fs, faces, p) if aux is None else aux
+        if scale is not None:
+            fx = fx * scale
         dt = jnp.where(grow, jnp.minimum(fs.dt * self.f_inc, dt_max),
                        jnp.where(up, fs.dt, fs.dt * self.f_dec))
         alpha = jnp.where(grow, fs.alpha * self.f_alpha, jnp.where(up, fs.alpha, self.alpha0))

@@ -180,8 +180,9 @@ def _run_landscape(out, config, resume, devices, progress, timings) -> list:
                                required=RESUME_KEYS)
         _, state, history, _ = io.read_run(h5)
         # options a run file predates take the value they stood for then: before the grading option
-        # (2026-12-24) every mesh was even, and the default is graded since
-        config = LandscapeConfig(**{"grading": 0.0, **meta["options"]})
+        # (2026-12-24) every mesh was even, and the default is graded since; before fire_mass
+        # (2026-12-25) FIRE had one mass
+        config = LandscapeConfig(**{"grading": 0.0, "fire_mass": "uniform", **meta["options"]})
         if "thermal_counts" in state:   # interrupted in the thermal stage: the landscape is done
             return _resume_thermal(out, h5, config, state, history, devices, progress)
         stored_pad = int(meta["padded_windows"])
@@ -239,7 +240,8 @@ def _run_landscape(out, config, resume, devices, progress, timings) -> list:
 
     loop_kw = dict(route=config.route, block_steps=config.block_steps, max_steps=config.max_steps,
                    remesh_every=config.remesh_every, averaging_relax=config.averaging_relax, e_tol=config.e_tol,
-                   redistribute_above=config.redistribute_above, grading=grading, ramp=config.ramp, test=config.test,
+                   redistribute_above=config.redistribute_above, grading=grading, fire_mass=config.fire_mass,
+                   ramp=config.ramp, test=config.test,
                    f_tol=config.f_tol, repair_inverted=config.repair_inverted, devices=devices)
     rows = umbrella.run_windows(
         batch, **loop_kw,

@@ -71,6 +71,7 @@ class Preset:
         meshes to at zero temperature up to level 4 (0: an even density; `LandscapeConfig.grading`:
         two-particle and thermal runs keep an even density unless told otherwise).
       fine_grading: the same gain from level `FINE_GRADING_LEVEL` up (None: ``grading``).
+      fire_mass: FIRE's fictitious vertex masses, a name of `FIRE_MASSES` (`run_windows`).
     """
 
     name: str
@@ -86,6 +87,7 @@ class Preset:
     neighbour_restarts: int = 0
     grading: float = 0.0
     fine_grading: float | None = None
+    fire_mass: str = "uniform"
 
     def step_budget(self, n_faces: int, grading: float = 0.0) -> int:
         """The preset's step budget per window for a mesh of ``n_faces`` triangles graded with
@@ -170,6 +172,12 @@ the largest error against the continuum 0.78% -> 0.32%, levels 4 and 5 at matche
 coarsen the far field so much that chi* = 0.5 gets worse."""
 
 
+FIRE_MASSES = ("area", "uniform")
+"""FIRE's fictitious vertex masses in `run_windows`: ``"area"`` (`integrators.Fire.local_mass`:
+the mean vertex area over the vertex's own, so that the small vertices of a graded mesh do not set
+the step of all) or ``"uniform"`` (one mass, FIRE as published)."""
+
+
 FINE_GRADING_GAIN = 1.0
 """The equilibrium preset's ``fine_grading``: the gain from level `FINE_GRADING_LEVEL` up, where the
 even mesh already puts 2x level 4's vertices round the particle. Measured at level 5 (29 windows of
@@ -186,7 +194,7 @@ PRESETS = {
     "equilibrium": Preset("equilibrium", adhesion_rule="quad4", normal_forces=True, force_mode="autodiff",
                           route="fire", test="equilibrium", f_tol=1e-3, remesh_every=40,
                           max_steps=40_000, redistribute_above=REDISTRIBUTE_ABOVE, neighbour_restarts=1,
-                          grading=GRADING_GAIN, fine_grading=FINE_GRADING_GAIN),
+                          grading=GRADING_GAIN, fine_grading=FINE_GRADING_GAIN, fire_mass="area"),
     "paper": Preset("paper", adhesion_rule="vertex", normal_forces=False, force_mode="analytic", route="euler",
                     test="rate", f_tol=math.inf, remesh_every=5),
 }
@@ -547,7 +555,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                 remesh_every=5, remesh_min_angle=DEFAULT_REMESH_MIN_ANGLE, averaging="tangential",
                 averaging_relax=1.0, flips=True, ramp=None, repair_inverted=False,
                 f_tol=math.inf, e_tol=1e-4, chi_tol=2e-3, patience=2, test="rate", fixed_point_tol=1e-4,
-                fixed_point_cycles=2, redistribute_above=0.0, grading=None,
+                fixed_point_cycles=2, redistribute_above=0.0, grading=None, fire_mass="uniform",
                 devices=None, batching=None, callback=None, checkpoint=None, resume=None, padding=None,
                 timings=None):
     """Run every window to convergence (or the step budget) in one batch.
@@ -597,6 +605,9 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     ``redistribute_above`` (0: off; the equilibrium preset's is `REDISTRIBUTE_ABOVE`): a window
     whose vertex area spread exceeds it after a block is remeshed at once by `remesh.redistribute`
     (`engine.LoopOptions`); the count is returned per window (``redistributions``).
+    ``fire_mass``: a name of `FIRE_MASSES`, FIRE's fictitious vertex masses (``"area"``:
+    `integrators.Fire.local_mass`, each vertex's force scaled by its area over the mean; the
+    equilibrium preset's; ``"uniform"``: one mass); other routes ignore it.
     ``grading`` (None: off): a `remesh.Grading` the remesh keeps the windows' meshes at
     (`engine.LoopOptions.grading`; start from `grade_windows`); FIRE's step is then capped by the
     `GRADED_EDGE_QUANTILE` of the edge lengths.
@@ -641,7 +652,12 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
       between their centres.
     """
     integrator = I.route(route, particles=True, where="for umbrella windows")
-    if grading is not None and isinstance(integrator, I.Fire) and integrator.edge_quantile is None:
+    if fire_mass not in FIRE_MASSES:
+        raise ValueError(f"fire_mass must be one of {FIRE_MASSES}, got {fire_mass!r}")
+    if fire_mass == "area" and isinstance(integrator, I.Fire):
+        integrator = dataclasses.replace(integrator, local_mass=True)
+    if (grading is not None and isinstance(integrator, I.Fire) and integrator.edge_quantile is None
+            and not integrator.local_mass):
         integrator = dataclasses.replace(integrator, edge_quantile=GRADED_EDGE_QUANTILE)
     ramp = DEFAULT_RAMP.get(integrator.name, DEFAULT_RAMP["euler"]) if ramp is None else float(ramp)
     if not ramp > 0:

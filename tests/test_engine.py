@@ -142,9 +142,9 @@ def test_fires_largest_step_follows_the_mesh(level, expect):
     m = jv.icosphere(level)
     p = D.make_params()
     carry = I.FIRE.init(D.init_state(m.vertices), p)
-    got = float(I.FIRE.prepare(carry, jnp.asarray(m.faces), p))
+    got = float(I.FIRE.prepare(carry, jnp.asarray(m.faces), p)[0])
     assert abs(got - expect) < 1e-6 * expect, got
-    assert float(I.Fire(cfl=None).prepare(carry, jnp.asarray(m.faces), p)) == pytest.approx(0.1)
+    assert float(I.Fire(cfl=None).prepare(carry, jnp.asarray(m.faces), p)[0]) == pytest.approx(0.1)
 
 
 def test_padding_windows_never_run_and_windows_are_spread_over_the_devices():
@@ -232,6 +232,66 @@ def test_grading_options_are_checked():
     assert U.PRESETS["paper"].grading == 0.0
 
 
+def test_fire_local_mass_scales_each_vertex_force_by_its_area():
+    """Fire(local_mass=True).prepare: the force scale A_i / mean(A) of the barycentric vertex
+    areas (a third of each face's area to each corner, counted here by numpy), with the cap of the
+    mean edge length whatever edge_quantile says; one step moves a vertex from rest by
+    dt^2 * scale_i * f_i / gamma, the plain FIRE step by dt^2 * f_i / gamma."""
+    b = _window_batch(1)
+    one = jax.tree_util.tree_map(lambda a: a[0], b.state)
+    p = jax.tree_util.tree_map(lambda a: a[0], b.params)
+    t = b.terms
+    faces = np.asarray(b.faces)[0]
+    x = np.asarray(one.x)
+    area = 0.5 * np.linalg.norm(np.cross(x[faces[:, 1]] - x[faces[:, 0]], x[faces[:, 2]] - x[faces[:, 0]]), axis=1)
+    a_i = np.zeros(len(x))
+    np.add.at(a_i, faces.ravel(), np.repeat(area / 3.0, 3))
+    plain, local = I.Fire(), I.Fire(local_mass=True, edge_quantile=0.1)
+    dt_plain, none = plain.prepare(plain.init(one, p), jnp.asarray(faces), p)
+    dt_local, scale = local.prepare(local.init(one, p), jnp.asarray(faces), p)
+    assert none is None and float(dt_local) == pytest.approx(float(dt_plain), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(scale)[:, 0], a_i / a_i.mean(), rtol=1e-12)
+    assert np.asarray(scale).std() > 0.05             # a wrapped window's areas differ
+    fx, _ = D.compute_forces(one.x, one.centers, jnp.asarray(faces), p, t)
+    for fire, s_i in ((plain, np.ones((len(x), 1))), (local, np.asarray(scale))):
+        c0 = fire.init(one, p)
+        c1 = fire.step(c0, jnp.asarray(faces), p, t)
+        dt = float(c1.dt)
+        want = dt * dt * s_i * np.asarray(fx) / float(np.asarray(p.gamma))
+        np.testing.assert_allclose(np.asarray(c1.state.x) - x, want, rtol=1e-9, atol=1e-15)
+
+
+def test_run_windows_hands_fire_its_vertex_masses(monkeypatch):
+    """run_windows(fire_mass=...): "area" runs Fire(local_mass=True) (its cap on the mean edge even
+    on a graded mesh), "uniform" plain FIRE (graded: the 0.1 quantile's cap), Euler ignores it, a
+    bad name is refused before anything runs; the equilibrium preset's is "area", the paper's
+    "uniform"."""
+    from jaxvesicle import remesh
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def fake(integrator, *a, **k):
+        seen.append(integrator)
+        raise Stop
+
+    monkeypatch.setattr(engine, "run_loop", fake)
+    b = _window_batch(1)
+    for kw in (dict(fire_mass="area"), dict(fire_mass="uniform"), dict(fire_mass="area", route="euler"),
+               dict(fire_mass="area", grading=remesh.Grading(2.0, 0.15)),
+               dict(fire_mass="uniform", grading=remesh.Grading(2.0, 0.15))):
+        with pytest.raises(Stop):
+            U.run_windows(b, max_steps=100, **kw)
+    area, uniform, euler, area_graded, uniform_graded = seen
+    assert area == I.Fire(local_mass=True) and uniform == I.FIRE and euler == I.EULER
+    assert area_graded == I.Fire(local_mass=True) and uniform_graded == I.Fire(edge_quantile=U.GRADED_EDGE_QUANTILE)
+    with pytest.raises(ValueError, match="fire_mass must be one of"):
+        U.run_windows(b, max_steps=100, fire_mass="heavy")
+    assert U.PRESETS["equilibrium"].fire_mass == "area" and U.PRESETS["paper"].fire_mass == "uniform"
+
+
 def test_fire_caps_its_step_by_the_chosen_quantile_of_the_edge_lengths():
     """Fire.prepare: cfl * l * sqrt(gamma / kappa_b), l the mean edge length or its quantile."""
     b = _window_batch(1)
@@ -243,7 +303,7 @@ def test_fire_caps_its_step_by_the_chosen_quantile_of_the_edge_lengths():
     scale = float(np.sqrt(np.asarray(p.gamma) / np.asarray(p.kappa_b)))
     for fire, l_ref in ((I.Fire(dt_max_factor=1e9), length.mean()),
                         (I.Fire(dt_max_factor=1e9, edge_quantile=0.1), np.quantile(length, 0.1))):
-        got = float(fire.prepare(fire.init(one, p), jnp.asarray(faces), p))
+        got = float(fire.prepare(fire.init(one, p), jnp.asarray(faces), p)[0])
         assert got == pytest.approx(fire.cfl * l_ref * scale, rel=1e-10)
     assert np.quantile(length, 0.1) < 0.95 * length.mean()
 

@@ -149,27 +149,29 @@ def test_interrupted_landscape_resumes_to_the_same_result(tmp_path):
 
 def test_a_run_file_from_before_the_grading_option_resumes_on_the_even_mesh(tmp_path, monkeypatch):
     """A run.h5 whose options have no 'grading' (written before the option, when every mesh was
-    even) resumes even, not on the graded default; one that stored its grading keeps it."""
+    even) resumes even, not on the graded default; one that stored its grading keeps it. The same
+    for 'fire_mass': a file from before it resumes with FIRE's one mass ("uniform"), not "area"."""
     from jaxvesicle import remesh, umbrella
 
     _cut_at_block(tmp_path / "cut", 2)
     h5 = tmp_path / "cut" / "run.h5"
     meta, arrays, hist, _ = io.read_run(h5)
     assert meta["options"]["grading"] == 2.0          # the default, stored resolved
+    assert meta["options"]["fire_mass"] == "area"
     seen = []
 
     def fake(batch, **kw):
-        seen.append(kw["grading"])
+        seen.append((kw["grading"], kw["fire_mass"]))
         raise Stop
 
     monkeypatch.setattr(umbrella, "run_windows", fake)
     with pytest.raises(Stop):
         landscape.run_landscape(str(tmp_path / "cut"), resume=True)
-    old = {k: v for k, v in meta["options"].items() if k != "grading"}
+    old = {k: v for k, v in meta["options"].items() if k not in ("grading", "fire_mass")}
     io.write_run(h5, {**meta, "options": old}, arrays, hist)
     with pytest.raises(Stop):
         landscape.run_landscape(str(tmp_path / "cut"), resume=True)
-    assert seen == [remesh.Grading(2.0, 0.15), None]
+    assert seen == [(remesh.Grading(2.0, 0.15), "area"), (None, "uniform")]
 
 
 def test_resume_without_run_file_is_refused(tmp_path):
@@ -454,6 +456,7 @@ def test_grading_grades_the_start_and_is_handed_to_the_loop(tmp_path, monkeypatc
 
     def fake(batch, **kw):
         seen.append((batch, kw["grading"]))
+        assert kw["fire_mass"] == "area"            # the equilibrium preset's
         return [{"chi_target": float(t), "chi": float(t), "E_total": 1.0, "E_bending": 1.0, "E_area": 0.0,
                  "E_volume": 0.0, "E_adhesion": 0.0, "E_bias": 0.0, "E_total_norm": 1.0, "E_bending_norm": 1.0,
                  "steps": 100, "converged": True, "status": "converged", "repairs": 0, "area_strain": 0.0,
@@ -484,6 +487,9 @@ def test_grading_grades_the_start_and_is_handed_to_the_loop(tmp_path, monkeypatc
         assert after < 0.6 * before
     with pytest.raises(ValueError, match="grading must be a number >= 0"):
         LandscapeConfig(grading=-1.0)
+    assert (LandscapeConfig().fire_mass, LandscapeConfig(preset="paper").fire_mass) == ("area", "uniform")
+    with pytest.raises(ValueError, match="fire_mass must be one of 'area', 'uniform', got 'heavy'"):
+        LandscapeConfig(fire_mass="heavy")
     for bad in (float("inf"), "2"):   # checked before the step budget, which scales with it
         with pytest.raises(ValueError, match=r"grading must be a number >= 0 \(0: an even density\), got .*Fix"):
             LandscapeConfig(grading=bad)
