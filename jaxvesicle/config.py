@@ -238,9 +238,10 @@ class LandscapeConfig:
     so. None: the preset's for one particle at zero temperature (equilibrium 2 up to level 4,
     `umbrella.GRADING_GAIN`, and 1 from level 5, `umbrella.FINE_GRADING_GAIN`, which keeps gain 2's
     accuracy there in about three quarters of the steps; paper 0), else 0: the two-particle
-    windows were measured on the even mesh, and the thermal stage's remesh keeps an even density. Measured at level 4 (docs/validation.md
-    "A graded mesh"): 2 takes the largest error against the continuum from 0.78% to 0.32% (R_p = 0.3),
-    and levels 4 and 5 at matched chi from 0.59% to 0.23% apart."""
+    windows were measured on the even mesh, and the thermal stage's remesh keeps an even density.
+    Measured at level 4 (docs/validation.md "A graded mesh"): 2 takes the largest error against the
+    continuum from 0.78% to 0.32% (R_p = 0.3), and levels 4 and 5 at matched chi from 0.59% to 0.23%
+    apart."""
     grading_length: float = 0.15
     """The length over which the graded density falls off (`remesh.Grading.length`; R_v, > 0)."""
     fire_mass: str | None = None

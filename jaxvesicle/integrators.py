@@ -387,7 +387,7 @@ class Fire:
         return dt_max, scale
 
     def step(self, fs: FireState, faces, p: D.Params, t: D.Terms, aux=None) -> FireState:
-        """One FIRE step; ``aux`` is `prepare`'s largest step."""
+        """One FIRE step; ``aux`` is `prepare`'s ``(largest step, force scale or None)``."""
         s = fs.state
         fx, fc = D.compute_forces(s.x, s.centers, faces, p, t)
         fx = fx / p.gamma
