@@ -211,8 +211,9 @@ class LandscapeConfig:
     max_steps: int | None = None
     """Step budget per window (steps). None: the preset's: in the equilibrium preset ten of the
     longest unrelaxed cycles, 40,000 at levels up to 5 and four times per level above 5 (160,000 at
-    level 6), times ``1 + grading / 2`` on a graded mesh (80,000 and 320,000 at the default gain 2;
-    `umbrella.Preset.step_budget`); 10,000 in the paper preset."""
+    level 6), times ``1 + grading / 2`` on a graded mesh (at the default gains 80,000 up to level 4,
+    60,000 at level 5 and 240,000 at level 6; `umbrella.Preset.step_budget`); 10,000 in the paper
+    preset."""
     block_steps: int = 100
     """Steps per jitted block; the host checks, remeshes and checkpoints between blocks (steps)."""
     remesh_every: int | None = None

@@ -101,9 +101,10 @@ class Preset:
         at most 6,700 steps a window at level 4 for R_p = 0.3 and 14,900 at level 5 (outside
         chi* = 0.9); R_p = 0.4 outside chi* = 0.8 at level 5 took 23,800 steps and 7 remeshes, and
         R_p = 0.2 outside chi* = 0.7 at level 4 23,400-32,000 (the earlier 10,000 and 20,000 cut them
-        off). A graded mesh gets ``1 + grading / 2`` times that (twice at the default gain 2): its
-        level-5 windows took 1.5-2x the even mesh's steps (9,700-31,200 a window), and R_p = 0.4
-        outside chi* = 0.8 converged at 41,500 steps, past the even mesh's 40,000 (2026-12-25).
+        off). A graded mesh gets ``1 + grading / 2`` times that (twice at gain 2, 1.5 times at the
+        gain 1 of level 5): with gain 2 its level-5 windows took 1.5-2x the even mesh's steps
+        (9,700-31,200 a window), and R_p = 0.4 outside chi* = 0.8 converged at 41,500 steps, past
+        the even mesh's 40,000 (2026-12-25); with gain 1, 6,900-36,600.
         """
         if self.test != "equilibrium":
             return int(self.max_steps)
