@@ -17,7 +17,7 @@ Writes (in the format of `docs/gen_tables.py`: ``# command:`` lines, a header, t
 
 With ``--graded GRADED.csv --even EVEN.csv`` (two `compare_continuum.py` outputs: landscapes run
 with ``--grading`` and without) it writes ``docs/data/graded_levels.csv`` instead: R_p = 0.3, each
-side and chi*, every level of either run against the continuum, and level 4 against level 5 at
+side and chi*, every level of either run against the continuum, and each level against the next (4/5, 5/6) at
 matched chi where both ran; and ``docs/data/graded_status.csv``: every (R_p, side, level) of either
 run, its windows converged and its largest difference from the continuum.
 
@@ -71,6 +71,8 @@ GRADED_COMMANDS = [
     "jaxvesicle landscape --radius 0.2 --side SIDE --level 5 --devices cores --out runs/graded/R0.2_SIDE_L5",
     "jaxvesicle landscape --radius 0.4 --side outside --level 5 --targets 0.3,0.5,0.7,0.8,0.9 --devices cores "
     "--out runs/graded/R0.4_outside_L5 (inside: 0.3,0.5,0.6,0.7,0.8)",
+    "python benchmarks/refined_start.py --source runs/graded/R0.3_SIDE_L5 --targets 0.3 0.5 0.7 --grading 1 "
+    "--fire-mass area --devices cores --max-steps 40000 --out runs/graded/R0.3_SIDE_L6 (SIDE = outside, inside)",
     "python benchmarks/compare_continuum.py --runs runs/graded --out runs/graded/compare.csv",
     "python benchmarks/compare_continuum.py --runs runs/even --out runs/even/compare.csv",
     "python benchmarks/landscape_tables.py --graded runs/graded/compare.csv --even runs/even/compare.csv",
@@ -99,16 +101,17 @@ def graded_table(graded_csv, even_csv, out, notes):
                 r = by[key].get(target)
                 line += ([f"{float(r['E_total_norm']):.4f} ({float(r['chi']):.3f}){'' if r['status'] == 'converged' else ' ' + r['status']}",
                           _pct(float(r["rel_diff"]))] if r else ["–", "–"])
-            pairs = [kind for kind in ("even", "graded") if (kind, 4) in by and (kind, 5) in by]
-            for kind in pairs:
-                r = by[(kind, 4)].get(target)
-                d = r.get("rel_diff_level_5") if r else None
+            pairs = [(kind, lv) for lv in (4, 5) for kind in ("even", "graded")
+                     if (kind, lv) in by and (kind, lv + 1) in by]
+            for kind, lv in pairs:
+                r = by[(kind, lv)].get(target)
+                d = r.get(f"rel_diff_level_{lv + 1}") if r else None
                 line.append(_pct(float(d)) if d not in (None, "") else "–")
             table.append(line)
     header = ["side", "chi*"]
     for kind, lv in cols:
         header += [f"level {lv} {kind}", "against the continuum"]
-    header += [f"4/5 {kind} at matched chi" for kind in pairs]
+    header += [f"{lv}/{lv + 1} {kind} at matched chi" for kind, lv in pairs]
     _write(os.path.join(out, "graded_levels.csv"), header, table, "lr" + "r" * (len(header) - 2), notes,
            commands=GRADED_COMMANDS)
     # every case of either run: windows converged and the largest difference from the continuum
