@@ -610,8 +610,8 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     `integrators.Fire.local_mass`, each vertex's force scaled by its area over the mean; the
     equilibrium preset's; ``"uniform"``: one mass); other routes ignore it.
     ``grading`` (None: off): a `remesh.Grading` the remesh keeps the windows' meshes at
-    (`engine.LoopOptions.grading`; start from `grade_windows`); FIRE's step is then capped by the
-    `GRADED_EDGE_QUANTILE` of the edge lengths.
+    (`engine.LoopOptions.grading`; start from `grade_windows`); with ``fire_mass="uniform"`` FIRE's
+    step is then capped by the `GRADED_EDGE_QUANTILE` of the edge lengths (by area: the mean edge).
     A window is remeshed every ``remesh_every`` blocks and, with
     ``remesh_min_angle > 0``, also after any block that left a triangle
     corner below that many degrees (slivers form at a moving contact line
