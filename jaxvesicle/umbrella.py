@@ -185,7 +185,8 @@ even mesh already puts 2x level 4's vertices round the particle. Measured at lev
 R_p = 0.2 inside, 0.3 and 0.4 both sides, docs/landscapes_equilibrium.md "The graded step budget,
 and a lower gain at level 5"): all converged with gain 1 as with gain 2, in about three quarters of
 the steps, within 0.04 points of gain 2's error against the continuum, levels 4 (gain 2) and 5
-within 0.50% at matched chi. Level 6 takes it unmeasured."""
+within 0.50% at matched chi. At level 6 six windows of R_p = 0.3 started from
+level 5 converge with it within 0.03% of the continuum (docs/validation.md)."""
 
 FINE_GRADING_LEVEL = 5
 """The level from which the equilibrium preset grades with `FINE_GRADING_GAIN`."""
