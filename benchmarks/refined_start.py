@@ -41,7 +41,9 @@ def main(argv=None):
     ap.add_argument("--grading", type=float, default=0.0,
                     help="the gain the remesh keeps the refined mesh graded to (remesh.Grading with the "
                          "landscape job's length; 0: even; a graded source: its gain) [dimensionless]")
-    ap.add_argument("--fire-mass", dest="fire_mass", choices=["area", "uniform"], default="uniform",
+    from jaxvesicle.umbrella import FIRE_MASSES
+
+    ap.add_argument("--fire-mass", dest="fire_mass", choices=list(FIRE_MASSES), default="uniform",
                     help="FIRE's vertex masses (jaxvesicle landscape --fire-mass; the equilibrium preset's: area; "
                          "default uniform, as the level-6 runs of docs/validation.md)")
     ap.add_argument("--flat", action="store_true", help="plain edge midpoints instead of `mesh.refine`'s curved ones")

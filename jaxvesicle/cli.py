@@ -521,7 +521,12 @@ def build_parser() -> argparse.ArgumentParser:
     pr.set_defaults(func=_relax_in_folder)
 
     from .landscape import DEFAULTS as LD
-    from .umbrella import DEFAULT_RAMP, FINE_GRADING_LEVEL, PRESETS
+    from .umbrella import DEFAULT_RAMP, FINE_GRADING_LEVEL, FIRE_MASSES, PRESETS
+
+    eq = PRESETS["equilibrium"]
+
+    def graded_budget(level: int) -> str:   # the equilibrium preset's step budget at its default gain
+        return f"{eq.step_budget(20 * 4 ** level, eq.grading_for(1, 0.0, level)):,}"
 
     def by_preset(get) -> str:
         return "default: the preset's (" + ", ".join(f"{n}: {get(pr)}" for n, pr in PRESETS.items()) + ")"
@@ -567,16 +572,17 @@ def build_parser() -> argparse.ArgumentParser:
                     help="analytic (eqs. 8-16) or autodiff (exact gradient); " + by_preset(lambda pr: pr.force_mode))
     lo.add_argument("--route", choices=list(PARTICLE_ROUTES),
                     help="fire or euler; " + by_preset(lambda pr: pr.route))
-    lo.add_argument("--fire-mass", dest="fire_mass", choices=["area", "uniform"],
+    lo.add_argument("--fire-mass", dest="fire_mass", choices=list(FIRE_MASSES),
                     help="FIRE's fictitious vertex masses: area (each vertex's force scaled by its area over the "
                          "mean, the same equilibria in fewer steps on a graded mesh) or uniform; "
                          + by_preset(lambda pr: pr.fire_mass))
     lo.add_argument("--max-steps", type=int,
                     help="step budget per window [steps]; default: the equilibrium preset's ten of the longest "
-                         "unrelaxed cycles, 40,000 up to level 5 and four times per level above 5, times "
-                         "1 + GAIN / 2 on a graded mesh (at the default --grading 80,000 up to level 4, "
-                         "60,000 at level 5, 240,000 at level 6); the paper "
-                         "preset's 10,000")
+                         f"unrelaxed cycles, {eq.step_budget(20 * 4 ** 5):,} up to level 5 and four times per "
+                         "level above 5, times "
+                         "1 + GAIN / 2 on a graded mesh (at the default --grading "
+                         f"{graded_budget(4)} up to level 4, {graded_budget(5)} at level 5, "
+                         f"{graded_budget(6)} at level 6); the paper preset's {PRESETS['paper'].max_steps:,}")
     lo.add_argument("--block-steps", type=int, help=f"steps per jitted block [steps]; default {LD['block_steps']}")
     lo.add_argument("--remesh-every", type=int,
                     help="blocks between remeshes (rate test), or the most blocks a window goes unrelaxed "

@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import dynamics as D
-from .geometry import compute_geometry, dot_last, edge_lengths, face_areas, mean_edge_length
+from .geometry import compute_geometry, dot_last, edge_lengths, mean_edge_length, vertex_areas
 
 __all__ = ["Euler", "Brownian", "BrownianState", "brownian_noise", "record_names", "Fire", "FireState", "SmoothedHeavyBall", "PrecondState", "ROUTES", "PARTICLE_ROUTES",
            "route", "run_block", "graph_smoother", "EULER", "FIRE", "PRECOND"]
@@ -326,8 +326,8 @@ class Fire:
         does not see them: measured (level 4, R_p = 0.3 outside, chi* = 0.8, ``Grading(4,
         0.15)``) the window converged in 27,600 steps under the mean's cap and in 8,000 under
         the 0.1 quantile's, to the same energy within 1.1e-4.
-      local_mass: give each vertex a fictitious mass ``A_mean / A_i`` (``A_i`` its barycentric
-        area at the block's start, ``A_mean`` their mean): its force is scaled by ``A_i / A_mean``
+      local_mass: give each vertex a fictitious mass ``A_mean / A_i`` (``A_i`` its mixed vertex
+        area at the block's start, `geometry.vertex_areas`, ``A_mean`` their mean): its force is scaled by ``A_i / A_mean``
         before it drives the velocity, a diagonal preconditioner that leaves the equilibria
         (zero force) unchanged. A vertex's stable step grows as ``l_i sqrt(m_i)``, so on a graded
         mesh the small vertices near the particles no longer set the step of the whole mesh and
@@ -382,7 +382,7 @@ class Fire:
             dt_max = jnp.minimum(dt_max, self.cfl * length * jnp.sqrt(params.gamma / params.kappa_b))
         scale = None
         if self.local_mass:
-            a = jnp.zeros(x.shape[:1], x.dtype).at[faces.reshape(-1)].add(jnp.repeat(face_areas(x, faces), 3) / 3.0)
+            a = vertex_areas(x, faces)      # the mesh's own A_i, as in the convergence test's f.n / A_i
             scale = (a / jnp.mean(a))[:, None]
         return dt_max, scale
 

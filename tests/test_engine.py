@@ -233,10 +233,11 @@ def test_grading_options_are_checked():
 
 
 def test_fire_local_mass_scales_each_vertex_force_by_its_area():
-    """Fire(local_mass=True).prepare: the force scale A_i / mean(A) of the barycentric vertex
-    areas (a third of each face's area to each corner, counted here by numpy), with the cap of the
-    mean edge length whatever edge_quantile says; one step moves a vertex from rest by
-    dt^2 * scale_i * f_i / gamma, the plain FIRE step by dt^2 * f_i / gamma."""
+    """Fire(local_mass=True).prepare: the force scale A_i / mean(A) of the mesh's vertex areas
+    (`geometry.vertex_areas`, the A_i of the convergence test's f.n / A_i; they sum to the mesh's
+    area, counted here by numpy), with the cap of the mean edge length whatever edge_quantile
+    says; one step moves a vertex from rest by dt^2 * scale_i * f_i / gamma, the plain FIRE step
+    by dt^2 * f_i / gamma."""
     b = _window_batch(1)
     one = jax.tree_util.tree_map(lambda a: a[0], b.state)
     p = jax.tree_util.tree_map(lambda a: a[0], b.params)
@@ -244,8 +245,8 @@ def test_fire_local_mass_scales_each_vertex_force_by_its_area():
     faces = np.asarray(b.faces)[0]
     x = np.asarray(one.x)
     area = 0.5 * np.linalg.norm(np.cross(x[faces[:, 1]] - x[faces[:, 0]], x[faces[:, 2]] - x[faces[:, 0]]), axis=1)
-    a_i = np.zeros(len(x))
-    np.add.at(a_i, faces.ravel(), np.repeat(area / 3.0, 3))
+    a_i = np.asarray(jv.geometry.vertex_areas(jnp.asarray(x), jnp.asarray(faces)))
+    assert a_i.min() > 0 and a_i.sum() == pytest.approx(area.sum(), rel=1e-12)
     plain, local = I.Fire(), I.Fire(local_mass=True, edge_quantile=0.1)
     dt_plain, none = plain.prepare(plain.init(one, p), jnp.asarray(faces), p)
     dt_local, scale = local.prepare(local.init(one, p), jnp.asarray(faces), p)
