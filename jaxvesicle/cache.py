@@ -25,6 +25,7 @@ import hashlib
 import os
 import pathlib
 import shutil
+import threading
 import warnings
 
 import numpy as np
@@ -152,7 +153,7 @@ def start_mesh(kind: str, key: dict, build):
     except (OSError, KeyError, ValueError):
         pass   # not there (or unreadable): build it
     v, f, c = build()
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")  # threads build side by side
     try:
         with open(tmp, "wb") as fh:
             np.savez(fh, vertices=np.asarray(v), faces=np.asarray(f), center=np.asarray(c))

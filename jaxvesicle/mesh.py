@@ -15,6 +15,7 @@ in `jaxvesicle.host_geometry`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from typing import Any
 
@@ -130,11 +131,21 @@ def icosphere(level: int, radius: float = 1.0, *, dtype=np.float64) -> Mesh:
         raise ValueError(f"icosphere level must be an integer in [0, 8], got {level!r}")
     if not np.isfinite(radius) or radius <= 0:
         raise ValueError(f"icosphere radius must be positive and finite, got {radius!r}")
+    v, f = _unit_icosphere(int(level))
+    return Mesh((radius * v).astype(dtype), f.astype(np.int32))
+
+
+@functools.lru_cache(maxsize=None)
+def _unit_icosphere(level: int):
+    """The unit icosphere's ``(vertices, faces)``, built once a level (read-only arrays: the
+    wrapped starts build one per window)."""
     v, f = _icosahedron()
-    for _ in range(int(level)):
+    for _ in range(level):
         v, f = _subdivide(v, f)
         v = v / np.linalg.norm(v, axis=1, keepdims=True)
-    return Mesh((radius * v).astype(dtype), f.astype(np.int32))
+    v.flags.writeable = False
+    f.flags.writeable = False
+    return v, f
 
 
 def _vertex_normals(v, f):

@@ -34,7 +34,8 @@ import dataclasses
 
 import numpy as np
 
-from .host_geometry import check_faces, check_vertices, closest_points_on_mesh, enclosed_volume, total_area
+from .host_geometry import (check_faces, check_vertices, closest_points_on_mesh, cross_rows, enclosed_volume, norm_rows,
+                            total_area)
 
 __all__ = [
     "EdgeTopology",
@@ -128,29 +129,21 @@ def edge_topology(faces, n_vertices: int | None = None) -> EdgeTopology:
     nv = int(f.max()) + 1 if n_vertices is None else int(n_vertices)
     nf = f.shape[0]
     src = f.reshape(-1)                       # half-edge h = 3*face + i: f[i] -> f[i+1]
-    dst = np.roll(f, -1, axis=1).reshape(-1)
-    opp = np.roll(f, -2, axis=1).reshape(-1)  # the corner opposite that side
-    key = src * nv + dst
-    order = np.argsort(key, kind="stable")
-    skey = key[order]
-    if skey.size > 1 and (skey[1:] == skey[:-1]).any():
-        k = int(skey[1:][skey[1:] == skey[:-1]][0])
-        raise ValueError(f"directed edge {[k // nv, k % nv]} appears in two faces: the mesh is "
-                         "non-manifold or inconsistently oriented")
-    fwd = np.flatnonzero(src < dst)           # one half-edge per undirected edge
-    twin_key = dst[fwd] * nv + src[fwd]
-    pos = np.clip(np.searchsorted(skey, twin_key), 0, skey.size - 1)
-    found = skey[pos] == twin_key
-    if not found.all():
-        i = fwd[np.argmax(~found)]
-        raise ValueError(f"edge {[int(src[i]), int(dst[i])]} has no opposite face: the mesh is "
-                         "open (or inconsistently oriented); close it before remeshing")
-    twin = order[pos]
-    if 2 * fwd.size != 3 * nf:
-        raise ValueError("mesh is not closed: every edge must belong to exactly two faces")
-    # Sort edges lexicographically by (a, b) for a stable, readable order.
-    eorder = np.argsort(src[fwd] * nv + dst[fwd], kind="stable")
-    fwd, twin = fwd[eorder], twin[eorder]
+    dst = f[:, [1, 2, 0]].reshape(-1)
+    opp = f[:, [2, 0, 1]].reshape(-1)         # the corner opposite that side
+    # One sort of the undirected keys: on a closed oriented mesh they come in pairs, a half-edge
+    # a -> b (a < b) beside its twin b -> a, and the pairs are then in the (a, b) order of the edges.
+    # Anything else (an odd count, a key three times, a pair of one direction) is a defect that
+    # `_edge_topology_defect` names.
+    lo, hi = np.minimum(src, dst), np.maximum(src, dst)
+    ukey = lo * nv + hi
+    order = np.argsort(ukey)
+    h0, h1 = order[0::2], order[1::2]
+    if (order.size % 2 or (src == dst).any() or (ukey[h0] != ukey[h1]).any()
+            or (ukey[h1[:-1]] == ukey[h0[1:]]).any() or ((src[h0] < dst[h0]) == (src[h1] < dst[h1])).any()):
+        _edge_topology_defect(src, dst, nv, nf)
+    first_fwd = src[h0] < dst[h0]
+    fwd, twin = np.where(first_fwd, h0, h1), np.where(first_fwd, h1, h0)
     edges = np.stack([src[fwd], dst[fwd]], axis=1)
     opposite = np.stack([opp[fwd], opp[twin]], axis=1)
     efaces = np.stack([fwd // 3, twin // 3], axis=1)
@@ -158,6 +151,29 @@ def edge_topology(faces, n_vertices: int | None = None) -> EdgeTopology:
     half_edge_id[fwd] = np.arange(fwd.size)
     half_edge_id[twin] = np.arange(fwd.size)
     return EdgeTopology(edges, opposite, efaces, half_edge_id.reshape(nf, 3), nv)
+
+
+def _edge_topology_defect(src, dst, nv, nf):
+    """Raise the ValueError that names why the half-edges ``src -> dst`` are not a closed oriented mesh."""
+    key = src * nv + dst
+    order = np.argsort(key, kind="stable")
+    skey = key[order]
+    if skey.size > 1 and (skey[1:] == skey[:-1]).any():
+        k = int(skey[1:][skey[1:] == skey[:-1]][0])
+        raise ValueError(f"directed edge {[k // nv, k % nv]} appears in two faces: the mesh is "
+                         "non-manifold or inconsistently oriented")
+    fwd = np.flatnonzero(src < dst)
+    twin_key = dst[fwd] * nv + src[fwd]
+    pos = np.clip(np.searchsorted(skey, twin_key), 0, skey.size - 1)
+    found = skey[pos] == twin_key
+    if not found.all():
+        i = fwd[np.argmax(~found)]
+        raise ValueError(f"edge {[int(src[i]), int(dst[i])]} has no opposite face: the mesh is "
+                         "open (or inconsistently oriented); close it before remeshing")
+    if (src == dst).any():
+        i = int(np.argmax(src == dst))
+        raise ValueError(f"face {i // 3} repeats vertex {int(src[i])}: a degenerate face")
+    raise ValueError("mesh is not closed: every edge must belong to exactly two faces")
 
 
 def flip_edges(faces, edges, *, topology: EdgeTopology | None = None, strict: bool = True):
@@ -294,7 +310,7 @@ def disjoint_flip_candidates(topology: EdgeTopology, proposals):
 
 def _angle(u, w):
     """Angle between row vectors ``u`` and ``w`` (robust atan2 form)."""
-    return np.arctan2(np.linalg.norm(np.cross(u, w), axis=-1), np.einsum("ij,ij->i", u, w))
+    return np.arctan2(norm_rows(cross_rows(u, w)), np.einsum("ij,ij->i", u, w))
 
 
 def corner_angles(vertices, faces) -> np.ndarray:
@@ -336,10 +352,10 @@ def _flip_is_sound(v, topo, ids, degenerate_tol):
     """
     a, b = v[topo.edges[ids, 0]], v[topo.edges[ids, 1]]
     c, d = v[topo.opposite[ids, 0]], v[topo.opposite[ids, 1]]
-    n_old0 = np.cross(b - a, c - a)          # (a, b, c)
-    n_old1 = np.cross(a - b, d - b)          # (b, a, d)
-    n_new0 = np.cross(d - a, c - a)          # (a, d, c)
-    n_new1 = np.cross(b - d, c - d)          # (d, b, c)
+    n_old0 = cross_rows(b - a, c - a)          # (a, b, c)
+    n_old1 = cross_rows(a - b, d - b)          # (b, a, d)
+    n_new0 = cross_rows(d - a, c - a)          # (a, d, c)
+    n_new1 = cross_rows(b - d, c - d)          # (d, b, c)
     dot = lambda x, y: np.einsum("ij,ij->i", x, y)  # noqa: E731
     ok = ((dot(n_new0, n_old0) > 0) & (dot(n_new0, n_old1) > 0)
           & (dot(n_new1, n_old0) > 0) & (dot(n_new1, n_old1) > 0))
@@ -350,8 +366,8 @@ def _flip_is_sound(v, topo, ids, degenerate_tol):
     # (A Delaunay-violating flip cannot produce a degenerate triangle: if a
     # lay on c-d, the quad's angle at a would be pi and the angles at c and d
     # would sum to less than pi. The test guards against round-off.)
-    ok &= np.linalg.norm(n_new0, axis=1) > degenerate_tol * longest0
-    ok &= np.linalg.norm(n_new1, axis=1) > degenerate_tol * longest1
+    ok &= norm_rows(n_new0) > degenerate_tol * longest0
+    ok &= norm_rows(n_new1) > degenerate_tol * longest1
     return ok
 
 
@@ -445,8 +461,8 @@ def _scatter_add(index, values, n):
 
 def _face_frame(v, f):
     """``(2 A_t n_t (F, 3), A_t (F,))``: each face's doubled vector area and its area."""
-    cr = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    return cr, 0.5 * np.linalg.norm(cr, axis=1)
+    cr = cross_rows(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    return cr, 0.5 * norm_rows(cr)
 
 
 def _area_weighted_vertex_normals(f, cr, nv):
@@ -559,7 +575,7 @@ def cotan_laplacian(vertices, faces):
     for k in range(3):
         i, j, o = f[:, (k + 1) % 3], f[:, (k + 2) % 3], f[:, k]
         u, t = v[i] - v[o], v[j] - v[o]
-        cot = np.einsum("ij,ij->i", u, t) / np.linalg.norm(np.cross(u, t), axis=1)
+        cot = np.einsum("ij,ij->i", u, t) / norm_rows(cross_rows(u, t))
         rows += [i, j]
         cols += [j, i]
         w += [0.5 * cot, 0.5 * cot]
@@ -649,7 +665,7 @@ def redistribute(vertices, faces, *, iterations: int = 8, candidates: int = 8, m
         grad = np.zeros_like(cr)                     # the gradient of phi on each face
         for k in range(3):
             opposite = v[f[:, (k + 2) % 3]] - v[f[:, (k + 1) % 3]]
-            grad += phi[f[:, k]][:, None] * np.cross(n_t, opposite) / (2.0 * area)[:, None]
+            grad += phi[f[:, k]][:, None] * cross_rows(n_t, opposite) / (2.0 * area)[:, None]
         rep = lambda x: np.repeat(x, 3, axis=0)  # noqa: E731  (face value -> its 3 corners)
         idx = f.reshape(-1)
         g_v = _scatter_add(idx, rep(area[:, None] * grad), nv) / np.bincount(idx, weights=rep(area),
@@ -794,7 +810,7 @@ def mesh_quality(vertices, faces) -> dict:
     f = check_faces(faces, v.shape[0])
     topo = edge_topology(f, v.shape[0])
     ang = np.degrees(corner_angles(v, f))
-    length = np.linalg.norm(v[topo.edges[:, 0]] - v[topo.edges[:, 1]], axis=1)
+    length = norm_rows(v[topo.edges[:, 0]] - v[topo.edges[:, 1]])
     deg = topo.degrees()
     return {
         "min_angle_deg": float(ang.min()),

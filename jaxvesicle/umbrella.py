@@ -331,8 +331,14 @@ def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2
         c = np.array([0.0, 0.0, 1.0 + radius if side == "outside" else 1.0 - radius])[None]
         check = [(mesh, c)]
     else:
-        one = {float(t): wrapped_vesicle(level, radius, side, float(t), fillet=fillet, rho=rho,
-                                         area=float(np.asarray(p1.A0))) for t in set(targets.tolist())}
+        from concurrent.futures import ThreadPoolExecutor
+
+        distinct = sorted(set(targets.tolist()))
+        build = lambda t: wrapped_vesicle(level, radius, side, float(t), fillet=fillet, rho=rho,  # noqa: E731
+                                          area=float(np.asarray(p1.A0)))
+        # numpy's kernels release the GIL, so the starts build side by side on the cores (as `grade_windows`)
+        with ThreadPoolExecutor(max_workers=max(1, min(cpu_core_count(), len(distinct)))) as pool:
+            one = dict(zip(distinct, pool.map(build, distinct)))
         built = [one[float(t)] for t in targets]  # a repeated target (padding) is built once
         mesh = [m for m, _ in built]
         c = np.stack([cw[None] for _, cw in built])

@@ -108,9 +108,13 @@ def test_remesh_module_does_not_import_jax():
 # Edge topology
 
 
-def test_edge_topology_is_consistent_with_orientation():
-    m = icosphere(2)
-    f = m.faces
+@pytest.mark.parametrize("shuffled", [False, True])
+def test_edge_topology_is_consistent_with_orientation(shuffled):
+    f = np.asarray(icosphere(2).faces)
+    if shuffled:   # faces in any order, each starting at any corner: the same edges, found by one sort
+        rng = np.random.default_rng(3)
+        f = f[rng.permutation(len(f))]
+        f = np.stack([np.roll(row, k) for row, k in zip(f, rng.integers(0, 3, len(f)))])
     topo = remesh.edge_topology(f)
     assert topo.n_edges == 3 * f.shape[0] // 2
     np.testing.assert_array_equal(topo.edges, edges_of(f))
@@ -138,6 +142,12 @@ def test_edge_topology_rejects_open_and_misoriented_meshes():
     g = f.copy()
     g[0] = g[0, ::-1]
     with pytest.raises(ValueError, match="oriented|open"):
+        remesh.edge_topology(g)
+    with pytest.raises(ValueError, match="appears in two faces"):   # a face twice
+        remesh.edge_topology(np.vstack([f, f[:1]]))
+    g = f.copy()
+    g[0, 1] = g[0, 0]
+    with pytest.raises(ValueError, match="open|repeats|two faces"):  # a face with a vertex twice
         remesh.edge_topology(g)
 
 
