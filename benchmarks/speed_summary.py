@@ -46,10 +46,10 @@ def rows():
     out = []
     meta, tt = read("time_to_landscape")
     for r in tt:
-        if "fixed slots" in r["setting"]:
-            continue   # a benchmark variant, not what a user runs
-        cache, _, variant = r["setting"].partition(", ")   # e.g. "warm, --grading 0": a variant of the default
-        out.append([f"default landscape (level 4, 9 windows), {cache} cache" + (f", {variant}" if variant else ""),
+        cache, _, variant = r["setting"].partition(", ")   # e.g. "warm, --fire-mass uniform"
+        if variant:
+            continue   # a variant the benchmark compares against (docs/performance.md), not what a user runs
+        out.append([f"default landscape (level 4, 9 windows), {cache} cache",
                     f"{r['wall s']} s wall, "
                     f"{r['converged']} converged", machine(meta), "time_to_landscape.csv"])
     meta, t5 = read("time_to_landscape_level5")
