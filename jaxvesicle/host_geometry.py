@@ -39,7 +39,7 @@ def cross_rows(u, w) -> np.ndarray:
     """``(n, 3)`` row-wise cross products of ``(n, 3)`` arrays ``u`` and ``w``.
 
     The same products and differences as ``np.cross(u, w)`` (so the same bits), without its
-    general-axis machinery: 5x faster on the ``(3 10^4, 3)`` edge arrays of a level-5 remesh.
+    general-axis machinery: 2x faster on the ``(3 10^4, 3)`` edge arrays of a level-5 remesh.
     """
     u0, u1, u2 = u[:, 0], u[:, 1], u[:, 2]
     w0, w1, w2 = w[:, 0], w[:, 1], w[:, 2]

@@ -141,7 +141,7 @@ def edge_topology(faces, n_vertices: int | None = None) -> EdgeTopology:
     h0, h1 = order[0::2], order[1::2]
     if (order.size % 2 or (src == dst).any() or (ukey[h0] != ukey[h1]).any()
             or (ukey[h1[:-1]] == ukey[h0[1:]]).any() or ((src[h0] < dst[h0]) == (src[h1] < dst[h1])).any()):
-        _edge_topology_defect(src, dst, nv, nf)
+        _edge_topology_defect(src, dst, nv)
     first_fwd = src[h0] < dst[h0]
     fwd, twin = np.where(first_fwd, h0, h1), np.where(first_fwd, h1, h0)
     edges = np.stack([src[fwd], dst[fwd]], axis=1)
@@ -153,7 +153,7 @@ def edge_topology(faces, n_vertices: int | None = None) -> EdgeTopology:
     return EdgeTopology(edges, opposite, efaces, half_edge_id.reshape(nf, 3), nv)
 
 
-def _edge_topology_defect(src, dst, nv, nf):
+def _edge_topology_defect(src, dst, nv):
     """Raise the ValueError that names why the half-edges ``src -> dst`` are not a closed oriented mesh."""
     key = src * nv + dst
     order = np.argsort(key, kind="stable")

@@ -333,9 +333,8 @@ def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2
     else:
         from concurrent.futures import ThreadPoolExecutor
 
-        distinct = sorted(set(targets.tolist()))
-        build = lambda t: wrapped_vesicle(level, radius, side, float(t), fillet=fillet, rho=rho,  # noqa: E731
-                                          area=float(np.asarray(p1.A0)))
+        distinct, area = sorted(set(targets.tolist())), float(np.asarray(p1.A0))
+        build = lambda t: wrapped_vesicle(level, radius, side, float(t), fillet=fillet, rho=rho, area=area)  # noqa: E731
         # numpy's kernels release the GIL, so the starts build side by side on the cores (as `grade_windows`)
         with ThreadPoolExecutor(max_workers=max(1, min(cpu_core_count(), len(distinct)))) as pool:
             one = dict(zip(distinct, pool.map(build, distinct)))
