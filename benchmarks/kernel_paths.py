@@ -24,7 +24,6 @@ and writes a CSV (``--docs``: docs/data/kernel_paths.csv).
 from __future__ import annotations
 
 import argparse
-import csv
 import importlib.util
 import os
 import pathlib
@@ -126,13 +125,7 @@ def main(argv=None) -> int:
             f"average {load:.1f} at the end; medians of {args.repeats} alternating pairs; ratios are medians of "
             f"the pairs' ratios"]
     paths = ([pathlib.Path(args.csv)] if args.csv else []) + ([ROOT / "docs/data/kernel_paths.csv"] if args.docs else [])
-    for path in paths:
-        with open(path, "w", newline="") as fh:
-            fh.write("\n".join(meta) + "\n")
-            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
-        print(f"wrote {path}")
+    speed_accuracy.write_table_csv(paths, meta, rows)
     return 0
 
 

@@ -21,7 +21,6 @@ takes seconds). Prints a table and writes a CSV (``--csv``; ``--docs``: docs/dat
 from __future__ import annotations
 
 import argparse
-import csv
 import importlib
 import importlib.util
 import os
@@ -46,14 +45,7 @@ def _load_sibling(name):
     return mod
 
 
-def _median_time(fn, repeats):
-    fn()   # warm-up (imports, JAX's first compilations)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+speed_accuracy = _load_sibling("speed_accuracy")   # its median timing and CSV writer (float64 on)
 
 
 def cases(pkg: str, level: int):
@@ -93,9 +85,6 @@ def main(argv=None) -> int:
     ap.add_argument("--csv", default=None)
     ap.add_argument("--docs", action="store_true", help="write docs/data/setup_cost.csv")
     args = ap.parse_args(argv)
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
     pkgs = ["jaxvesicle"]
     if args.before:
         _load_sibling("engine_overhead").load_before(args.before)
@@ -107,7 +96,7 @@ def main(argv=None) -> int:
             reps = args.build_repeats if name in BUILDS else args.repeats
             t = {}
             if len(pkgs) == 1:
-                t["jaxvesicle"] = _median_time(per_pkg["jaxvesicle"][name], reps)
+                t["jaxvesicle"] = speed_accuracy.median_time(per_pkg["jaxvesicle"][name], reps)  # warm-up first
             else:   # alternate the two packages, so that load lands on both
                 both = {p: [] for p in pkgs}
                 for p in pkgs:
@@ -130,13 +119,7 @@ def main(argv=None) -> int:
             f"# note: {platform.machine()}, {os.cpu_count()} cores, load average {load:.1f} at the end; medians"
             + (", the two packages alternating in one process" if args.before else "")]
     paths = ([pathlib.Path(args.csv)] if args.csv else []) + ([ROOT / "docs/data/setup_cost.csv"] if args.docs else [])
-    for path in paths:
-        with open(path, "w", newline="") as fh:
-            fh.write("\n".join(meta) + "\n")
-            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
-        print(f"wrote {path}")
+    speed_accuracy.write_table_csv(paths, meta, rows)
     return 0
 
 

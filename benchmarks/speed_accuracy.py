@@ -247,6 +247,20 @@ def median_time(fn, repeats):
     return statistics.median(ts)
 
 
+def write_table_csv(paths, meta: list, rows: list) -> None:
+    """Write ``rows`` (dicts, the first one's keys the header) under the comment lines ``meta``
+    (``# command: ...``, ``# note: ...``: docs/gen_tables.py's format) to each of ``paths``."""
+    import csv
+
+    for path in paths:
+        with open(path, "w", newline="") as fh:
+            fh.write("\n".join(meta) + "\n")
+            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        print(f"wrote {path}")
+
+
 # ---------------------------------------------------------------------------
 # report helpers
 
