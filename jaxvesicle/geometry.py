@@ -50,7 +50,7 @@ __all__ = [
     "FaceData", "face_data", "scatter_face_columns", "cot_edge_terms", "GradientGeometry", "gradient_geometry", "edge_lengths",
     "mean_edge_length",
     "weighted_area_gradient_from_face_data", "check_mesh_arrays", "gradient_corner_columns",
-    "face_volume_terms", "curvature_vector_from_sums",
+    "face_volume_terms", "curvature_vector_from_sums", "corner_coordinates",
 ]
 
 
@@ -168,6 +168,29 @@ class FaceData:
     l2: tuple
 
 
+@jax.custom_jvp
+def corner_coordinates(vertices, faces):
+    """The coordinates of every face corner: ``P[k][c]`` ``(F,)`` is ``vertices[faces[:, k], c]``.
+
+    Gathered as whole rows, ``vertices[faces]`` (4-11% off the fused forces at levels 4-6 against
+    one gather per coordinate, the same bits), with a tangent gathered coordinate by coordinate:
+    its transpose (the reverse-mode gradient) is then one ``segment_sum`` per coordinate and
+    corner, where the transpose of the row gather, a scatter of ``(F, 3, 3)`` rows, made the
+    autodiff forces 1.7-2x slower on XLA's CPU (docs/performance.md). ``vertices (V, 3)``,
+    ``faces (F, 3)`` int; jit-able.
+    """
+    g = vertices[faces]
+    return tuple(tuple(g[:, k, c] for c in range(3)) for k in range(3))
+
+
+@corner_coordinates.defjvp
+def _corner_coordinates_jvp(primals, tangents):
+    vertices, faces = primals
+    dt = tangents[0].T
+    return (corner_coordinates(vertices, faces),
+            tuple(tuple(dt[c][faces[:, k]] for c in range(3)) for k in range(3)))
+
+
 def face_data(vertices, faces) -> FaceData:
     """The per-face primitives `FaceData` of a mesh (jit-able).
 
@@ -176,8 +199,7 @@ def face_data(vertices, faces) -> FaceData:
       faces: ``(F, 3)`` int, counter-clockwise seen from outside.
     """
     check_mesh_arrays(vertices, faces, where="geometry.face_data")
-    xt = vertices.T                                        # (3, V)
-    P = tuple(tuple(xt[c][faces[:, k]] for c in range(3)) for k in range(3))
+    P = corner_coordinates(vertices, faces)                # P[k][c] (F,): coordinate c of corner k
 
     def sub(a, b):
         return tuple(a[c] - b[c] for c in range(3))

@@ -106,6 +106,35 @@ def test_weighted_area_gradient_is_exact():
     np.testing.assert_allclose(got, ref, atol=1e-13 * float(jnp.max(jnp.abs(ref))) * 100)
 
 
+def test_corner_coordinates_are_the_gathered_rows_and_differentiate_as_the_gather():
+    """The row gather with a column-wise tangent: the same values and, to first and second order,
+    the same derivatives as indexing each coordinate apart (the plain gather, differentiated by JAX)."""
+    x, f = perturbed_sphere(2, amplitude=0.1)
+    P = geometry.corner_coordinates(x, f)
+    rows = np.asarray(x)[np.asarray(f)]
+    for k in range(3):
+        for c in range(3):
+            np.testing.assert_array_equal(P[k][c], rows[:, k, c])
+    wts = jnp.asarray(np.random.default_rng(5).standard_normal((3, 3, f.shape[0])))
+
+    def plain(y):
+        return tuple(tuple(y[f[:, k], c] for c in range(3)) for k in range(3))
+
+    def score(gather):
+        def s(y):
+            Q = gather(y, f) if gather is geometry.corner_coordinates else gather(y)
+            return sum(jnp.sum(wts[k, c] * jnp.sin(Q[k][c]) * Q[(k + 1) % 3][c]) for k in range(3) for c in range(3))
+        return s
+
+    got, ref = score(geometry.corner_coordinates), score(plain)
+    np.testing.assert_allclose(jax.grad(got)(x), jax.grad(ref)(x), rtol=1e-13, atol=1e-13)
+    t = jnp.asarray(np.random.default_rng(6).standard_normal(x.shape))
+    hv = lambda s: jax.jvp(jax.grad(s), (x,), (t,))[1]   # noqa: E731  (forward over reverse: Newton's products)
+    np.testing.assert_allclose(hv(got), hv(ref), rtol=1e-12, atol=1e-12)
+    batched = jax.vmap(lambda y: geometry.corner_coordinates(y, f)[2][1])(jnp.stack([x, 2.0 * x]))
+    np.testing.assert_array_equal(batched[1], 2.0 * rows[:, 2, 1])
+
+
 def test_geometry_is_jittable_and_float32():
     x, f = sphere(3, dtype=np.float32)
     g = jax.jit(geometry.compute_geometry)(x, f)
