@@ -96,7 +96,7 @@ def main(argv=None):
         r = U.run_windows(b, route=pr.route, test=pr.test, f_tol=pr.f_tol, remesh_every=pr.remesh_blocks(n_faces),
                           max_steps=a.max_steps or pr.step_budget(n_faces),
                           redistribute_above=pr.redistribute_above if a.redistribute_above is None
-                          else a.redistribute_above)[0]
+                          else a.redistribute_above, fire_mass=pr.fire_mass)[0]
         wall = time.perf_counter() - t0
         chis = np.array([r["chi_0"], r["chi_1"]])
         start = "touching" if prev is None else f"chi* = {prev['chi_target']:g}"
