@@ -172,12 +172,12 @@ class FaceData:
 def corner_coordinates(vertices, faces):
     """The coordinates of every face corner: ``P[k][c]`` ``(F,)`` is ``vertices[faces[:, k], c]``.
 
-    Gathered as whole rows, ``vertices[faces]`` (4-11% off the fused forces at levels 4-6 against
-    one gather per coordinate, the same bits), with a tangent gathered coordinate by coordinate:
-    its transpose (the reverse-mode gradient) is then one ``segment_sum`` per coordinate and
-    corner, where the transpose of the row gather, a scatter of ``(F, 3, 3)`` rows, made the
-    autodiff forces 1.7-2x slower on XLA's CPU (docs/performance.md). ``vertices (V, 3)``,
-    ``faces (F, 3)`` int; jit-able.
+    Gathered as whole rows, ``vertices[faces]`` (the fused forces 0.89-0.98x at level 5 and
+    0.86-1.00x at levels 4-6 against one gather per coordinate, paired; the same bits), with a
+    tangent gathered coordinate by coordinate: its transpose (the reverse-mode gradient) is then
+    one ``segment_sum`` per coordinate and corner, where the transpose of the row gather, a
+    scatter of ``(F, 3, 3)`` rows, made the autodiff forces 1.7-2.1x slower on XLA's CPU
+    (docs/performance.md). ``vertices (V, 3)``, ``faces (F, 3)`` int; jit-able.
     """
     g = vertices[faces]
     return tuple(tuple(g[:, k, c] for c in range(3)) for k in range(3))
