@@ -1,4 +1,7 @@
-"""Small shapes shared by the tests."""
+"""Small shapes shared by the tests, and a loader for the repository's scripts."""
+import importlib.util
+import pathlib
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -46,3 +49,16 @@ def sphere_windows(W=2, kappa_a=10.0):
                  step=jnp.zeros(W, jnp.int64), time=jnp.zeros(W))
     return U.WindowBatch(state=st, faces=np.stack([np.asarray(m.faces, np.int32)] * W), params=params,
                          terms=D.Terms(force_mode="autodiff"), targets=np.zeros((W, 0))), A0
+
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def load_script(relpath, name=None):
+    """Import a script of the repository that is not in a package (``"benchmarks/peers.py"``) as a
+    fresh module named ``name`` (default: the file's stem)."""
+    path = ROOT / relpath
+    spec = importlib.util.spec_from_file_location(name or path.stem, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

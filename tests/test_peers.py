@@ -3,17 +3,12 @@ Mem3DG cells skipped, writes its CSV and exits 0. Nothing is timed here (the num
 checked); the run is level 2, one call per batch, no relaxation."""
 
 import csv
-import importlib.util
-import pathlib
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+from helpers import load_script
 
 
 def _peers():
-    spec = importlib.util.spec_from_file_location("peers", ROOT / "benchmarks" / "peers.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/peers.py")
 
 
 def test_without_mem3dg_it_points_to_the_recipe_skips_and_writes_its_csv(tmp_path, capsys, monkeypatch):

@@ -2,23 +2,14 @@
 worker's numbers are merged, and the table lists the longest tests and a total row. Nothing is timed
 here and no pytest is started: the plugin's hooks are called as pytest would call them."""
 
-import importlib.util
 import json
-import pathlib
 import types
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-
-
-def _module():
-    spec = importlib.util.spec_from_file_location("suite_compile_stats", ROOT / "benchmarks" / "suite_compile_stats.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from helpers import load_script
 
 
 def test_events_are_charged_to_the_running_test_and_merged_into_a_table(tmp_path, monkeypatch):
-    m = _module()
+    m = load_script("benchmarks/suite_compile_stats.py")
     item = types.SimpleNamespace(nodeid="tests/test_x.py::test_a", user_properties=[])
     m._on_duration("/jax/core/compile/backend_compile_duration", 2.0)      # between tests: not charged
     m.pytest_runtest_protocol(item, None)
