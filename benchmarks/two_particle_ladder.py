@@ -70,6 +70,12 @@ def main(argv=None):
     ap.add_argument("--max-steps", type=int, default=None, help="per window (default: the preset's budget)")
     ap.add_argument("--redistribute-above", type=float, default=None,
                     help="the vertex area spread that triggers a redistribution (0: never; default: the preset's)")
+    ap.add_argument("--push-out", choices=["surface", "no-deeper"], default="surface",
+                    help="how a remesh puts back vertices it left inside a particle (engine.PUSH_OUTS)")
+    ap.add_argument("--tangential-drift", type=float, default=0.0,
+                    help="dynamics.Terms.tangential_drift (1 / time; 0: off): the vertices drift to the "
+                         "remesher's averaging target within the steps")
+    ap.add_argument("--start", help="an .npz of --save (x, faces, centers): the first window starts from it")
     ap.add_argument("--out", help="JSON file (default runs/two_particle_ladder_SIDE.json)")
     ap.add_argument("--save", help="prefix of one .npz per window (final x, faces, centers) and a line on the "
                                    "vertex with the largest |f.n|/A")
@@ -82,12 +88,17 @@ def main(argv=None):
     kw = dict(radius=0.3, side=a.side, level=a.level, separation_deg=a.separation, frame="body",
               adhesion_rule=pr.adhesion_rule, normal_forces=pr.normal_forces, force_mode=pr.force_mode)
     rows, prev = [], None
+    if a.start:
+        z = np.load(a.start)
+        prev = {"x": z["x"], "faces": z["faces"], "chi_target": float("nan")}
     t_all = time.perf_counter()
     print("| chi* | start | chi_0 | chi_1 | E_total/8 pi kb | status | steps | remeshes | redistributions | "
           "max abs(f.n)/A | wall s |")
     print("|---:|---|---:|---:|---:|---|---:|---:|---:|---:|---:|")
     for t in a.targets:
         b = U.two_particle_windows([t], **kw)
+        if a.tangential_drift:
+            b = dataclasses.replace(b, terms=dataclasses.replace(b.terms, tangential_drift=a.tangential_drift))
         if prev is not None:   # the neighbour's end state: its positions and its triangulation
             st = dataclasses.replace(b.state, x=jnp.asarray(np.asarray(prev["x"])[None], b.state.x.dtype))
             b = dataclasses.replace(b, state=st, faces=np.asarray(prev["faces"], np.int32)[None])
@@ -96,10 +107,11 @@ def main(argv=None):
         r = U.run_windows(b, route=pr.route, test=pr.test, f_tol=pr.f_tol, remesh_every=pr.remesh_blocks(n_faces),
                           max_steps=a.max_steps or pr.step_budget(n_faces),
                           redistribute_above=pr.redistribute_above if a.redistribute_above is None
-                          else a.redistribute_above, fire_mass=pr.fire_mass)[0]
+                          else a.redistribute_above, fire_mass=pr.fire_mass, push_out=a.push_out)[0]
         wall = time.perf_counter() - t0
         chis = np.array([r["chi_0"], r["chi_1"]])
-        start = "touching" if prev is None else f"chi* = {prev['chi_target']:g}"
+        start = ("touching" if prev is None else a.start if np.isnan(prev["chi_target"])
+                 else f"chi* = {prev['chi_target']:g}")
         print(f"| {t:.2f} | {start} | {chis[0]:.4f} | {chis[1]:.4f} | {r['E_total_norm']:.4f} | {r['status']} | "
               f"{r['steps']} | {r['remeshes']} | {r['redistributions']} | {r['max_normal_force_density']:.2e} | "
               f"{wall:.0f} |", flush=True)

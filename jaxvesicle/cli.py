@@ -605,6 +605,10 @@ def build_parser() -> argparse.ArgumentParser:
                          + " with one particle at zero temperature, else 0")
     lo.add_argument("--grading-length", dest="grading_length", type=float, metavar="L",
                     help=f"the length over which the graded density falls off [R_v]; default {LD['grading_length']}")
+    lo.add_argument("--tangential-drift", dest="tangential_drift", type=float, metavar="RATE",
+                    help="move the vertices, within the steps, along their tangent planes to the remesher's "
+                         "averaging target at this rate (normal forces, even mesh; 0: off) [1/time]; default "
+                         f"{LD['tangential_drift']:g}")
     lo.add_argument("--neighbour-restarts", dest="neighbour_restarts", type=int, metavar="N",
                     help="rounds in which each window that did not converge runs again from the end state of "
                          "the nearest converged window in chi* (0: none) [rounds]; "

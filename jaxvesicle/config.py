@@ -260,6 +260,13 @@ class LandscapeConfig:
     (equilibrium 1, paper 0). Measured on the two-particle windows (body frame, level 4;
     docs/landscapes_equilibrium.md). A single-particle landscape whose windows all converge never
     restarts."""
+    tangential_drift: float = 0.0
+    """The rate (1 / time, >= 0; 0: off) at which the vertices move, within the jitted steps,
+    along their tangent planes to the target of the remesher's vertex averaging
+    (`dynamics.Terms.tangential_drift`): the mesh reaches the remesher's fixed point while the
+    normal forces relax, instead of one averaging per remesh. The normal forces and the
+    equilibrium test are unchanged. Needs the normal forces and an even mesh (``grading=0``).
+    Measured on the two-particle windows (docs/landscapes_equilibrium.md)."""
     k_chi: float = DEFAULT_K_CHI
     """Umbrella stiffness k_chi of E_bias = k_chi/2 (chi - chi*)^2 (energy)."""
     u: float = 2.0
@@ -431,6 +438,18 @@ class LandscapeConfig:
             raise ValueError(f"neighbour_restarts must be an integer >= 0 (rounds of restarts), got {n!r}. "
                              f"Fix: e.g. neighbour_restarts=1")
         object.__setattr__(self, "neighbour_restarts", int(n))
+        d = self.tangential_drift
+        if isinstance(d, bool) or not isinstance(d, (int, float, np.integer, np.floating)) or not (
+                math.isfinite(d) and d >= 0):
+            raise ValueError(f"tangential_drift must be a rate >= 0 (1 / time; 0: off), got {d!r}. Fix: e.g. "
+                             f"tangential_drift=0.3")
+        object.__setattr__(self, "tangential_drift", float(d))
+        if d and self.forces != "normal":
+            raise ValueError("tangential_drift needs the normal forces (forces='normal'): the full forces move the "
+                             "vertices tangentially themselves. Fix: forces='normal', or tangential_drift=0")
+        if d and self.grading:
+            raise ValueError(f"tangential_drift is offered on an even mesh only (its target is the even averaging's), "
+                             f"got grading={self.grading:g}. Fix: grading=0, or tangential_drift=0")
         _number(self, "averaging_relax")
         if self.averaging_relax > 1.0:
             raise ValueError(f"averaging_relax must lie in (0, 1], got {self.averaging_relax!r}. Fix: e.g. "

@@ -32,6 +32,7 @@ is ``-k_chi (chi - chi*) dchi/dx = s f_ad`` with the scalar
 from __future__ import annotations
 
 import dataclasses
+import math
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -43,7 +44,7 @@ from .geometry import Geometry, check_mesh_arrays, compute_geometry, face_areas,
 __all__ = ["Terms", "Params", "State", "BlockStats", "make_params", "init_state",
            "energy_terms", "total_energy", "gradient_energy", "compute_forces", "euler_step", "block_stats", "count_inverted", "inverted_faces",
            "frozen_scan", "pytree", "ENERGY_NAMES", "DEFAULT_K_CHI", "DEFAULT_K_EV", "surface_distances",
-           "unit_adhesions", "collective_energies", "state_from_arrays"]
+           "unit_adhesions", "collective_energies", "state_from_arrays", "averaging_drift"]
 
 DEFAULT_K_CHI = 10.0
 """Default umbrella stiffness k_chi (energy). 8 pi kappa_b = 0.25 with Table 1,
@@ -94,6 +95,14 @@ class Terms:
         ``f_i -> (f_i . n_i) n_i`` (the equilibrium mode: tangential placement is left to the
         remesher, as in continuum membrane codes). The fixed points are the states where
         every normal force vanishes; the particle forces are not projected.
+      tangential_drift: a rate ``k`` (1 / time, >= 0; 0: off) at which each vertex is moved,
+        within the jitted steps, along its tangent plane towards the target of the remesher's
+        vertex averaging (`averaging_drift`): the membrane force gains
+        ``gamma k P_t (c_i - x_i)``. Not an energy and not physics: tangential placement is a
+        gauge of a fluid membrane, so this moves the mesh to the remesher's fixed point while
+        the normal forces relax, instead of once per remesh; the normal forces, and with them
+        the equilibrium test, are unchanged (the drift is projected on the tangent plane of
+        the vertex normal the test uses). Needs ``normal_forces``.
     """
 
     bending: bool = True
@@ -108,8 +117,16 @@ class Terms:
     adhesion_rule: str = "vertex"
     normal_forces: bool = False
     tether: bool = False
+    tangential_drift: float = 0.0
 
     def __post_init__(self):
+        if not (isinstance(self.tangential_drift, (int, float)) and not isinstance(self.tangential_drift, bool)
+                and math.isfinite(self.tangential_drift) and self.tangential_drift >= 0):
+            raise ValueError(f"tangential_drift must be a finite rate >= 0 (1 / time; 0: off), got "
+                             f"{self.tangential_drift!r}")
+        if self.tangential_drift and not self.normal_forces:
+            raise ValueError("tangential_drift needs normal_forces=True (it replaces the tangential forces, "
+                             "which the normal projection removes)")
         if self.adhesion_rule not in E.ADHESION_RULES:
             raise ValueError(f"adhesion_rule must be one of {E.ADHESION_RULES}, got {self.adhesion_rule!r}")
         if self.frame not in ("body", "space"):
@@ -482,7 +499,29 @@ def compute_forces(x, centers, faces, p: Params, t: Terms, geom: Geometry | None
     if t.normal_forces:
         n = g.vertex_normal
         fx = jnp.sum(fx * n, axis=-1, keepdims=True) * n
+        if t.tangential_drift:
+            fx = fx + (p.gamma * t.tangential_drift) * averaging_drift(x, faces, n)
     return fx, f_particles
+
+
+def averaging_drift(x, faces, normal):
+    """``(V, 3)``: the part along the tangent plane of ``normal`` of the move
+    `remesh.vertex_averaging` gives each vertex (``relax=1``, no face weights).
+
+    The target of vertex i is ``c_i = sum_t A_t g_t / sum_t A_t`` over its faces t (area
+    ``A_t``, centroid ``g_t``); returns ``d_i - (d_i . n_i) n_i`` with ``d_i = c_i - x_i``.
+    ``x (V, 3)`` length, ``faces (F, 3)`` int, ``normal (V, 3)`` unit vertex normals; length.
+    Where it vanishes the remesher's tangential averaging (whose normal is the area-weighted
+    one) moves a vertex by ``|d_i|`` times the angle between the two normals only.
+    """
+    a = face_areas(x, faces)                                   # (F,)
+    cen = jnp.mean(x[faces], axis=1)                           # (F, 3)
+    V = x.shape[0]
+    idx = faces.reshape(-1)
+    num = jax.ops.segment_sum(jnp.repeat(a[:, None] * cen, 3, axis=0), idx, num_segments=V)
+    den = jax.ops.segment_sum(jnp.repeat(a, 3), idx, num_segments=V)
+    d = num / den[:, None] - x
+    return d - jnp.sum(d * normal, axis=-1, keepdims=True) * normal
 
 
 def euler_step(state: State, faces, p: Params, t: Terms) -> State:

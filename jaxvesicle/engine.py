@@ -62,7 +62,7 @@ from . import remesh as R
 from .checks import check_run_options
 
 __all__ = ["Status", "WindowStatus", "LoopOptions", "check_redistribute_above", "BlockReport", "LoopResult", "run_loop", "batched_block",
-           "window_placer", "window", "default_batching", "BATCHINGS", "push_out_of_particles",
+           "window_placer", "window", "default_batching", "BATCHINGS", "push_out_of_particles", "PUSH_OUTS",
            "ramped_targets", "energy_terms_jit", "STATS_NAMES", "balanced_slots", "LOOP_TIMINGS", "FLIP_MODES",
            "metropolis_flip_sweep", "flip_rng", "FLIP_SUBSWEEP", "check_metropolis_params"]
 
@@ -185,6 +185,10 @@ class LoopOptions:
         by it; ``redistribute_above`` then measures the spread against it, and the redistribution
         goes to it). The start must be graded already (`umbrella.grade_windows`). Not with
         ``flips="metropolis"``.
+      push_out: after a remesh (`PUSH_OUTS`), ``"surface"`` (default) puts every vertex inside a
+        particle on its surface; ``"no-deeper"`` moves a vertex out only where the remesh left it
+        deeper inside than before (`push_out_of_particles` with ``before``). A repair's unfolding
+        always uses ``"surface"``.
     """
 
     block_steps: int = 100
@@ -211,8 +215,11 @@ class LoopOptions:
     rebalance: bool = True
     redistribute_above: float = 0.0
     grading: R.Grading | None = None
+    push_out: str = "surface"
 
     def __post_init__(self):
+        if self.push_out not in PUSH_OUTS:
+            raise ValueError(f"push_out must be one of {PUSH_OUTS}, got {self.push_out!r}")
         if self.test not in TESTS:
             raise ValueError(f"test must be one of {TESTS}, got {self.test!r}")
         if not self.fixed_point_tol >= 0:
@@ -397,21 +404,38 @@ def ramped_targets(target, chi, ramp):
     return np.clip(np.asarray(target, np.float64), chi - ramp, chi + ramp)
 
 
-def push_out_of_particles(x, centers, radii):
-    """Project membrane vertices that lie inside a particle radially onto its surface.
+def push_out_of_particles(x, centers, radii, before=None):
+    """Move membrane vertices that lie inside a particle radially outwards.
 
     Host side (numpy). ``x (V, 3)``, ``centers (P, 3)``, ``radii (P,)``; returns a copy.
     Vertex averaging at the kinked contact line can move vertices inside a particle, where
     the Morse repulsion is huge (measured: NaN at step ~2100 at level 4 without it); this
     puts them back.
+
+    ``before`` (None: every vertex inside goes onto the surface): the ``(V, 3)`` positions the
+    remesh started from, same vertex order. A vertex is then moved out only as far as its depth
+    before the remesh: to the distance ``min(R_p, |before_i - c|)`` from the centre, where it is
+    closer than that (`PUSH_OUTS` ``"no-deeper"``). A relaxed membrane pressed into the Morse
+    wall (vertices up to 0.43 rho inside in a two-particle window at level 4) then keeps its
+    depth, and the remesh alone is undone where it drove a vertex deeper.
     """
     x = np.array(x, dtype=np.float64, copy=True)
+    b = None if before is None else np.asarray(before, np.float64)
+    if b is not None and b.shape != x.shape:
+        raise ValueError(f"before must have the shape of x {x.shape}, got {b.shape}")
     for c, r in zip(np.asarray(centers, np.float64), np.asarray(radii, np.float64)):
         v = x - c
         n = np.linalg.norm(v, axis=1)
-        inside = n < r
-        x[inside] = c + v[inside] * (r / n[inside])[:, None]
+        floor = np.full(n.shape, r) if b is None else np.minimum(r, np.linalg.norm(b - c, axis=1))
+        inside = n < floor
+        x[inside] = c + v[inside] * (floor[inside] / n[inside])[:, None]
     return x
+
+
+PUSH_OUTS = ("surface", "no-deeper")
+"""`LoopOptions.push_out`: after a remesh, ``"surface"`` puts every vertex inside a particle on
+its surface; ``"no-deeper"`` lets no vertex end deeper inside a particle than before the remesh
+(`push_out_of_particles` with ``before``)."""
 
 
 STATS_NAMES = tuple(f.name for f in dataclasses.fields(D.BlockStats))
@@ -754,6 +778,7 @@ def _remesh(carry, faces, status, repair, request, n_inverted, integrator, param
         return carry, faces, failed
     new_x, new_f = xs.copy(), faces.copy()
     metropolis = isinstance(opts.flips, str) and opts.flips == "metropolis"
+    before = (lambda w: xs[w]) if opts.push_out == "no-deeper" else (lambda w: None)  # noqa: E731
     if metropolis:   # the energy the next block samples (its umbrella targets)
         p_next = (dataclasses.replace(params, chi_target=jnp.asarray(loop["eff"], params.chi_target.dtype))
                   if terms.bias else params)
@@ -767,20 +792,20 @@ def _remesh(carry, faces, status, repair, request, n_inverted, integrator, param
             loop["n_flipped"][w] += int(cnt[2])
             if opts.averaging not in (None, "none"):
                 new_x[w] = R.vertex_averaging(new_x[w], new_f[w], mode=opts.averaging, relax=opts.averaging_relax)
-                new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w])
+                new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w], before=before(w))
         elif stretched[w] and (red := R.redistribute(xs[w], faces[w], density=dens[w]))[2]["stopped"] is None:
             # an uneven vertex density: the vertices flowed to an even one (a mesh the redistribution
             # cannot take, with a degenerate triangle, gets the regular remesh below and is not counted)
             new_x[w], new_f[w], info = red
             loop["n_flipped"][w] += info["n_flipped"]
             loop["redistributions"][w] += 1
-            new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w])
+            new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w], before=before(w))
         else:
             new_x[w], new_f[w], info = R.regularize(xs[w], faces[w], flips=opts.flips, averaging=opts.averaging,
                                                     relax=opts.averaging_relax, density=dens[w])
             loop["n_flipped"][w] += info["n_flipped"]
             # averaging at the kinked contact line can push vertices into a particle
-            new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w])
+            new_x[w] = push_out_of_particles(new_x[w], centers[w], radii[w], before=before(w))
         loop["since_remesh"][w], loop["n_cycles"][w] = 0, loop["n_cycles"][w] + 1
         if repair[w]:
             left = D.count_inverted(new_x[w], new_f[w])

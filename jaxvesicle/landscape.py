@@ -182,7 +182,8 @@ def _run_landscape(out, config, resume, devices, progress, timings) -> list:
         # options a run file predates take the value they stood for then: before the grading option
         # (2026-12-24) every mesh was even, and the default is graded since; before fire_mass
         # (2026-12-25) FIRE had one mass
-        config = LandscapeConfig(**{"grading": 0.0, "fire_mass": "uniform", **meta["options"]})
+        config = LandscapeConfig(**{"grading": 0.0, "fire_mass": "uniform", "tangential_drift": 0.0,
+                                    **meta["options"]})
         if "thermal_counts" in state:   # interrupted in the thermal stage: the landscape is done
             return _resume_thermal(out, h5, config, state, history, devices, progress)
         stored_pad = int(meta["padded_windows"])
@@ -208,7 +209,7 @@ def _run_landscape(out, config, resume, devices, progress, timings) -> list:
     model = dict(radius=config.radius, side=config.side, level=config.level, u=config.u,
                  rho=config.rho, k_chi=config.k_chi, force_mode=config.force_mode, dtype=dtype,
                  adhesion_rule=config.adhesion, normal_forces=config.forces == "normal",
-                 kappa_a=config.kappa_a,
+                 kappa_a=config.kappa_a, tangential_drift=config.tangential_drift,
                  **({"start": config.start} if n_part == 1 else _two_particle_options(config)),
                  **({} if config.dt is None else {"dt": config.dt}))
     batch = make(run_targets, **model)

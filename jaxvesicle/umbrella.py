@@ -296,7 +296,7 @@ window the same) or ``"wrapped"`` (each window already wrapped to its chi*,
 def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2.0, rho=0.01,
                             k_chi=D.DEFAULT_K_CHI, force_mode="analytic", dtype=jnp.float64,
                             start="wrapped", fillet=None, adhesion_rule="vertex", normal_forces=False,
-                            **param_kw) -> WindowBatch:
+                            tangential_drift=0.0, **param_kw) -> WindowBatch:
     """One particle and a vesicle of area 4 pi, one window per target.
 
     Args:
@@ -305,8 +305,8 @@ def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2
       side: ``"outside"`` or ``"inside"``. Body frame: the particle is fixed.
       level: icosphere level; other keywords go to `dynamics.make_params`
         (Table 1 defaults, kappa_v = 0).
-      force_mode, adhesion_rule, normal_forces: the model's `dynamics.Terms` (a `Preset`
-        names a consistent set).
+      force_mode, adhesion_rule, normal_forces, tangential_drift: the model's `dynamics.Terms`
+        (a `Preset` names a consistent set).
       start: ``"wrapped"`` (default) or ``"touching"``. ``"touching"``: the unit
         sphere with the particle touching it
         (centre at (0, 0, 1 + R_p) outside, (0, 0, 1 - R_p) inside); the bias
@@ -351,14 +351,15 @@ def single_particle_windows(targets, *, radius=0.3, side="outside", level=4, u=2
                              f"not {side}: level {level} is too coarse for its neck; use a higher level, a "
                              f"smaller chi* or start='touching'")
     terms = D.Terms(bending=True, area=True, n_particles=1, bias=True, frame="body",
-                    force_mode=force_mode, adhesion_rule=adhesion_rule, normal_forces=normal_forces)
+                    force_mode=force_mode, adhesion_rule=adhesion_rule, normal_forces=normal_forces,
+                    tangential_drift=tangential_drift)
     return _window_batch(mesh, c, p1, terms, targets, dtype)
 
 
 def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separation_deg=90.0, u=2.0,
                          rho=0.01, k_chi=D.DEFAULT_K_CHI, k_ev=D.DEFAULT_K_EV, mobility=0.01,
                          force_mode="analytic", dtype=jnp.float64, adhesion_rule="vertex", normal_forces=False,
-                         frame="space", k_dist=None, distance=None, **param_kw) -> WindowBatch:
+                         frame="space", k_dist=None, distance=None, tangential_drift=0.0, **param_kw) -> WindowBatch:
     """Two particles touching a unit spherical vesicle, both biased to the same chi* (Figs. 4-5).
 
     Args:
@@ -424,7 +425,7 @@ def two_particle_windows(targets, *, radius=0.3, side="outside", level=4, separa
                        **param_kw)
     terms = D.Terms(bending=True, area=True, n_particles=2, bias=True, excluded_volume=k_ev > 0,
                     distance_bias=k_dist is not None, frame=frame, force_mode=force_mode,
-                    adhesion_rule=adhesion_rule, normal_forces=normal_forces)
+                    adhesion_rule=adhesion_rule, normal_forces=normal_forces, tangential_drift=tangential_drift)
     batch = _window_batch(mesh, centers, p1, terms, targets, dtype)
     if d_targets is None:
         return batch
@@ -563,7 +564,7 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                 averaging_relax=1.0, flips=True, ramp=None, repair_inverted=False,
                 f_tol=math.inf, e_tol=1e-4, chi_tol=2e-3, patience=2, test="rate", fixed_point_tol=1e-4,
                 fixed_point_cycles=2, redistribute_above=0.0, grading=None, fire_mass="uniform",
-                devices=None, batching=None, callback=None, checkpoint=None, resume=None, padding=None,
+                push_out="surface", devices=None, batching=None, callback=None, checkpoint=None, resume=None, padding=None,
                 timings=None):
     """Run every window to convergence (or the step budget) in one batch.
 
@@ -615,6 +616,9 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
     ``fire_mass``: a name of `FIRE_MASSES`, FIRE's fictitious vertex masses (``"area"``:
     `integrators.Fire.local_mass`, each vertex's force scaled by its area over the mean; the
     equilibrium preset's; ``"uniform"``: one mass); other routes ignore it.
+    ``push_out``: a name of `engine.PUSH_OUTS`, how a remesh puts back vertices it left inside a
+    particle (`engine.LoopOptions.push_out`; ``"surface"``: onto the surface, the default;
+    ``"no-deeper"``: no deeper than before the remesh).
     ``grading`` (None: off): a `remesh.Grading` the remesh keeps the windows' meshes at
     (`engine.LoopOptions.grading`; start from `grade_windows`); with ``fire_mass="uniform"`` FIRE's
     step is then capped by the `GRADED_EDGE_QUANTILE` of the edge lengths (by area: the mean edge).
@@ -659,6 +663,9 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
       between their centres.
     """
     integrator = I.route(route, particles=True, where="for umbrella windows")
+    if grading is not None and batch.terms.tangential_drift:
+        raise ValueError("tangential_drift moves the vertices to the target of the even-density averaging; it is "
+                         "not offered with a graded mesh. Fix: grading=None (an even mesh), or tangential_drift=0")
     if fire_mass not in FIRE_MASSES:
         raise ValueError(f"fire_mass must be one of {FIRE_MASSES}, got {fire_mass!r}")
     if fire_mass == "area" and isinstance(integrator, I.Fire):
@@ -676,7 +683,8 @@ def run_windows(batch: WindowBatch, *, route="fire", block_steps=100, max_steps=
                               patience=patience, ramp=ramp, rate_from_start=False, test=test,
                               fixed_point_tol=fixed_point_tol,
                               fixed_point_cycles=fixed_point_cycles,
-                              redistribute_above=redistribute_above, grading=grading)  # before anything compiles
+                              redistribute_above=redistribute_above, grading=grading,
+                              push_out=push_out)  # before anything compiles
     terms, params = batch.terms, batch.params
     norm = float(E.energy_norm(float(np.asarray(params.kappa_b).reshape(-1)[0])))
 

@@ -87,6 +87,25 @@ def test_push_out_puts_inside_vertices_on_the_particle():
     np.testing.assert_array_equal(y[1], x[1])
 
 
+def test_push_out_no_deeper_keeps_the_depth_a_vertex_had_before_the_remesh():
+    """``before`` (`engine.PUSH_OUTS` "no-deeper"): a vertex the remesh drove deeper goes back to its
+    old distance from the centre, one it left shallower stays, one that entered from outside goes
+    onto the surface, one outside stays."""
+    c, r = np.array([[0.0, 0.0, 0.0]]), np.array([0.3])
+    before = np.array([[0.296, 0, 0], [0.296, 0, 0], [0.31, 0, 0], [0.4, 0, 0]])
+    after = np.array([[0.0, 0.294, 0], [0.0, 0.298, 0], [0.0, 0.0, 0.29], [0.0, 0.35, 0]])
+    y = push_out_of_particles(after, c, r, before=before)
+    np.testing.assert_allclose(np.linalg.norm(y, axis=1), [0.296, 0.298, 0.3, 0.35], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(y / np.linalg.norm(y, axis=1)[:, None],
+                               after / np.linalg.norm(after, axis=1)[:, None], atol=1e-15)   # radially
+    surface = push_out_of_particles(after, c, r)
+    np.testing.assert_allclose(np.linalg.norm(surface, axis=1)[:3], 0.3, rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="shape of x"):
+        push_out_of_particles(after, c, r, before=before[:2])
+    with pytest.raises(ValueError, match="push_out must be one of"):
+        engine.LoopOptions(push_out="deep")
+
+
 SHARD_SCRIPT = r"""
 import jax, numpy as np
 import jaxvesicle as jv
