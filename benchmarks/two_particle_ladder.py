@@ -72,6 +72,7 @@ def main(argv=None):
                     help="the vertex area spread that triggers a redistribution (0: never; default: the preset's)")
     ap.add_argument("--push-out", choices=["surface", "no-deeper"], default="surface",
                     help="how a remesh puts back vertices it left inside a particle (engine.PUSH_OUTS)")
+    ap.add_argument("--k-chi", type=float, default=None, help="the umbrella stiffness (default: dynamics.DEFAULT_K_CHI)")
     ap.add_argument("--tangential-drift", type=float, default=0.0,
                     help="dynamics.Terms.tangential_drift (1 / time; 0: off): the vertices drift to the "
                          "remesher's averaging target within the steps")
@@ -86,7 +87,8 @@ def main(argv=None):
 
     pr = U.PRESETS["equilibrium"]
     kw = dict(radius=0.3, side=a.side, level=a.level, separation_deg=a.separation, frame="body",
-              adhesion_rule=pr.adhesion_rule, normal_forces=pr.normal_forces, force_mode=pr.force_mode)
+              adhesion_rule=pr.adhesion_rule, normal_forces=pr.normal_forces, force_mode=pr.force_mode,
+              **({} if a.k_chi is None else {"k_chi": a.k_chi}))
     rows, prev = [], None
     if a.start:
         z = np.load(a.start)
