@@ -4,6 +4,7 @@ windows)."""
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -57,8 +58,9 @@ def test_the_drift_adds_a_tangential_force_and_leaves_the_normal_forces_alone():
     p = D.make_params(radius=[0.3], rho=0.01, chi_target=[0.5], gamma=2.0)
     t0 = b.terms
     k = 0.7
-    fx0, fc0 = D.compute_forces(x, c, f, p, t0)
-    fx1, fc1 = D.compute_forces(x, c, f, p, dataclasses.replace(t0, tangential_drift=k))
+    forces = jax.jit(D.compute_forces, static_argnames=("t",))   # one compile each, not op by op
+    fx0, fc0 = forces(x, c, f, p, t=t0)
+    fx1, fc1 = forces(x, c, f, p, t=dataclasses.replace(t0, tangential_drift=k))
     n = G.compute_geometry(x, f).vertex_normal
     extra = np.asarray(fx1 - fx0)
     want = 2.0 * k * np.asarray(D.averaging_drift(x, f, n))
