@@ -243,7 +243,8 @@ def _cmd_landscape(args) -> int:
     runfolder.check_start(args.resume, args.overwrite)
     runfolder.check_out(args.out)
     if args.resume:  # options given with --resume must be the stored ones
-        stored = io.check_resume(os.path.join(args.out, "run.h5"), "landscape", opts)["options"]
+        stored = io.check_resume(os.path.join(args.out, "run.h5"), "landscape", opts,
+                                 predates=landscape.OPTIONS_PREDATED)["options"]
         config = None
     else:
         config = LandscapeConfig(**opts)  # every option checked before anything is built

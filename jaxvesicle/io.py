@@ -486,7 +486,7 @@ RESUME_FIX = ("Fix: start the run again with --overwrite (or in another --out), 
 """How to go on from a run file that `check_resume` refuses as damaged."""
 
 
-def check_resume(path, job: str, options: dict | None = None, *, required=()) -> dict:
+def check_resume(path, job: str, options: dict | None = None, *, required=(), predates: dict | None = None) -> dict:
     """Refuse to resume from ``path`` unless it is a whole ``job`` run file of this schema with these options.
 
     Checks, in order: the file exists and opens as HDF5; its schema is `RUN_SCHEMA`;
@@ -494,7 +494,9 @@ def check_resume(path, job: str, options: dict | None = None, *, required=()) ->
     missing, added or reshaped); it holds a ``job`` run; ``options`` (the options of the
     resuming call, compared with ``meta["options"]`` of the file; only the names given;
     None: not compared) are the stored ones; the ``required`` state datasets are there.
-    Returns the file's ``meta``.
+    ``predates``: for options added after a file may have been written, the value each stood for
+    before it existed (e.g. ``{"tangential_drift": 0.0}``); an option the file lacks is compared as
+    that value. Returns the file's ``meta``.
 
     Raises:
       RunFileError (a ValueError): one line naming the file, what is wrong and the fix.
@@ -515,7 +517,7 @@ def check_resume(path, job: str, options: dict | None = None, *, required=()) ->
     if meta.get("job") != job:
         raise RunFileError(f"--resume: {path} holds a {meta.get('job')!r} run, this call is a {job!r} run. "
                            f"Fix: give the --out folder of a {job!r} run")
-    stored = meta.get("options") or {}
+    stored = {**(predates or {}), **(meta.get("options") or {})}
     missing = object()
     diff = [k for k in (options or {}) if stored.get(k, missing) is missing or not _same(stored[k], options[k])]
     if diff:

@@ -27,7 +27,7 @@ from .driver import relax_checkpoint_keys
 from .dynamics import ENERGY_NAMES
 from .engine import STATS_NAMES
 
-__all__ = ["landscape_complete", "NOT_RESTARTED",
+__all__ = ["landscape_complete", "NOT_RESTARTED", "OPTIONS_PREDATED",
            "device_slots", "LANDSCAPE_COLUMNS", "TWO_PARTICLE_COLUMNS", "ONE_PARTICLE_COLUMNS", "DEFAULTS", "LandscapeConfig",
            "parse_targets", "run_landscape"]
 
@@ -91,6 +91,13 @@ def _in_target_order(info: dict, slot_of) -> dict:
             out[k] = v
     return out
 
+
+OPTIONS_PREDATED = {"grading": 0.0, "fire_mass": "uniform", "tangential_drift": 0.0}
+"""The `LandscapeConfig` options added after run files were written, each with the value it stood
+for before (`io.check_resume` ``predates``): before the grading option (2026-12-24) every mesh was
+even, and the default is graded since; before fire_mass (2026-12-25) FIRE had one mass; before
+tangential_drift (2026-12-25) there was none. A run file without them resumes, and a sweep skips or
+resumes its folder, as the run it was."""
 
 RESUME_KEYS = tuple(k for k in relax_checkpoint_keys if k != "history") + tuple(f"stats_{k}" for k in STATS_NAMES)
 """The state datasets of run.h5 a landscape resumes from (`io.check_resume` ``required``)."""
@@ -177,13 +184,10 @@ def _run_landscape(out, config, resume, devices, progress, timings) -> list:
     history: list = []
     if resume:
         meta = io.check_resume(h5, "landscape", None if config is None else dataclasses.asdict(config),
-                               required=RESUME_KEYS)
+                               required=RESUME_KEYS, predates=OPTIONS_PREDATED)
         _, state, history, _ = io.read_run(h5)
-        # options a run file predates take the value they stood for then: before the grading option
-        # (2026-12-24) every mesh was even, and the default is graded since; before fire_mass
-        # (2026-12-25) FIRE had one mass
-        config = LandscapeConfig(**{"grading": 0.0, "fire_mass": "uniform", "tangential_drift": 0.0,
-                                    **meta["options"]})
+        # options a run file predates take the value they stood for then (OPTIONS_PREDATED)
+        config = LandscapeConfig(**{**OPTIONS_PREDATED, **meta["options"]})
         if "thermal_counts" in state:   # interrupted in the thermal stage: the landscape is done
             return _resume_thermal(out, h5, config, state, history, devices, progress)
         stored_pad = int(meta["padded_windows"])
@@ -371,7 +375,8 @@ def _thermal_batch(config, state):
 
 
 def _resume_thermal(out, h5, config, state, history, devices, progress) -> list:
-    meta = io.check_resume(h5, "landscape", dataclasses.asdict(config), required=RESUME_KEYS)
+    meta = io.check_resume(h5, "landscape", dataclasses.asdict(config), required=RESUME_KEYS,
+                           predates=OPTIONS_PREDATED)
     table = io.read_table(h5)
     batch, slot_of, padding = _thermal_batch(config, state)
     _thermal_stage(out, h5, config, meta, batch, table, history, slot_of, padding, devices, progress, resume=state,

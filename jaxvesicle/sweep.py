@@ -168,7 +168,7 @@ def task_state(folder, config: LandscapeConfig) -> str:
         (`io.check_resume`); the message names the folder.
       SweepError: the folder holds a run's files but no run.h5.
     """
-    from .landscape import RESUME_KEYS, landscape_complete
+    from .landscape import OPTIONS_PREDATED, RESUME_KEYS, landscape_complete
 
     folder = os.fspath(folder)
     found = runfolder.run_files(folder) if os.path.isdir(folder) else []
@@ -179,7 +179,8 @@ def task_state(folder, config: LandscapeConfig) -> str:
         raise SweepError(f"{folder} holds {', '.join(found)} but no run.h5, so it can be neither resumed nor "
                          f"skipped. Fix: rerun with --overwrite (every task starts over), or remove {folder}")
     try:
-        io.check_resume(h5, "landscape", dataclasses.asdict(config), required=RESUME_KEYS)
+        io.check_resume(h5, "landscape", dataclasses.asdict(config), required=RESUME_KEYS,
+                        predates=OPTIONS_PREDATED)
     except io.RunFileError as err:
         raise io.RunFileError(f"sweep task folder {folder} can be neither resumed nor skipped: {err}. For a "
                               f"sweep: rerun with the options that made it, give another --out, or --overwrite "

@@ -113,6 +113,28 @@ def test_resume_refuses_another_job_or_other_options(tmp_path):
                     dataclasses.asdict(LandscapeConfig(targets=[0.1, 0.2])))
 
 
+def test_an_option_a_run_file_predates_is_taken_as_the_value_it_stood_for(tmp_path):
+    """`landscape.OPTIONS_PREDATED`: a file written before tangential_drift existed resumes (and a sweep
+    resumes its folder) with tangential_drift=0, and only with that."""
+    from jaxvesicle import landscape, sweep
+
+    path = tmp_path / "run.h5"
+    even = dataclasses.asdict(LandscapeConfig(level=4, grading=0, fire_mass="uniform"))   # the run as it was
+    old = {k: v for k, v in even.items() if k not in landscape.OPTIONS_PREDATED}
+    io.write_run(path, {"job": "landscape", "options": old, "padded_windows": 0}, STATE, HISTORY, table=TABLE)
+    with pytest.raises(ValueError, match="written with no grading, no fire_mass, no tangential_drift"):
+        io.check_resume(path, "landscape", even)               # without predates: refused, as before
+    assert io.check_resume(path, "landscape", even, predates=landscape.OPTIONS_PREDATED)["job"] == "landscape"
+    with pytest.raises(ValueError, match=r"tangential_drift=0\.0, this call asks tangential_drift=0\.3"):
+        io.check_resume(path, "landscape", {**even, "tangential_drift": 0.3}, predates=landscape.OPTIONS_PREDATED)
+    now = dataclasses.asdict(LandscapeConfig(level=4))         # graded since: not the old run
+    with pytest.raises(ValueError, match=r"this call asks .*grading=2\.0"):
+        io.check_resume(path, "landscape", now, predates=landscape.OPTIONS_PREDATED)
+    # a sweep's task folder gets past the options to the next check (this file has no loop state)
+    with pytest.raises(io.RunFileError, match="lacks the state dataset"):
+        sweep.task_state(tmp_path, LandscapeConfig(level=4, grading=0, fire_mass="uniform"))
+
+
 def test_cli_resume_with_another_option_is_refused_before_running(tmp_path, capsys):
     from jaxvesicle.cli import main
 
