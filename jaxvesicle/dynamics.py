@@ -39,7 +39,8 @@ import numpy as np
 
 from . import energies as E
 from . import forces as Fo
-from .geometry import Geometry, check_mesh_arrays, compute_geometry, face_areas, gradient_geometry
+from .geometry import (Geometry, check_mesh_arrays, compute_geometry, corner_coordinates, face_areas,
+                       gradient_geometry, scatter_face_columns)
 
 __all__ = ["Terms", "Params", "State", "BlockStats", "make_params", "init_state",
            "energy_terms", "total_energy", "gradient_energy", "compute_forces", "euler_step", "block_stats", "count_inverted", "inverted_faces",
@@ -500,27 +501,26 @@ def compute_forces(x, centers, faces, p: Params, t: Terms, geom: Geometry | None
         n = g.vertex_normal
         fx = jnp.sum(fx * n, axis=-1, keepdims=True) * n
         if t.tangential_drift:
-            fx = fx + (p.gamma * t.tangential_drift) * averaging_drift(x, faces, n)
+            fx = fx + (p.gamma * t.tangential_drift) * averaging_drift(x, faces, n, face_area=g.face_area)
     return fx, f_particles
 
 
-def averaging_drift(x, faces, normal):
+def averaging_drift(x, faces, normal, face_area=None):
     """``(V, 3)``: the part along the tangent plane of ``normal`` of the move
     `remesh.vertex_averaging` gives each vertex (``relax=1``, no face weights).
 
     The target of vertex i is ``c_i = sum_t A_t g_t / sum_t A_t`` over its faces t (area
     ``A_t``, centroid ``g_t``); returns ``d_i - (d_i . n_i) n_i`` with ``d_i = c_i - x_i``.
-    ``x (V, 3)`` length, ``faces (F, 3)`` int, ``normal (V, 3)`` unit vertex normals; length.
-    Where it vanishes the remesher's tangential averaging (whose normal is the area-weighted
-    one) moves a vertex by ``|d_i|`` times the angle between the two normals only.
+    ``x (V, 3)`` length, ``faces (F, 3)`` int, ``normal (V, 3)`` unit vertex normals,
+    ``face_area (F,)`` the faces' areas where the caller has them (`Geometry.face_area`; None:
+    computed); length. Where it vanishes the remesher's tangential averaging (whose normal is
+    the area-weighted one) moves a vertex by ``|d_i|`` times the angle between the two normals only.
     """
-    a = face_areas(x, faces)                                   # (F,)
-    cen = jnp.mean(x[faces], axis=1)                           # (F, 3)
-    V = x.shape[0]
-    idx = faces.reshape(-1)
-    num = jax.ops.segment_sum(jnp.repeat(a[:, None] * cen, 3, axis=0), idx, num_segments=V)
-    den = jax.ops.segment_sum(jnp.repeat(a, 3), idx, num_segments=V)
-    d = num / den[:, None] - x
+    a = face_areas(x, faces) if face_area is None else face_area            # (F,)
+    P = corner_coordinates(x, faces)                                       # P[k][c] (F,)
+    w = [a * (P[0][c] + P[1][c] + P[2][c]) / 3.0 for c in range(3)]         # A_t g_t, by coordinate
+    sums = scatter_face_columns([(wc,) * 3 for wc in w] + [(a,) * 3], faces, x.shape[0])  # (V, 4)
+    d = sums[:, :3] / sums[:, 3:] - x
     return d - jnp.sum(d * normal, axis=-1, keepdims=True) * normal
 
 
